@@ -1,0 +1,3 @@
+from dozervision.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,426 @@
+"""Tests of dozervision.config: the rig file, its unit conversion and its error messages."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from dozervision import config
+from dozervision.config import (
+    DEFAULT_RIG_PATH,
+    SCHEMA,
+    RigConfig,
+    default_rig,
+    describe_schema,
+    load_rig,
+    parse_rig,
+)
+from dozervision.errors import UserError
+
+REPO = Path(__file__).resolve().parent.parent
+REPO_RIG = REPO / "calib" / "rig.toml"
+DEFAULT_TEXT = DEFAULT_RIG_PATH.read_text(encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------- helpers
+
+
+def edited(section: str, key: str, value: str | None) -> str:
+    """The default file with ``[section] key`` set to the TOML text ``value`` (None: removed)."""
+    out: list[str] = []
+    current = None
+    found = False
+    for line in DEFAULT_TEXT.splitlines():
+        header = re.match(r"^\[(\w+)\]", line)
+        if header:
+            current = header.group(1)
+        if current == section and re.match(rf"^{key}\s*=", line):
+            found = True
+            if value is not None:
+                out.append(f"{key} = {value}")
+            continue
+        out.append(line)
+    assert found, f"[{section}] {key} not in the default file"
+    return "\n".join(out) + "\n"
+
+
+def added(section: str, line: str) -> str:
+    """The default file with ``line`` added at the top of ``[section]``."""
+    return DEFAULT_TEXT.replace(f"[{section}]\n", f"[{section}]\n{line}\n", 1)
+
+
+def write(tmp_path: Path, text: str, name: str = "myrig.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def load_text(tmp_path: Path, text: str) -> RigConfig:
+    return load_rig(write(tmp_path, text))
+
+
+def error_of(tmp_path: Path, text: str) -> str:
+    """Load ``text`` from a file named myrig.toml; return the UserError message (one line)."""
+    with pytest.raises(UserError) as info:
+        load_text(tmp_path, text)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "myrig.toml" in message
+    return message
+
+
+# ---------------------------------------------------------------------------- the default
+
+
+def test_default_values_are_the_reference_rig() -> None:
+    rig = default_rig()
+    assert rig.task_space.width_mm == 500.0
+    assert rig.task_space.scanned_length_mm == 1200.0
+    assert (rig.task_space.stone_size_min_mm, rig.task_space.stone_size_max_mm) == (4.0, 10.0)
+    assert rig.task_space.pile_height_mm == 20.0
+
+    cam = rig.tracking_camera
+    assert (cam.image_width_px, cam.image_height_px) == (640, 480)
+    assert isinstance(cam.image_width_px, int)
+    assert cam.height_above_floor_mm == 2370.0
+    assert cam.focal_length_px == 817.0
+    assert cam.frame_rate_hz == 16.0
+    assert cam.frame_period_s == pytest.approx(0.0625)
+    assert cam.floor_resolution_mm_per_px == pytest.approx(2.90, abs=0.01)  # "about 3 mm/px"
+    assert cam.threshold == "auto"
+    assert cam.calibration_path == "calib/tracking_camera.yaml"
+
+    tg = rig.targets
+    assert (tg.height_mm, tg.height_variation_mm) == (190.0, 30.0)
+    assert (tg.large_diameter_mm, tg.small_diameter_mm) == (80.0, 50.0)
+    assert tg.centre_to_blade_mm == 177.0
+    assert tg.centre_to_blade_tolerance_mm == 15.0
+
+    rb = rig.robot
+    assert (rb.blade_width_mm, rb.ridge_width_mm, rb.delta_a_mm) == (200.0, 50.0, 150.0)
+    assert (rb.robot_width_mm, rb.epsilon_mm) == (200.0, 5.0)
+    assert rb.max_speed_mm_per_s == 92.0
+    assert rb.max_accumulation_mm == 55.0
+
+    sc = rig.scan_camera
+    assert (sc.image_width_px, sc.image_height_px) == (1024, 768)
+    assert sc.calibration_path == "calib/scan_camera.yaml"
+
+    ls = rig.laser
+    assert ls.height_above_floor_mm == 1080.0
+    assert ls.microsteps_per_rev == 6400
+    assert ls.microstep_deg == pytest.approx(0.05625)
+    assert (ls.frames, ls.coarse_frames) == (275, 60)
+    assert (ls.coarse_step_microsteps, ls.fine_step_microsteps) == (2, 1)
+    assert ls.threshold_fraction == pytest.approx(0.15)
+    assert ls.max_beam_width_px == 5.0
+    assert ls.stripe_orientation == "auto"
+    assert ls.wavelength_mm == pytest.approx(635e-6)
+    assert ls.wavelength_nm == pytest.approx(635.0)
+    assert ls.triangulation == "ray_plane"
+    assert -90.0 < ls.start_angle_deg < 90.0
+
+    assert rig.heightmap.cell_size_mm == 2.0
+    assert (rig.serial.port, rig.serial.baud) == ("/dev/ttyUSB0", 115200)
+    assert rig.serial.ack_timeout_s == 1.0
+    assert Path(rig.source) == DEFAULT_RIG_PATH
+
+
+def test_default_start_angle_is_consistent_with_the_scan_geometry() -> None:
+    """The nominal start angle puts the 335-microstep sweep across ~1200 mm of floor."""
+    ls = default_rig().laser
+    start = math.radians(ls.start_angle_deg)
+    end = math.radians(ls.start_angle_deg + ls.frame_microsteps()[-1] * ls.microstep_deg)
+    covered = ls.height_above_floor_mm * (math.tan(end) - math.tan(start))
+    assert covered == pytest.approx(default_rig().task_space.scanned_length_mm, rel=0.05)
+
+
+def test_frame_schedule() -> None:
+    ls = default_rig().laser
+    positions = ls.frame_microsteps()
+    assert len(positions) == 275
+    assert positions[:3] == (0, 2, 4)
+    assert positions[60] == 120  # 60 coarse steps of 2
+    assert positions[-1] == 120 + 214
+    assert ls.step_after_frame(59) == 2
+    assert ls.step_after_frame(60) == 1
+    with pytest.raises(IndexError):
+        ls.step_after_frame(275)
+
+
+def test_default_rig_is_cached_and_frozen() -> None:
+    assert default_rig() is default_rig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        default_rig().targets.height_mm = 1.0  # type: ignore[misc]
+
+
+def test_load_none_and_repo_file_give_the_default() -> None:
+    from_repo = load_rig(REPO_RIG)
+    assert dataclasses.replace(from_repo, source="x") == dataclasses.replace(
+        load_rig(None), source="x"
+    )
+    assert from_repo.source == str(REPO_RIG)
+
+
+def test_the_two_rig_files_are_byte_identical() -> None:
+    assert REPO_RIG.read_bytes() == DEFAULT_RIG_PATH.read_bytes()
+
+
+# ---------------------------------------------------------------------------- conversion
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "field", "expected"),
+    [
+        ("targets", "height", '"0.19 m"', "height_mm", 190.0),
+        ("targets", "height", '"19 cm"', "height_mm", 190.0),
+        ("targets", "height", '"190mm"', "height_mm", 190.0),
+        ("targets", "height", '"1.9e2 mm"', "height_mm", 190.0),
+        ("laser", "wavelength", '"0.635 um"', "wavelength_mm", 635e-6),
+        ("laser", "start_angle", '"1 rad"', "start_angle_deg", 180.0 / math.pi),
+        ("tracking_camera", "frame_rate", '"0.016 kHz"', "frame_rate_hz", 16.0),
+        ("serial", "ack_timeout", '"250 ms"', "ack_timeout_s", 0.25),
+        ("serial", "ack_timeout", '"1500 us"', "ack_timeout_s", 0.0015),
+        ("robot", "max_speed", '"0.092 m/s"', "max_speed_mm_per_s", 92.0),
+        ("robot", "max_speed", '"9.2 cm/s"', "max_speed_mm_per_s", 92.0),
+        ("laser", "max_beam_width", '"4.5 px"', "max_beam_width_px", 4.5),
+        ("tracking_camera", "threshold", "128", "threshold", 128),
+        ("laser", "threshold_fraction", "0.25", "threshold_fraction", 0.25),
+    ],
+)
+def test_units_are_converted(
+    tmp_path: Path, section: str, key: str, value: str, field: str, expected: float
+) -> None:
+    rig = load_text(tmp_path, edited(section, key, value))
+    assert getattr(getattr(rig, section), field) == pytest.approx(expected)
+
+
+def test_one_radian_in_degrees(tmp_path: Path) -> None:
+    rig = load_text(tmp_path, edited("laser", "start_angle", '"1 rad"'))
+    assert rig.laser.start_angle_deg == pytest.approx(57.2958, abs=1e-4)
+
+
+def test_integer_fraction_and_fixed_threshold(tmp_path: Path) -> None:
+    text = edited("laser", "threshold_fraction", "0.5")
+    text = text.replace('threshold = "auto"', "threshold = 0")
+    rig = load_text(tmp_path, text)
+    assert rig.laser.threshold_fraction == 0.5
+    assert rig.tracking_camera.threshold == 0
+    assert isinstance(rig.tracking_camera.threshold, int)
+
+
+def test_parse_rig_names_its_source() -> None:
+    rig = parse_rig(DEFAULT_TEXT, "inline.toml")
+    assert rig.source == "inline.toml"
+    assert rig.targets.height_mm == 190.0
+
+
+# ---------------------------------------------------------------------------- errors
+
+
+def test_wrong_dimension(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("targets", "height", '"190 deg"'))
+    assert "[targets] height" in message
+    assert "expected a length" in message and "mm, cm, m" in message
+    assert "'190 deg'" in message
+
+
+def test_number_without_unit(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("targets", "height", "190"))
+    assert "[targets] height" in message
+    assert "needs a unit, e.g. '190 mm'" in message
+
+
+def test_string_without_unit(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("tracking_camera", "frame_rate", '"16"'))
+    assert "[tracking_camera] frame_rate" in message
+    assert "needs a unit, e.g. '16 Hz'" in message
+
+
+def test_unknown_unit(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("targets", "height", '"190 mmm"'))
+    assert "[targets] height" in message
+    assert "unknown unit 'mmm'" in message
+
+
+def test_unparsable_quantity(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("heightmap", "cell_size", '"two mm"'))
+    assert "[heightmap] cell_size" in message
+    assert "'two mm'" in message
+
+
+def test_unknown_section_suggests(tmp_path: Path) -> None:
+    message = error_of(tmp_path, DEFAULT_TEXT.replace("[targets]", "[target]"))
+    assert "[target]" in message
+    assert "unknown section" in message
+    assert "did you mean 'targets'" in message
+
+
+def test_unknown_key_suggests(tmp_path: Path) -> None:
+    message = error_of(tmp_path, added("targets", 'hieght = "190 mm"'))
+    assert "[targets] hieght: unknown key" in message
+    assert "did you mean 'height'" in message
+
+
+def test_unknown_key_far_from_any_lists_known_keys(tmp_path: Path) -> None:
+    message = error_of(tmp_path, added("heightmap", "colour = 3"))
+    assert "[heightmap] colour: unknown key" in message
+    assert "cell_size" in message
+
+
+def test_missing_key_names_it_and_what_it_needs(tmp_path: Path) -> None:
+    message = error_of(tmp_path, edited("laser", "frames", None))
+    assert "[laser] frames: missing" in message
+    assert "integer" in message
+
+
+def test_missing_section(tmp_path: Path) -> None:
+    text = DEFAULT_TEXT.split("[serial]")[0]
+    message = error_of(tmp_path, text)
+    assert "[serial]: missing section" in message
+
+
+def test_top_level_key(tmp_path: Path) -> None:
+    message = error_of(tmp_path, "version = 1\n" + DEFAULT_TEXT)
+    assert "version" in message and "[section]" in message
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "needle"),
+    [
+        ("laser", "microsteps_per_rev", "6400.5", "expected an integer, got 6400.5"),
+        ("laser", "frames", "true", "expected an integer, got true"),
+        ("laser", "frames", '"275"', "expected an integer, got '275'"),
+        ("serial", "baud", "115200.0", "expected an integer"),
+        ("serial", "port", "0", "expected a string, got 0"),
+        ("laser", "threshold_fraction", '"15 %"', "expected a number, got '15 %'"),
+        ("laser", "threshold_fraction", "nan", "finite"),
+        ("targets", "height", "true", "expected a length"),
+        ("tracking_camera", "threshold", '"fixed"', "expected 'auto' or an integer 0..255"),
+        ("laser", "stripe_orientation", '"column"', "did you mean 'columns'"),
+        ("laser", "triangulation", '"exact"', "'ray_plane', 'reference'"),
+        ("targets", "height", '["190 mm"]', "got an array"),
+    ],
+)
+def test_wrong_type(
+    tmp_path: Path, section: str, key: str, value: str, needle: str
+) -> None:
+    message = error_of(tmp_path, edited(section, key, value))
+    assert f"[{section}] {key}:" in message
+    assert needle in message
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "needle"),
+    [
+        ("robot", "blade_width", '"-200 mm"', "must be > 0 mm, got '-200 mm'"),
+        ("heightmap", "cell_size", '"0 m"', "must be > 0 mm"),
+        ("laser", "threshold_fraction", "1.5", "must be > 0 and < 1, got 1.5"),
+        ("laser", "threshold_fraction", "-0.1", "must be > 0 and < 1"),
+        ("tracking_camera", "threshold", "256", "must be >= 0 and <= 255, got 256"),
+        ("tracking_camera", "image_width", "0", "must be >= 1"),
+        ("laser", "start_angle", '"2 rad"', "must be > -90 deg and < 90 deg"),
+        ("targets", "height_variation", '"-1 mm"', "must be >= 0 mm"),
+        ("laser", "frames", "-3", "must be >= 1"),
+    ],
+)
+def test_out_of_range(tmp_path: Path, section: str, key: str, value: str, needle: str) -> None:
+    message = error_of(tmp_path, edited(section, key, value))
+    assert f"[{section}] {key}:" in message
+    assert needle in message
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "needle"),
+    [
+        ("laser", "coarse_frames", "300", "must be <= [laser] frames (275), got 300"),
+        ("targets", "small_diameter", '"90 mm"', "must be < [targets] large_diameter (80 mm)"),
+        ("targets", "small_diameter", '"8 cm"', "got 80 mm"),
+        ("task_space", "stone_size_min", '"12 mm"', "<= [task_space] stone_size_max (10 mm)"),
+        ("targets", "centre_to_blade_tolerance", '"200 mm"', "< [targets] centre_to_blade"),
+        ("targets", "height", '"3 m"', "< [tracking_camera] height_above_floor (2370 mm)"),
+    ],
+)
+def test_cross_field_checks(
+    tmp_path: Path, section: str, key: str, value: str, needle: str
+) -> None:
+    message = error_of(tmp_path, edited(section, key, value))
+    assert f"[{section}] {key}:" in message
+    assert needle in message
+
+
+def test_toml_syntax_error_gives_the_line(tmp_path: Path) -> None:
+    text = edited("targets", "large_diameter", '"80 mm')  # unterminated string
+    line = text.splitlines().index('large_diameter = "80 mm') + 1
+    message = error_of(tmp_path, text)
+    assert f"line {line}:" in message
+    assert "TOML syntax error" in message
+
+
+def test_toml_syntax_error_at_end_of_file(tmp_path: Path) -> None:
+    text = DEFAULT_TEXT + "extra ="
+    message = error_of(tmp_path, text)
+    assert f"line {len(text.splitlines())}:" in message
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(UserError) as info:
+        load_rig(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert str(path) in message and "no such" in message
+
+
+def test_directory_and_non_utf8(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="is a directory"):
+        load_rig(tmp_path)
+    bad = tmp_path / "latin.toml"
+    bad.write_bytes(b"[task_space]\nwidth = \"500 \xb5m\"\n")
+    with pytest.raises(UserError, match=r"latin\.toml: not UTF-8"):
+        load_rig(bad)
+
+
+def test_relative_path_is_named_as_given(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "calib").mkdir()
+    write(tmp_path / "calib", edited("targets", "height", '"190 deg"'), "rig.toml")
+    with pytest.raises(UserError) as info:
+        load_rig("calib/rig.toml")
+    assert str(info.value).startswith("calib/rig.toml: [targets] height: expected a length")
+
+
+# ---------------------------------------------------------------------------- schema
+
+
+def test_describe_schema_covers_every_key_of_the_default_file() -> None:
+    rows = describe_schema()
+    default = tomllib.loads(DEFAULT_TEXT)
+    in_file = {(section, key) for section, table in default.items() for key in table}
+    described = {(row.section, row.key) for row in rows}
+    assert described == in_file
+    assert len(rows) == len(described)  # no duplicates
+    by_key = {(row.section, row.key): row for row in rows}
+    assert by_key["targets", "height"][2:4] == ("mm", "190 mm")
+    assert by_key["laser", "start_angle"].unit == "deg"
+    assert by_key["serial", "baud"].default == "115200"
+    assert by_key["robot", "max_speed"].unit == "mm/s"
+    assert all(row.meaning for row in rows)
+
+
+def test_schema_matches_the_dataclasses() -> None:
+    assert [f.name for f in dataclasses.fields(RigConfig)] == [*SCHEMA, "source"]
+    for section in SCHEMA.values():
+        fields = [f.name for f in dataclasses.fields(section.cls)]
+        assert fields == [key.field for key in section.keys.values()]
+        for key in section.keys.values():
+            if key.kind in config.DIMENSIONS:
+                # a dimensional field carries its canonical unit in its name
+                unit = config.DIMENSIONS[key.kind].canonical
+                suffix = {"mm/s": "_mm_per_s", "mm/px": "_mm_per_px"}.get(unit, "_" + unit)
+                assert key.field.endswith(suffix.lower()), key.field

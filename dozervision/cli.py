@@ -5,12 +5,18 @@ from __future__ import annotations
 import argparse
 import sys
 
+from dozervision import __version__
 from dozervision.errors import UserError
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dozervision", description=__doc__)
-    parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"dozervision {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from dozervision.commands import calibrate, demo
+
+    calibrate.add_parsers(sub)
+    demo.add_parsers(sub)
     return parser
 
 

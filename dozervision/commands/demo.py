@@ -1,0 +1,68 @@
+"""``dozervision demo``: the main job on the built-in synthetic rig, with the truth beside it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo", help="run the pipeline on the built-in synthetic rig",
+        description="Render a synthetic calibration set and floor board for a camera like the "
+                    "reference rig's tracking camera, calibrate it, and compare with the truth.",
+    )
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
+    p.add_argument("--seed", type=int, default=1, help="seed of the synthetic rig")
+    p.add_argument("--views", type=int, default=20, help="calibration views to render")
+    p.set_defaults(func=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from dozervision.camera_io import load_camera
+    from dozervision.cli import main
+    from dozervision.synth.datasets import calibration_set, floor_set
+    from dozervision.synth.rigs import tracking_camera
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"== rendering the synthetic rig (seed {args.seed}; cached after the first run)")
+    calib_dir = calibration_set(seed=args.seed, n_views=args.views)
+    floor_dir = floor_set(seed=args.seed)
+    print(f"   calibration views: {calib_dir}\n   floor board:       {floor_dir}")
+    cam_file = out / "tracking_camera.yaml"
+    print("\n== dozervision calibrate --pattern 9x6 --square 30")
+    rc = main(["calibrate", "--pattern", "9x6", "--square", "30", "-o", str(cam_file),
+               "--report", str(out / "report"), str(calib_dir / "*.png")])
+    if rc:
+        return rc
+    print("\n== dozervision calibrate-floor --pattern 7x5 --square 150")
+    floor_truth = json.loads((floor_dir / "truth.json").read_text())
+    rc = main(["calibrate-floor", "--camera", str(cam_file), "--pattern", "7x5",
+               "--square", "150", "-o", str(cam_file), str(floor_dir / floor_truth["files"][0])])
+    if rc:
+        return rc
+
+    est, true = load_camera(cam_file), tracking_camera()
+    print("\n== recovered against true")
+    print(f"{'parameter':<12} {'true':>12} {'recovered':>12} {'error':>10}")
+    for name, t, e in (("fx (px)", true.fx, est.fx), ("fy (px)", true.fy, est.fy),
+                       ("cx (px)", true.cx, est.cx), ("cy (px)", true.cy, est.cy)):
+        print(f"{name:<12} {t:12.3f} {e:12.3f} {e - t:+10.3f}")
+    for k, n in enumerate(("k1", "k2", "p1", "p2", "k3")):
+        print(f"{n:<12} {true.dist_coeffs[k]:12.5f} {est.dist_coeffs[k]:12.5f} "
+              f"{est.dist_coeffs[k] - true.dist_coeffs[k]:+10.5f}")
+    dc = est.centre_world_mm - true.centre_world_mm
+    print(f"camera centre error (world, mm): dX {dc[0]:+.2f} dY {dc[1]:+.2f} dZ {dc[2]:+.2f}")
+    # what matters downstream: where a pixel lands on the floor and at the 190 mm target height
+    u, v = np.meshgrid(np.linspace(20, 619, 12), np.linspace(20, 459, 9))
+    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    for z in (0.0, 190.0):
+        err = np.linalg.norm(est.pixel_to_world(uv, z) - true.pixel_to_world(uv, z), axis=-1)
+        print(f"pixel -> world at Z = {z:5.1f} mm over the image: mean error {err.mean():.3f} mm,"
+              f" max {err.max():.3f} mm")
+    print(f"\nreport figures in {out / 'report'}")
+    return 0

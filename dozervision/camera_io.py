@@ -221,7 +221,8 @@ def _load_ros(path: Path, text: str) -> CameraModel:
             r, c = int(m["rows"]), int(m["cols"])
         except (TypeError, KeyError, ValueError):
             raise UserError(f"{path}: key '{key}' must have rows, cols and data") from None
-        if arr.size != r * c or (rows is not None and r != rows) or (cols is not None and c != cols):
+        wrong_shape = (rows is not None and r != rows) or (cols is not None and c != cols)
+        if arr.size != r * c or wrong_shape:
             raise UserError(f"{path}: key '{key}' has the wrong size")
         return arr.reshape(r, c)
 

@@ -1,4 +1,4 @@
-"""Command-line entry point: ``dozervision COMMAND ...`` (a thin shell over the pipeline modules)."""
+"""Command-line entry point: ``dozervision COMMAND ...``, a thin shell over the pipeline."""
 
 from __future__ import annotations
 

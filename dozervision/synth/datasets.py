@@ -214,7 +214,8 @@ def floor_set(
         t_board = camera.translation_mm
         files = []
         for k in range(n_images):
-            ideal = render_chessboard(camera, board, r_board, t_board, _background(camera, rng, 70.0))
+            bg = _background(camera, rng, 70.0)
+            ideal = render_chessboard(camera, board, r_board, t_board, bg)
             _write_png(out / f"floor_{k}.png", sensor(ideal, sensor_model, rng))
             files.append(f"floor_{k}.png")
         world = board.object_points() @ flip.T

@@ -74,7 +74,8 @@ def sensor(ideal: np.ndarray, model: SensorModel, rng: np.random.Generator) -> n
     if model.vignetting:
         h, w = img.shape
         yy, xx = np.mgrid[0:h, 0:w]
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        hw, hh = (w - 1) / 2, (h - 1) / 2
+        r2 = ((xx - hw) ** 2 + (yy - hh) ** 2) / (hw**2 + hh**2)
         img *= 1.0 - model.vignetting * r2
     if model.noise_sd > 0:
         img = img + rng.normal(0.0, model.noise_sd, img.shape)

@@ -311,6 +311,7 @@ class CameraModel:
         height, after removing distortion. ``z_mm`` may be an array broadcastable to the
         points' leading shape.
         """
+        self._require_pose()
         origin, d = self.pixel_to_ray(uv)
         z = np.asarray(z_mm, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -47,7 +47,7 @@ def load_camera(path: str | os.PathLike, image_size: tuple[int, int] | None = No
 def _load_opencv(path: Path) -> CameraModel:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
-    except cv2.error:
+    except (cv2.error, SystemError):
         raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)") from None
     if not fs.isOpened():
         raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)")
@@ -191,6 +191,12 @@ def save_camera(cam: CameraModel, path: str | os.PathLike) -> None:
             fs.writeComment("floor corners at Z=0: mean|dX| sd|dX| mean|dY| sd|dY|, mm")
             fs.write("floor_world_error_mm", np.array(info.floor_error_mm).reshape(-1, 1))
     fs.release()
+    # OpenCV 5 writes "%YAML 1.2"; the header of OpenCV 4 and of its sample files, which
+    # both versions read, is "%YAML:1.0"
+    text = tmp.read_text()
+    first, _, rest = text.partition("\n")
+    if first.startswith("%YAML") and first != "%YAML:1.0":
+        tmp.write_text("%YAML:1.0\n" + rest)
     os.replace(tmp, path)
 
 

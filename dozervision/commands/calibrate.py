@@ -99,7 +99,8 @@ def detect_all(
     if len(paths) >= PROGRESS_MIN_IMAGES and not quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(paths), desc="detecting", unit="img", file=sys.stderr, leave=False)
+        bar = tqdm(total=len(paths), desc="detecting", unit="img", file=sys.stderr, leave=False,
+                   disable=None)  # None: only on a terminal
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         futures = [pool.submit(one, p) for p in paths]
         for k, fut in enumerate(futures):

@@ -1,0 +1,68 @@
+%YAML:1.0
+---
+calibration_time: "2026-12-13T14:23:03Z"
+nframes: 20
+image_width: 640
+image_height: 480
+board_width: 9
+board_height: 6
+square_size: 30.
+# square_size in mm; translation_vector in mm
+flags_text: default
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 817.63750614128537, 0., 323.5938583559971, 0.,
+       816.36514123989741, 236.78434229710794, 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 5
+   cols: 1
+   dt: d
+   data: [ -0.09827315986674981, 0.65428084737057124,
+       -0.0021200022999348592, -0.00086867867916390709,
+       0.048844361575544788 ]
+# standard deviations of fx fy cx cy k1 k2 p1 p2 k3
+std_dev_intrinsics: !!opencv-matrix
+   rows: 9
+   cols: 1
+   dt: d
+   data: [ 0.28787130450855991, 0.26447112955487584, 0.36342510034379133,
+       0.33968351459238744, 0.002858691127893383, 0.040553063944141078,
+       0.0001654141168173665, 0.00019916112603229414,
+       0.18690173653499056 ]
+# RMS of the 2-D per-point reprojection error, px
+avg_reprojection_error: 0.038588122535524752
+per_view_reprojection_errors: !!opencv-matrix
+   rows: 20
+   cols: 1
+   dt: d
+   data: [ 0.04091403539409643, 0.038235849965610989,
+       0.041567951908272845, 0.028785937641047997, 0.041736814029152254,
+       0.039102861951510179, 0.028941814718511736, 0.043346266998337969,
+       0.033861626496711345, 0.035840574061520414, 0.031889507469383009,
+       0.042179201795191822, 0.035872680184654934, 0.035606264340323934,
+       0.042276138537643095, 0.046696672237262662, 0.043482526510524859,
+       0.03836967729701115, 0.044115759094342524, 0.032280438059839427 ]
+# floor pose: p_camera = R p_world + t (world frame of SPEC.md, mm)
+rotation_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 0.99756540624914747, 0.013958979222604048,
+       0.068325742981954873, 0.013150011316290811, -0.99983818310647699,
+       0.012275373913672245, 0.068486038411888522, -0.011347004071645957,
+       -0.99758754404876337 ]
+translation_vector: !!opencv-matrix
+   rows: 3
+   cols: 1
+   dt: d
+   data: [ -686.10850022536522, -365.45753766719344, 2327.7098527039579 ]
+floor_reprojection_error: 0.052537271138636432
+# floor corners at Z=0: mean|dX| sd|dX| mean|dY| sd|dY|, mm
+floor_world_error_mm: !!opencv-matrix
+   rows: 4
+   cols: 1
+   dt: d
+   data: [ 0.095302367677753144, 0.052403748084158625,
+       0.092931748286592411, 0.050060296608184091 ]

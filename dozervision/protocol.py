@@ -1,0 +1,1273 @@
+"""Serial protocol between PC2 (this package, the vision computer) and PC1 (real-time control, C).
+
+The link is a 115200-baud 8N1 serial line. This module is pure: it turns message objects into
+bytes and bytes into message objects, and counts what it rejects. It does no I/O.
+
+Wire format
+-----------
+One frame on the wire is::
+
+    0x00 | COBS( msg_id u8 | seq u16 | payload | crc16 ) | 0x00
+
+* Integers and floats are little-endian and packed (no padding). Each message id has a FIXED
+  payload length; a frame of another length is rejected.
+* ``seq`` is a per-message-id counter kept by the sender, incremented by one (mod 2**16) for each
+  frame of that id it sends. The receiver counts missing numbers (``seq_gaps``) and backwards
+  jumps or repeats (``seq_resets``, e.g. after a peer restart).
+* ``crc16`` is CRC-16/MCRF4XX (MAVLink's X.25 CRC: polynomial 0x1021 reflected = 0x8408, init
+  0xFFFF, no final XOR, check value 0x6F91 for ``b"123456789"``) over msg_id, seq and payload,
+  then continued over one *schema byte* of the message id (MAVLink's CRC_EXTRA idea). The schema
+  byte is derived from the message's name and its fields' names and C types (see
+  :func:`schema_byte`), so a peer built with another layout of a message is rejected as a CRC
+  error rather than misread.
+* COBS (Consistent Overhead Byte Stuffing) removes every 0x00 from the frame body, so 0x00 only
+  ever delimits frames: a receiver resynchronises at the next 0x00 after any garbage. Frames
+  here are shorter than 254 bytes, so COBS adds exactly one byte. Each frame is sent with a
+  delimiter on both sides, so losing or corrupting one delimiter costs at most one frame.
+
+Integrity: every error confined to the CRC-protected body with at most three flipped bits, and
+every burst of at most 16 bits, is detected for certain (CRC-16 with this polynomial). A
+corrupted COBS code byte moves bytes around; such frames are rejected by the COBS structure or
+the fixed length in most cases and otherwise by the CRC with probability 1 - 2**-16.
+
+Units are in field names: ``_mm`` millimetres (world frame of the rig), ``_deg`` degrees,
+``_mm_s`` millimetres per second, ``_us`` microseconds, ``_ms`` milliseconds, ``_usteps``
+stepper microsteps.
+
+The C header ``include/dozervision_protocol.h`` for PC1 is generated from this module by
+:func:`c_header` (a test checks the two agree).
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import struct
+from binascii import crc_hqx
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import MISSING, dataclass, field
+from dataclasses import fields as dataclass_fields
+from enum import IntEnum, IntFlag
+from typing import Any, ClassVar, NamedTuple, Self
+
+__all__ = [
+    "BAUD",
+    "BITS_PER_BYTE_8N1",
+    "CRC_SIZE",
+    "HEADER_SIZE",
+    "MAX_BODY_SIZE",
+    "MAX_ENCODED_SIZE",
+    "MESSAGES",
+    "PROTOCOL_VERSION",
+    "CobsError",
+    "CrcError",
+    "Decoder",
+    "DecoderStats",
+    "Encoder",
+    "FieldInfo",
+    "Frame",
+    "Heartbeat",
+    "LengthError",
+    "Message",
+    "MessageInfo",
+    "Nack",
+    "NackReason",
+    "Node",
+    "Pose",
+    "PoseStatus",
+    "Profile",
+    "ProfileValid",
+    "ProtocolError",
+    "RigState",
+    "ScanCommand",
+    "ScanCtrl",
+    "StepDone",
+    "StepReq",
+    "StepStatus",
+    "UnknownIdError",
+    "c_header",
+    "cobs_decode",
+    "cobs_encode",
+    "cobs_max_encoded_size",
+    "crc16_mcrf4xx",
+    "decode",
+    "encode",
+    "encode_payload",
+    "encode_raw",
+    "frame_size",
+    "max_rate_hz",
+    "message_table",
+    "message_table_markdown",
+    "schema_byte",
+]
+
+#: Version of this protocol, sent in every HEARTBEAT.
+PROTOCOL_VERSION = 1
+#: Default line speed of the PC1-PC2 serial link, bit/s.
+BAUD = 115200
+#: Bits per byte on an 8N1 line (start bit + 8 data bits + stop bit).
+BITS_PER_BYTE_8N1 = 10
+#: msg_id u8 + seq u16, bytes.
+HEADER_SIZE = 3
+#: The trailing CRC-16, bytes.
+CRC_SIZE = 2
+#: Frame delimiter byte.
+DELIMITER = 0x00
+CRC_INIT = 0xFFFF
+_SEQ_MASK = 0xFFFF
+_SEQ_HALF = 0x8000
+
+
+# --------------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------------
+
+
+class ProtocolError(ValueError):
+    """A frame that cannot be accepted (raised by :func:`decode`, counted by :class:`Decoder`)."""
+
+
+class CobsError(ProtocolError):
+    """The COBS encoding is invalid (a code byte points past the end, or a 0x00 inside)."""
+
+
+class LengthError(ProtocolError):
+    """The frame's length is wrong for its message id (or too long for any message)."""
+
+
+class UnknownIdError(ProtocolError):
+    """The message id is not one of this protocol version's messages."""
+
+
+class CrcError(ProtocolError):
+    """The CRC (including the schema byte of the message id) does not match."""
+
+
+# --------------------------------------------------------------------------------------------
+# Enumerations
+# --------------------------------------------------------------------------------------------
+
+
+class Node(IntEnum):
+    """Who sent a HEARTBEAT."""
+
+    PC1 = 1  #: real-time control computer
+    PC2 = 2  #: vision computer
+
+
+class RigState(IntEnum):
+    """State of the sender, in HEARTBEAT."""
+
+    IDLE = 0
+    TRACKING = 1
+    SCANNING = 2
+    FAULT = 3
+
+
+class PoseStatus(IntEnum):
+    """Quality of a POSE."""
+
+    TRACKED = 0  #: both targets found, continuing the previous track
+    REACQUIRED = 1  #: both targets found again after a loss (v_b restarts)
+    LOST = 2  #: targets not found; every float of the POSE is NaN
+
+
+class StepStatus(IntEnum):
+    """PC1's answer to a STEP_REQ, in STEP_DONE."""
+
+    OK = 0  #: moved to the target position
+    DUPLICATE = 1  #: same (scan_id, frame_index) as the previous request; not moved again
+    OUT_OF_SEQ = 2  #: frame_index is not the next one of the scan; not moved
+    FAULT = 3  #: the stepper could not reach the target
+
+
+class ScanCommand(IntEnum):
+    """Command of a SCAN_CTRL."""
+
+    START = 1
+    END = 2
+    ABORT = 3
+    LASER_ON = 4
+    LASER_OFF = 5
+
+
+class NackReason(IntEnum):
+    """Why a message was refused, in NACK."""
+
+    BAD_STATE = 1  #: not allowed in the receiver's current state
+    OUT_OF_RANGE = 2  #: a field value is outside the allowed range
+    BUSY = 3  #: the receiver is still executing a previous request
+    UNSUPPORTED = 4  #: valid frame, but the receiver does not handle this message/value
+
+
+class ProfileValid(IntFlag):
+    """Bits of PROFILE.valid_mask: set when the variable is known (otherwise its value is NaN)."""
+
+    H_A = 1 << 0
+    H_B = 1 << 1
+    H_C = 1 << 2
+    H_R_L = 1 << 3
+    H_R_R = 1 << 4
+    H_R = 1 << 5
+    H_DR = 1 << 6
+
+
+# --------------------------------------------------------------------------------------------
+# CRC-16/MCRF4XX and COBS
+# --------------------------------------------------------------------------------------------
+
+
+def _make_crc_table() -> tuple[int, ...]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
+        table.append(c)
+    return tuple(table)
+
+
+#: 256-entry table of the reflected CRC (used by the reference implementation and the C header).
+CRC_TABLE = _make_crc_table()
+# Bit reversal of each byte: MCRF4XX is the bit-reflected form of the CCITT CRC that
+# binascii.crc_hqx computes in C, so reflecting the data and the register gives the same CRC.
+_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def _rev16(x: int) -> int:
+    return (_REV8[x & 0xFF] << 8) | _REV8[x >> 8]
+
+
+def crc16_mcrf4xx(data: bytes | bytearray, crc: int = CRC_INIT) -> int:
+    """CRC-16/MCRF4XX of ``data``, continuing from ``crc`` (init 0xFFFF, no final XOR).
+
+    ``crc16_mcrf4xx(b + c) == crc16_mcrf4xx(c, crc16_mcrf4xx(b))``. Computed in C by
+    :func:`binascii.crc_hqx` on the bit-reflected data; :func:`crc16_mcrf4xx_table` is the
+    textbook table-driven loop it is tested against.
+    """
+    return _rev16(crc_hqx(data.translate(_REV8), _rev16(crc)))
+
+
+def crc16_mcrf4xx_table(data: bytes | bytearray, crc: int = CRC_INIT) -> int:
+    """Reference CRC-16/MCRF4XX: byte-wise loop over the 256-entry :data:`CRC_TABLE`."""
+    table = CRC_TABLE
+    for b in data:
+        crc = (crc >> 8) ^ table[(crc ^ b) & 0xFF]
+    return crc
+
+
+def cobs_max_encoded_size(n: int) -> int:
+    """Largest COBS encoding of ``n`` bytes, without delimiters, bytes."""
+    return n + max(1, -(-n // 254))
+
+
+def cobs_encode(data: bytes | bytearray) -> bytes:
+    """COBS-encode ``data`` (standard COBS; the result contains no 0x00; no delimiters added)."""
+    out = bytearray()
+    segments = bytes(data).split(b"\x00")
+    last = len(segments) - 1
+    for k, seg in enumerate(segments):
+        full_block = False
+        while len(seg) >= 254:
+            out.append(0xFF)
+            out += seg[:254]
+            seg = seg[254:]
+            full_block = True
+        if seg or not full_block or k != last:
+            out.append(len(seg) + 1)
+            out += seg
+    return bytes(out)
+
+
+def _cobs_decode(data: bytes) -> bytes | None:
+    """COBS-decode non-empty ``data`` that contains no 0x00; None if the code bytes are invalid.
+
+    Fast path for bodies without 254-byte blocks (all frames here): each code byte but the first
+    just becomes a 0x00, so walk the code chain and zero those positions.
+    """
+    n = len(data)
+    i = data[0]
+    if i == n:  # no 0x00 in the body: one block
+        return data[1:]
+    if i == 0xFF:
+        return _cobs_decode_general(data)
+    buf = bytearray(data)
+    while i < n:
+        code = buf[i]
+        if code == 0xFF:
+            return _cobs_decode_general(data)
+        buf[i] = 0
+        i += code
+    if i != n:
+        return None
+    del buf[0]
+    return bytes(buf)
+
+
+def _cobs_decode_general(data: bytes) -> bytes | None:
+    """Reference COBS decoder (any block sizes) for non-empty ``data`` without 0x00."""
+    n = len(data)
+    code = data[0]
+    out = bytearray()
+    i = 0
+    while True:
+        j = i + code
+        if j > n:
+            return None
+        out += data[i + 1 : j]
+        if j == n:
+            return bytes(out)
+        if code != 0xFF:
+            out.append(0)
+        i = j
+        code = data[i]
+
+
+def cobs_decode(data: bytes | bytearray) -> bytes:
+    """Decode one COBS block sequence (one frame without its 0x00 delimiters).
+
+    Raises :class:`CobsError` if ``data`` is empty, contains 0x00, or a code byte points past
+    the end.
+    """
+    data = bytes(data)
+    if not data or b"\x00" in data:
+        raise CobsError("COBS data must be non-empty and contain no 0x00")
+    out = _cobs_decode(data)
+    if out is None:
+        raise CobsError("COBS code byte points past the end of the frame")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Field and message definitions
+# --------------------------------------------------------------------------------------------
+
+# wire type -> (struct code, C type, size in bytes, min, max)
+_WIRE_TYPES: dict[str, tuple[str, str, int, float, float]] = {
+    "u8": ("B", "uint8_t", 1, 0, 0xFF),
+    "u16": ("H", "uint16_t", 2, 0, 0xFFFF),
+    "u32": ("I", "uint32_t", 4, 0, 0xFFFF_FFFF),
+    "u64": ("Q", "uint64_t", 8, 0, 0xFFFF_FFFF_FFFF_FFFF),
+    "i32": ("i", "int32_t", 4, -(1 << 31), (1 << 31) - 1),
+    "f32": ("f", "float", 4, -math.inf, math.inf),
+}
+
+
+def _wire(
+    wire_type: str,
+    unit: str,
+    doc: str,
+    *,
+    enum: type[IntEnum] | type[IntFlag] | None = None,
+    default: Any = MISSING,
+) -> Any:
+    """A dataclass field with its wire type, unit and meaning as metadata."""
+    if wire_type not in _WIRE_TYPES:
+        raise ValueError(f"unknown wire type {wire_type!r}")
+    md = {"wire": wire_type, "unit": unit, "doc": doc, "enum": enum}
+    if default is MISSING:
+        return field(metadata=md)
+    return field(default=default, metadata=md)
+
+
+@dataclass(frozen=True)
+class FieldInfo:
+    """Layout of one payload field."""
+
+    name: str
+    wire_type: str  #: u8, u16, u32, u64, i32 or f32
+    c_type: str  #: the C type in the header
+    offset: int  #: byte offset in the payload
+    size: int  #: bytes
+    unit: str  #: unit ("" for counts, ids and enums)
+    doc: str  #: meaning
+    enum: str | None  #: name of the IntEnum/IntFlag of the values, if any
+
+
+def schema_byte(name: str, layout: Iterable[tuple[str, str]]) -> int:
+    """Schema byte of a message: its name and ``(field name, wire type)`` layout, folded to 8 bits.
+
+    The text ``"NAME ctype1 name1 ctype2 name2 ... "`` (C type names, single spaces, trailing
+    space) is run through CRC-16/MCRF4XX and folded as ``(crc & 0xFF) ^ (crc >> 8)``. Renaming,
+    retyping, reordering, adding or removing a field changes it (with probability 255/256).
+    """
+    text = name + " " + "".join(f"{_WIRE_TYPES[t][1]} {n} " for n, t in layout)
+    crc = crc16_mcrf4xx(text.encode("ascii"))
+    return (crc & 0xFF) ^ (crc >> 8)
+
+
+class Message:
+    """Base of the message classes: frozen dataclasses whose fields are the payload, in order.
+
+    Class attributes set by registration: ``MSG_ID``, ``NAME`` (upper-case protocol name),
+    ``DIRECTION`` ("PC1->PC2", "PC2->PC1" or "both"), ``FIELDS`` (:class:`FieldInfo` tuple),
+    ``PAYLOAD_SIZE`` (bytes) and ``SCHEMA`` (schema byte).
+    """
+
+    MSG_ID: ClassVar[int]
+    NAME: ClassVar[str]
+    DIRECTION: ClassVar[str]
+    FIELDS: ClassVar[tuple[FieldInfo, ...]]
+    PAYLOAD_SIZE: ClassVar[int]
+    SCHEMA: ClassVar[int]
+    _BODY: ClassVar[struct.Struct]  # header + payload (no CRC)
+    _PAYLOAD: ClassVar[struct.Struct]
+    _BODY_SIZE: ClassVar[int]  # header + payload + CRC, bytes
+    _SCHEMA_BYTES: ClassVar[bytes]
+    _GET: ClassVar[Callable[[Any], tuple[Any, ...]]]
+    _NAMES: ClassVar[tuple[str, ...]]
+    _CONVERT: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]]
+
+    def pack(self) -> bytes:
+        """The payload bytes of this message (without header and CRC)."""
+        return encode_payload(self)
+
+    @classmethod
+    def unpack(cls, payload: bytes | bytearray) -> Self:
+        """Message from its payload bytes (exactly ``PAYLOAD_SIZE`` long)."""
+        if len(payload) != cls.PAYLOAD_SIZE:
+            raise LengthError(
+                f"{cls.NAME} payload is {cls.PAYLOAD_SIZE} bytes, got {len(payload)}"
+            )
+        return cls._from_values(cls._PAYLOAD.unpack(payload))
+
+    @classmethod
+    def _from_values(cls, values: tuple[Any, ...]) -> Self:
+        # Fast construction for the decoder: the frozen dataclass __init__ only sets the fields
+        # (checked at registration: no __post_init__, no __slots__), so set __dict__ directly.
+        obj = _new(cls)
+        d = obj.__dict__
+        d.update(zip(cls._NAMES, values))  # noqa: B905 (struct gives exactly len(_NAMES))
+        for name, table in cls._CONVERT:
+            d[name] = table[d[name]]
+        return obj
+
+
+_new = object.__new__
+
+#: Message classes by id.
+MESSAGES: dict[int, type[Message]] = {}
+
+
+def _enum_table(enum: type[IntEnum] | type[IntFlag]) -> tuple[int, ...]:
+    """Decoded value of each u8: the enum member, or the plain int if unknown to this version.
+
+    (An IntFlag keeps unknown bits.)
+    """
+    if issubclass(enum, IntFlag):
+        return tuple(enum(v) for v in range(256))
+    members = enum._value2member_map_
+    return tuple(members.get(v, v) for v in range(256))  # type: ignore[misc]
+
+
+def _register(msg_id: int, name: str, direction: str) -> Callable[[type[Message]], Any]:
+    def register(cls: type[Message]) -> type[Message]:
+        if msg_id in MESSAGES or not 0 < msg_id < 256:
+            raise ValueError(f"bad or duplicate message id {msg_id}")
+        infos = []
+        convert = []
+        codes = ""
+        offset = 0
+        if "__slots__" in cls.__dict__ or hasattr(cls, "__post_init__"):
+            raise TypeError(f"{name}: Message._from_values needs plain dataclass fields")
+        for f in dataclass_fields(cls):  # type: ignore[arg-type]
+            wt = f.metadata["wire"]
+            code, ctype, size, _, _ = _WIRE_TYPES[wt]
+            enum = f.metadata["enum"]
+            infos.append(
+                FieldInfo(
+                    f.name, wt, ctype, offset, size, f.metadata["unit"], f.metadata["doc"],
+                    enum.__name__ if enum else None,
+                )
+            )
+            if enum is not None:
+                if wt != "u8":
+                    raise TypeError(f"{name}.{f.name}: enum fields must be u8")
+                convert.append((f.name, _enum_table(enum)))
+            codes += code
+            offset += size
+        cls.MSG_ID = msg_id
+        cls.NAME = name
+        cls.DIRECTION = direction
+        cls.FIELDS = tuple(infos)
+        cls.PAYLOAD_SIZE = offset
+        cls.SCHEMA = schema_byte(name, ((fi.name, fi.wire_type) for fi in infos))
+        cls._SCHEMA_BYTES = bytes([cls.SCHEMA])
+        cls._BODY = struct.Struct("<BH" + codes)
+        cls._PAYLOAD = struct.Struct("<" + codes)
+        cls._BODY_SIZE = HEADER_SIZE + offset + CRC_SIZE
+        getter = operator.attrgetter(*(fi.name for fi in infos))
+        cls._GET = getter if len(infos) > 1 else (lambda m: (getter(m),))
+        cls._NAMES = tuple(fi.name for fi in infos)
+        cls._CONVERT = tuple(convert)
+        MESSAGES[msg_id] = cls
+        return cls
+
+    return register
+
+
+@_register(0x01, "HEARTBEAT", "both")
+@dataclass(frozen=True)
+class Heartbeat(Message):
+    """Liveness and link health, sent by both computers (e.g. at 2-10 Hz).
+
+    The ``rx_*`` counters are the sender's receive statistics for frames from the other side,
+    modulo 2**32. PC2 sends ``stepper_position_usteps = 0`` and ``last_scan_frame = -1``.
+    """
+
+    protocol_version: int = _wire("u8", "", "PROTOCOL_VERSION of the sender")
+    sender: Node = _wire("u8", "", "who sends: 1 = PC1, 2 = PC2", enum=Node)
+    state: RigState = _wire("u8", "", "state of the sender", enum=RigState)
+    uptime_ms: int = _wire("u32", "ms", "time since the sender started, mod 2**32")
+    rx_crc_errors: int = _wire("u32", "", "frames received with a bad CRC, mod 2**32")
+    rx_seq_gaps: int = _wire("u32", "", "missing sequence numbers received, mod 2**32")
+    rx_frames_ok: int = _wire("u32", "", "valid frames received, mod 2**32")
+    stepper_position_usteps: int = _wire(
+        "i32", "usteps", "PC1: stepper position; PC2: 0", default=0
+    )
+    last_scan_frame: int = _wire(
+        "i32", "", "PC1: frame_index of the last completed step, -1 = none; PC2: -1", default=-1
+    )
+
+    @classmethod
+    def from_stats(
+        cls,
+        stats: DecoderStats,
+        *,
+        state: RigState,
+        uptime_ms: int,
+        sender: Node = Node.PC2,
+        stepper_position_usteps: int = 0,
+        last_scan_frame: int = -1,
+    ) -> Heartbeat:
+        """HEARTBEAT carrying a decoder's counters (and uptime) reduced modulo 2**32."""
+        m = 0xFFFF_FFFF
+        return cls(
+            PROTOCOL_VERSION, sender, state, uptime_ms & m, stats.crc_errors & m,
+            stats.seq_gaps & m, stats.frames_ok & m, stepper_position_usteps, last_scan_frame,
+        )
+
+
+@_register(0x02, "POSE", "PC2->PC1")
+@dataclass(frozen=True)
+class Pose(Message):
+    """Robot pose from the tracking camera, one per tracker frame (world frame, mm).
+
+    PC1 gets the capture time in its own clock as (receive time - ``age_us``), so the two clocks
+    need not be synchronised. For ``status == LOST`` every float is NaN (see :meth:`lost`).
+    """
+
+    capture_time_us: int = _wire("u64", "us", "capture time of the image, PC2 monotonic clock")
+    age_us: int = _wire("u32", "us", "time from capture to sending")
+    frame: int = _wire("u32", "", "tracker frame counter")
+    x_c_mm: float = _wire("f32", "mm", "robot centre (large target) X")
+    y_c_mm: float = _wire("f32", "mm", "robot centre (large target) Y")
+    x_b_mm: float = _wire("f32", "mm", "blade edge (small target) X")
+    y_b_mm: float = _wire("f32", "mm", "blade edge (small target) Y")
+    heading_deg: float = _wire("f32", "deg", "atan2(y_b - y_c, x_b - x_c) (A.17), (-180, 180]")
+    v_b_mm_s: float = _wire("f32", "mm/s", "velocity of x_b, backward difference")
+    x_a_mm: float = _wire("f32", "mm", "x_b + delta_a along the heading")
+    status: PoseStatus = _wire("u8", "", "0 tracked, 1 reacquired, 2 lost", enum=PoseStatus)
+
+    @classmethod
+    def lost(cls, capture_time_us: int, age_us: int, frame: int) -> Pose:
+        """A POSE with status LOST and every float NaN."""
+        nan = math.nan
+        return cls(capture_time_us, age_us, frame, nan, nan, nan, nan, nan, nan, nan,
+                   PoseStatus.LOST)
+
+
+_PROFILE_BITS = {
+    "h_a_mm": ProfileValid.H_A,
+    "h_b_mm": ProfileValid.H_B,
+    "h_c_mm": ProfileValid.H_C,
+    "h_r_l_mm": ProfileValid.H_R_L,
+    "h_r_r_mm": ProfileValid.H_R_R,
+    "h_r_mm": ProfileValid.H_R,
+    "h_dr_mm": ProfileValid.H_DR,
+}
+
+
+@_register(0x03, "PROFILE", "PC2->PC1")
+@dataclass(frozen=True)
+class Profile(Message):
+    """Material profile variables at the robot pose (A.31-A.41, Eq. 3.9), heights in mm.
+
+    A variable whose bit is clear in ``valid_mask`` is unknown (its value is NaN); use
+    :meth:`from_heights` to build the mask from the values.
+    """
+
+    frame: int = _wire("u32", "", "tracker frame counter of the POSE used")
+    capture_time_us: int = _wire("u64", "us", "capture time of that frame, PC2 monotonic clock")
+    h_a_mm: float = _wire("f32", "mm", "mean height across the blade width at x_a")
+    h_b_mm: float = _wire("f32", "mm", "mean height under the blade at x_b")
+    h_c_mm: float = _wire("f32", "mm", "mean height across the robot width at x_c")
+    h_r_l_mm: float = _wire("f32", "mm", "mean height of the left ridge strip")
+    h_r_r_mm: float = _wire("f32", "mm", "mean height of the right ridge strip")
+    h_r_mm: float = _wire("f32", "mm", "(h_r_l + h_r_r) / 2")
+    h_dr_mm: float = _wire("f32", "mm", "h_r - h_b")
+    valid_mask: ProfileValid = _wire(
+        "u8", "", "one bit per variable, set = known", enum=ProfileValid
+    )
+
+    @classmethod
+    def from_heights(
+        cls, frame: int, capture_time_us: int, **heights_mm: float | None
+    ) -> Profile:
+        """PROFILE from the known heights (keyword ``h_*_mm``); missing/None/NaN = unknown."""
+        unknown = set(heights_mm) - set(_PROFILE_BITS)
+        if unknown:
+            raise TypeError(f"unknown profile variables: {sorted(unknown)}")
+        mask = ProfileValid(0)
+        vals = []
+        for name, bit in _PROFILE_BITS.items():
+            v = heights_mm.get(name)
+            if v is None or math.isnan(v):
+                vals.append(math.nan)
+            else:
+                vals.append(float(v))
+                mask |= bit
+        return cls(frame, capture_time_us, *vals, mask)
+
+    def is_known(self, name: str) -> bool:
+        """Whether variable ``name`` (e.g. ``"h_b_mm"``) is flagged known in ``valid_mask``."""
+        return bool(self.valid_mask & _PROFILE_BITS[name])
+
+
+@_register(0x04, "STEP_REQ", "PC2->PC1")
+@dataclass(frozen=True)
+class StepReq(Message):
+    """Ask PC1 to move the scan stepper to an absolute position (answered by STEP_DONE)."""
+
+    scan_id: int = _wire("u16", "", "scan this step belongs to")
+    frame_index: int = _wire("u16", "", "index of the scan image to take after the step")
+    target_position_usteps: int = _wire("i32", "usteps", "absolute target position")
+
+
+@_register(0x05, "STEP_DONE", "PC1->PC2")
+@dataclass(frozen=True)
+class StepDone(Message):
+    """PC1's acknowledgement of a STEP_REQ, sent when the stepper has settled (or failed)."""
+
+    scan_id: int = _wire("u16", "", "scan_id of the request")
+    frame_index: int = _wire("u16", "", "frame_index of the request")
+    status: StepStatus = _wire(
+        "u8", "", "0 OK, 1 DUPLICATE, 2 OUT_OF_SEQ, 3 FAULT", enum=StepStatus
+    )
+    actual_position_usteps: int = _wire("i32", "usteps", "position reached")
+
+
+@_register(0x06, "SCAN_CTRL", "PC2->PC1")
+@dataclass(frozen=True)
+class ScanCtrl(Message):
+    """Start, end or abort a scan; switch the laser."""
+
+    scan_id: int = _wire("u16", "", "scan the command applies to")
+    command: ScanCommand = _wire(
+        "u8", "", "1 START, 2 END, 3 ABORT, 4 LASER_ON, 5 LASER_OFF", enum=ScanCommand
+    )
+
+
+@_register(0x07, "NACK", "both")
+@dataclass(frozen=True)
+class Nack(Message):
+    """Refusal of a valid, received message (e.g. a STEP_REQ while not scanning)."""
+
+    refused_msg_id: int = _wire("u8", "", "msg_id of the refused message")
+    refused_seq: int = _wire("u16", "", "seq of the refused message")
+    reason: NackReason = _wire("u8", "", "why it was refused", enum=NackReason)
+
+
+# Message class (or None) for each possible first body byte: the decoder's id lookup.
+_MESSAGES_BY_BYTE: tuple[type[Message] | None, ...] = tuple(MESSAGES.get(i) for i in range(256))
+
+#: Longest frame body (msg_id + seq + payload + CRC) of all messages, bytes.
+MAX_BODY_SIZE = max(HEADER_SIZE + c.PAYLOAD_SIZE + CRC_SIZE for c in MESSAGES.values())
+#: Longest COBS-encoded frame without delimiters, bytes (the decoder's default bound).
+MAX_ENCODED_SIZE = cobs_max_encoded_size(MAX_BODY_SIZE)
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------
+
+
+def _range_error(msg: Message, seq: int) -> ValueError:
+    if not isinstance(seq, int) or not 0 <= seq <= _SEQ_MASK:
+        return ValueError(f"seq must be an int in 0..65535, got {seq!r}")
+    for fi in msg.FIELDS:
+        v = getattr(msg, fi.name)
+        _, _, _, lo, hi = _WIRE_TYPES[fi.wire_type]
+        if fi.wire_type == "f32":
+            ok = isinstance(v, int | float) and (
+                math.isnan(v) or math.isinf(v) or abs(v) <= 3.4028234663852886e38
+            )
+        else:
+            ok = isinstance(v, int) and lo <= v <= hi
+        if not ok:
+            return ValueError(f"{msg.NAME}.{fi.name} = {v!r} does not fit {fi.wire_type}")
+    return ValueError(f"cannot pack {msg!r}")
+
+
+def encode_payload(msg: Message) -> bytes:
+    """Payload bytes of ``msg`` (raises ValueError if a field does not fit its wire type)."""
+    try:
+        return msg._PAYLOAD.pack(*msg._GET(msg))
+    except (struct.error, OverflowError, TypeError) as e:
+        raise _range_error(msg, 0) from e
+
+
+def encode(msg: Message, seq: int) -> bytes:
+    """The wire frame of ``msg`` with sequence number ``seq`` (0..65535), delimiters included."""
+    cls = type(msg)
+    try:
+        body = cls._BODY.pack(cls.MSG_ID, seq, *cls._GET(msg))
+    except (struct.error, OverflowError, TypeError) as e:
+        raise _range_error(msg, seq) from e
+    crc = crc16_mcrf4xx(body + cls._SCHEMA_BYTES)
+    return b"\x00" + cobs_encode(body + crc.to_bytes(2, "little")) + b"\x00"
+
+
+def encode_raw(msg_id: int, seq: int, payload: bytes, *, schema: int | None = None) -> bytes:
+    """Wire frame from raw parts (tests, tools, simulating a peer with another layout).
+
+    ``schema`` defaults to the registered schema byte of ``msg_id`` (0 for an unknown id).
+    No length check is made.
+    """
+    if schema is None:
+        cls = MESSAGES.get(msg_id)
+        schema = cls.SCHEMA if cls is not None else 0
+    body = struct.pack("<BH", msg_id, seq) + bytes(payload)
+    crc = crc16_mcrf4xx(body + bytes([schema]))
+    return b"\x00" + cobs_encode(body + crc.to_bytes(2, "little")) + b"\x00"
+
+
+class Encoder:
+    """Encoder keeping one sequence counter per message id (starting at ``first_seq``)."""
+
+    def __init__(self, first_seq: int = 0) -> None:
+        self._first = first_seq & _SEQ_MASK
+        self._next: dict[int, int] = {}
+
+    def encode(self, msg: Message) -> bytes:
+        """Wire frame of ``msg`` with the next sequence number of its message id."""
+        seq = self._next.get(msg.MSG_ID, self._first)
+        frame = encode(msg, seq)
+        self._next[msg.MSG_ID] = (seq + 1) & _SEQ_MASK
+        return frame
+
+    def next_seq(self, msg_cls: type[Message]) -> int:
+        """The sequence number the next message of ``msg_cls`` will get."""
+        return self._next.get(msg_cls.MSG_ID, self._first)
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding
+# --------------------------------------------------------------------------------------------
+
+
+class Frame(NamedTuple):
+    """A received message with its sequence number."""
+
+    msg: Message
+    seq: int
+
+
+_tuple_new = tuple.__new__
+
+
+def decode(frame: bytes | bytearray) -> Frame:
+    """Decode exactly one wire frame (delimiters optional). Raises a :class:`ProtocolError`."""
+    chunk = bytes(frame).strip(b"\x00")
+    if b"\x00" in chunk:
+        raise CobsError("0x00 inside a frame")
+    if not chunk:
+        raise LengthError("empty frame")
+    dec = Decoder()
+    dec._discarding = False
+    out = dec.feed_frames(chunk + b"\x00")
+    if out:
+        return out[0]
+    st = dec.stats()
+    if st.cobs_errors:
+        raise CobsError("invalid COBS encoding")
+    if st.unknown_ids:
+        raise UnknownIdError("unknown message id")
+    if st.crc_errors:
+        raise CrcError("CRC mismatch (corrupted, or the peer uses another message layout)")
+    raise LengthError("wrong frame length for the message id")
+
+
+@dataclass(frozen=True)
+class DecoderStats:
+    """Snapshot of a :class:`Decoder`'s counters.
+
+    Every non-delimiter byte received is, once its frame ends, either part of an accepted frame
+    or counted in ``bytes_discarded``.
+    """
+
+    frames_ok: int = 0  #: frames accepted
+    crc_errors: int = 0  #: CRC mismatch (corruption, or a peer with another layout)
+    length_errors: int = 0  #: wrong length for the message id, or longer than any frame
+    unknown_ids: int = 0  #: message id not in this protocol version
+    cobs_errors: int = 0  #: invalid COBS code bytes
+    seq_gaps: int = 0  #: missing sequence numbers (per message id; a gap of k adds k)
+    seq_resets: int = 0  #: repeated or backwards sequence numbers (e.g. peer restarted)
+    bytes_discarded: int = 0  #: bytes of rejected frames and of garbage before the first 0x00
+
+    @property
+    def frame_errors(self) -> int:
+        """All rejected frames: crc + length + unknown id + COBS errors."""
+        return self.crc_errors + self.length_errors + self.unknown_ids + self.cobs_errors
+
+
+class Decoder:
+    """Incremental frame decoder: feed it bytes in any chunking, get messages back.
+
+    Bytes before the first 0x00 are discarded (the stream may start mid-frame). After any
+    garbage the decoder resynchronises at the next 0x00. At most ``max_frame_size`` bytes
+    (default :data:`MAX_ENCODED_SIZE`) of an unfinished frame are kept: a longer run without a
+    0x00 is counted once as a length error and discarded up to the next 0x00.
+    """
+
+    def __init__(self, max_frame_size: int = MAX_ENCODED_SIZE) -> None:
+        if max_frame_size < MAX_ENCODED_SIZE:
+            raise ValueError(f"max_frame_size must be >= {MAX_ENCODED_SIZE}")
+        self._max = max_frame_size
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the partial frame, the sequence numbers and the counters."""
+        self._pending = b""
+        self._discarding = True  # until the first 0x00
+        self._last_seq: dict[int, int] = {}
+        self._ok = self._crc = self._length = self._unknown = self._cobs = 0
+        self._gaps = self._resets = self._discarded = 0
+
+    def stats(self) -> DecoderStats:
+        """Frozen snapshot of the counters."""
+        return DecoderStats(
+            self._ok, self._crc, self._length, self._unknown, self._cobs,
+            self._gaps, self._resets, self._discarded,
+        )
+
+    def last_seq(self, msg_cls: type[Message]) -> int | None:
+        """Sequence number of the last accepted frame of ``msg_cls`` (None if none yet)."""
+        return self._last_seq.get(msg_cls.MSG_ID)
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Message]:
+        """Consume ``data``; return the messages of the frames it completes, in order."""
+        return [f.msg for f in self.feed_frames(data)]
+
+    def feed_frames(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+        """Like :meth:`feed`, returning :class:`Frame` (message and sequence number)."""
+        out: list[Frame] = []
+        data = bytes(data)
+        if not data:
+            return out
+        if data.find(b"\x00") < 0:
+            if self._discarding:
+                self._discarded += len(data)
+            else:
+                self._pending += data
+                if len(self._pending) > self._max:
+                    self._overrun(self._pending)
+            return out
+        parts = data.split(b"\x00")
+        first = parts[0]
+        if self._discarding:
+            self._discarded += len(first)
+            self._discarding = False
+        else:
+            chunk = self._pending + first if self._pending else first
+            if chunk:
+                self._process(chunk, out)
+        self._pending = b""
+        process = self._process
+        for chunk in parts[1:-1]:
+            if chunk:
+                process(chunk, out)
+        tail = parts[-1]
+        if len(tail) > self._max:
+            self._overrun(tail)
+        else:
+            self._pending = tail
+        return out
+
+    def _overrun(self, data: bytes) -> None:
+        self._length += 1
+        self._discarded += len(data)
+        self._pending = b""
+        self._discarding = True
+
+    def _process(self, chunk: bytes, out: list[Frame]) -> None:
+        """Decode one non-empty, 0x00-free chunk; append its Frame or count its error."""
+        n = len(chunk)
+        if n > self._max:
+            self._length += 1
+            self._discarded += n
+            return
+        body = chunk[1:] if chunk[0] == n else _cobs_decode(chunk)
+        if body is None:
+            self._cobs += 1
+            self._discarded += n
+            return
+        cls = _MESSAGES_BY_BYTE[body[0]] if body else None
+        if cls is None:
+            if body:
+                self._unknown += 1
+            else:
+                self._length += 1
+            self._discarded += n
+            return
+        if len(body) != cls._BODY_SIZE:
+            self._length += 1
+            self._discarded += n
+            return
+        # CRC over msg_id..payload, schema byte, then the received CRC: residue 0 if it matches.
+        # (crc_hqx on bit-reflected bytes is CRC-16/MCRF4XX with its register bit-reflected.)
+        if crc_hqx((body[:-2] + cls._SCHEMA_BYTES + body[-2:]).translate(_REV8), 0xFFFF):
+            self._crc += 1
+            self._discarded += n
+            return
+        self._ok += 1
+        seq = body[1] | (body[2] << 8)
+        mid = body[0]
+        last = self._last_seq.get(mid)
+        if last is not None:
+            d = (seq - last - 1) & _SEQ_MASK
+            if d:
+                if d < _SEQ_HALF:
+                    self._gaps += d
+                else:
+                    self._resets += 1
+        self._last_seq[mid] = seq
+        msg = cls._from_values(cls._PAYLOAD.unpack_from(body, HEADER_SIZE))
+        out.append(_tuple_new(Frame, (msg, seq)))  # = Frame(msg, seq), faster
+
+
+# --------------------------------------------------------------------------------------------
+# Documentation helpers
+# --------------------------------------------------------------------------------------------
+
+
+def frame_size(msg_cls: type[Message]) -> int:
+    """Worst-case bytes on the wire for one frame of ``msg_cls``: COBS body + two delimiters."""
+    return cobs_max_encoded_size(HEADER_SIZE + msg_cls.PAYLOAD_SIZE + CRC_SIZE) + 2
+
+
+def max_rate_hz(msg_cls: type[Message], baud: int = BAUD) -> float:
+    """Most frames of ``msg_cls`` per second a link of ``baud`` bit/s (8N1) can carry, Hz."""
+    return baud / BITS_PER_BYTE_8N1 / frame_size(msg_cls)
+
+
+@dataclass(frozen=True)
+class MessageInfo:
+    """One row of :func:`message_table`."""
+
+    msg_id: int
+    name: str
+    cls: type[Message]
+    direction: str
+    schema: int  #: schema byte
+    payload_size: int  #: bytes
+    body_size: int  #: msg_id + seq + payload + CRC, bytes
+    frame_size: int  #: worst case on the wire incl. COBS overhead and both delimiters, bytes
+    max_rate_hz: float  #: frames/s at the given baud rate, 8N1
+    fields: tuple[FieldInfo, ...]
+
+
+def message_table(baud: int = BAUD) -> list[MessageInfo]:
+    """Layout, sizes and maximum rate of every message, by id."""
+    return [
+        MessageInfo(
+            c.MSG_ID, c.NAME, c, c.DIRECTION, c.SCHEMA, c.PAYLOAD_SIZE,
+            HEADER_SIZE + c.PAYLOAD_SIZE + CRC_SIZE, frame_size(c), max_rate_hz(c, baud),
+            c.FIELDS,
+        )
+        for _, c in sorted(MESSAGES.items())
+    ]
+
+
+def message_table_markdown(baud: int = BAUD) -> str:
+    """The message table as Markdown (a summary table, then one field table per message)."""
+    rows = message_table(baud)
+    lines = [
+        f"Frame: `0x00 | COBS(msg_id u8 | seq u16 | payload | crc16) | 0x00`, little-endian, "
+        f"CRC-16/MCRF4XX + schema byte; protocol version {PROTOCOL_VERSION}; rates at "
+        f"{baud} baud 8N1.",
+        "",
+        "| id | message | direction | payload B | wire B | max rate Hz | schema |",
+        "|---:|---|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| 0x{r.msg_id:02X} | {r.name} | {r.direction} | {r.payload_size} | "
+            f"{r.frame_size} | {r.max_rate_hz:.0f} | 0x{r.schema:02X} |"
+        )
+    for r in rows:
+        lines += ["", f"**{r.name}** (0x{r.msg_id:02X}): {(r.cls.__doc__ or '').splitlines()[0]}",
+                  "", "| offset | field | type | unit | meaning |", "|---:|---|---|---|---|"]
+        for f in r.fields:
+            meaning = f.doc + (f" ({f.enum})" if f.enum else "")
+            lines.append(
+                f"| {f.offset} | `{f.name}` | {f.wire_type} | {f.unit or '-'} | {meaning} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# C header for PC1
+# --------------------------------------------------------------------------------------------
+
+_C_FUNCTIONS = r"""
+/* ---- CRC-16/MCRF4XX (X.25 as in MAVLink): poly 0x1021 reflected, init 0xFFFF, no xorout ---- */
+
+static inline uint16_t dv_crc16_mcrf4xx_update(uint16_t crc, const uint8_t *data, size_t len)
+{
+    while (len--) {
+        uint8_t t = (uint8_t)(*data++ ^ (uint8_t)(crc & 0xFFu));
+        t = (uint8_t)(t ^ (uint8_t)(t << 4));
+        crc = (uint16_t)((crc >> 8) ^ ((uint16_t)t << 8) ^ ((uint16_t)t << 3) ^ (t >> 4));
+    }
+    return crc;
+}
+
+/* CRC-16/MCRF4XX of data[0..len); dv_crc16_mcrf4xx("123456789", 9) == 0x6F91. */
+static inline uint16_t dv_crc16_mcrf4xx(const uint8_t *data, size_t len)
+{
+    return dv_crc16_mcrf4xx_update(DV_CRC_INIT, data, len);
+}
+
+/* ---- COBS ---- */
+
+/* Decode one frame in[0..in_len) WITHOUT its 0x00 delimiters into out[0..out_cap).
+ * Returns DV_OK and sets *out_len, or DV_ERR_COBS (empty input, a 0x00 inside, a code byte
+ * pointing past the end) or DV_ERR_LENGTH (out too small). */
+static inline int dv_cobs_decode(const uint8_t *in, size_t in_len, uint8_t *out, size_t out_cap,
+                                 size_t *out_len)
+{
+    size_t i = 0, o = 0, k;
+    if (in_len == 0) return DV_ERR_COBS;
+    while (i < in_len) {
+        uint8_t code = in[i];
+        if (code == 0 || (size_t)code > in_len - i) return DV_ERR_COBS;
+        for (k = 1; k < code; k++) {
+            if (in[i + k] == 0) return DV_ERR_COBS;
+            if (o >= out_cap) return DV_ERR_LENGTH;
+            out[o++] = in[i + k];
+        }
+        i += code;
+        if (code != 0xFFu && i < in_len) {
+            if (o >= out_cap) return DV_ERR_LENGTH;
+            out[o++] = 0;
+        }
+    }
+    *out_len = o;
+    return DV_OK;
+}
+
+/* COBS-encode in[0..len) into out[0..out_cap) (no delimiters). Returns the encoded length, or
+ * 0 if out is too small (cobs needs at most len + 1 + len / 254 bytes). */
+static inline size_t dv_cobs_encode(const uint8_t *in, size_t len, uint8_t *out, size_t out_cap)
+{
+    size_t code_pos = 0, o = 1, i;
+    uint8_t code = 1;
+    if (out_cap == 0) return 0;
+    for (i = 0; i < len; i++) {
+        if (in[i] != 0) {
+            if (o >= out_cap) return 0;
+            out[o++] = in[i];
+            code++;
+        }
+        if (in[i] == 0 || code == 0xFFu) {
+            out[code_pos] = code;
+            code = 1;
+            if (in[i] != 0 && i + 1 == len) return o; /* ended with a full 254-byte block */
+            if (o >= out_cap) return 0;
+            code_pos = o++;
+        }
+    }
+    out[code_pos] = code;
+    return o;
+}
+
+/* ---- Frames ---- */
+
+/* Check a COBS-decoded frame body (msg_id | seq | payload | crc16): DV_OK, DV_ERR_LENGTH,
+ * DV_ERR_UNKNOWN_ID or DV_ERR_CRC. On DV_OK the payload is body + DV_HEADER_SIZE. */
+static inline int dv_frame_check(const uint8_t *body, size_t len)
+{
+    int psize;
+    uint8_t schema;
+    uint16_t crc;
+    if (len == 0) return DV_ERR_LENGTH;
+    psize = dv_payload_size(body[0]);
+    if (psize < 0) return DV_ERR_UNKNOWN_ID;
+    if (len != (size_t)psize + DV_HEADER_SIZE + DV_CRC_SIZE) return DV_ERR_LENGTH;
+    schema = (uint8_t)dv_schema_byte(body[0]);
+    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, len - DV_CRC_SIZE);
+    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
+    if (crc != (uint16_t)(body[len - 2] | (body[len - 1] << 8))) return DV_ERR_CRC;
+    return DV_OK;
+}
+
+/* Sequence number of a checked frame body. */
+static inline uint16_t dv_frame_seq(const uint8_t *body)
+{
+    return (uint16_t)(body[1] | (body[2] << 8));
+}
+
+/* Build the wire frame 0x00 | COBS(msg_id | seq | payload | crc16) | 0x00 into out.
+ * payload_len must be the message's payload size. Returns the number of bytes written, or 0
+ * (unknown id, wrong payload_len, out too small: DV_MAX_WIRE_SIZE always suffices). */
+static inline size_t dv_encode_frame(uint8_t msg_id, uint16_t seq, const void *payload,
+                                     size_t payload_len, uint8_t *out, size_t out_cap)
+{
+    uint8_t body[DV_MAX_BODY_SIZE];
+    int psize = dv_payload_size(msg_id);
+    uint8_t schema;
+    uint16_t crc;
+    size_t n;
+    if (psize < 0 || (size_t)psize != payload_len || out_cap < 2) return 0;
+    body[0] = msg_id;
+    body[1] = (uint8_t)(seq & 0xFFu);
+    body[2] = (uint8_t)(seq >> 8);
+    memcpy(body + DV_HEADER_SIZE, payload, payload_len);
+    schema = (uint8_t)dv_schema_byte(msg_id);
+    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, DV_HEADER_SIZE + payload_len);
+    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
+    body[DV_HEADER_SIZE + payload_len] = (uint8_t)(crc & 0xFFu);
+    body[DV_HEADER_SIZE + payload_len + 1] = (uint8_t)(crc >> 8);
+    out[0] = 0;
+    n = dv_cobs_encode(body, payload_len + DV_HEADER_SIZE + DV_CRC_SIZE, out + 1, out_cap - 2);
+    if (n == 0) return 0;
+    out[n + 1] = 0;
+    return n + 2;
+}
+"""
+
+
+def _c_enum_prefix(name: str) -> str:
+    out = ""
+    for i, ch in enumerate(name):
+        if ch.isupper() and i:
+            out += "_"
+        out += ch.upper()
+    return out
+
+
+def c_header() -> str:
+    """Text of ``include/dozervision_protocol.h``: packed structs, ids, schema bytes, helpers."""
+    enums: list[type[IntEnum] | type[IntFlag]] = [
+        Node, RigState, PoseStatus, StepStatus, ScanCommand, NackReason, ProfileValid
+    ]
+    rows = message_table()
+    h = [
+        "/* dozervision_protocol.h - PC1 <-> PC2 serial protocol (GENERATED, do not edit).",
+        " *",
+        " * Generated by dozervision.protocol.c_header(); regenerate with",
+        " *   python -c \"from dozervision.protocol import c_header; "
+        "print(c_header(), end='')\" \\",
+        " *     > include/dozervision_protocol.h",
+        " *",
+        " * Frame on the wire: 0x00 | COBS(msg_id u8 | seq u16 | payload | crc16) | 0x00.",
+        " * Little-endian, packed. crc16 = CRC-16/MCRF4XX over msg_id, seq and payload, then over",
+        " * the message's schema byte DV_<NAME>_SCHEMA (a peer with another layout fails the CRC).",
+        " * seq counts frames per message id (mod 2^16). Payload lengths are fixed per id.",
+        " * The structs are the payloads; they match the wire on little-endian CPUs only.",
+        " */",
+        "#ifndef DOZERVISION_PROTOCOL_H",
+        "#define DOZERVISION_PROTOCOL_H",
+        "",
+        "#include <stddef.h>",
+        "#include <stdint.h>",
+        "#include <string.h>",
+        "",
+        "#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__",
+        "#error \"dozervision_protocol.h: the packed structs assume a little-endian CPU\"",
+        "#endif",
+        "",
+        f"#define DV_PROTOCOL_VERSION {PROTOCOL_VERSION}",
+        f"#define DV_BAUD {BAUD}",
+        "#define DV_FRAME_DELIMITER 0x00",
+        f"#define DV_HEADER_SIZE {HEADER_SIZE} /* msg_id u8 + seq u16 */",
+        f"#define DV_CRC_SIZE {CRC_SIZE}",
+        "#define DV_CRC_INIT 0xFFFFu",
+        f"#define DV_MAX_BODY_SIZE {MAX_BODY_SIZE} /* longest msg_id..crc16 */",
+        f"#define DV_MAX_ENCODED_SIZE {MAX_ENCODED_SIZE} /* longest COBS body, no delimiters */",
+        f"#define DV_MAX_WIRE_SIZE {MAX_ENCODED_SIZE + 2} /* longest frame with delimiters */",
+        "",
+        "#define DV_OK 0",
+        "#define DV_ERR_COBS (-1)",
+        "#define DV_ERR_LENGTH (-2)",
+        "#define DV_ERR_UNKNOWN_ID (-3)",
+        "#define DV_ERR_CRC (-4)",
+        "",
+        "/* Message ids, payload sizes (bytes), wire sizes (bytes, worst case with delimiters),",
+        " * schema bytes. */",
+    ]
+    for r in rows:
+        n = r.name
+        h += [
+            f"#define DV_MSG_{n} 0x{r.msg_id:02X}u /* {r.direction} */",
+            f"#define DV_{n}_PAYLOAD_SIZE {r.payload_size}",
+            f"#define DV_{n}_WIRE_SIZE {r.frame_size}",
+            f"#define DV_{n}_SCHEMA 0x{r.schema:02X}u",
+        ]
+    h.append("")
+    for e in enums:
+        p = _c_enum_prefix(e.__name__)
+        h.append(f"/* {e.__name__}: {(e.__doc__ or '').splitlines()[0]} */")
+        for m in e:
+            h.append(f"#define DV_{p}_{m.name} {int(m.value)}")
+        h.append("")
+    h.append("#pragma pack(push, 1)")
+    for r in rows:
+        doc = (r.cls.__doc__ or "").splitlines()[0]
+        h += ["", f"/* {r.name} (0x{r.msg_id:02X}, {r.direction}): {doc} */", "typedef struct {"]
+        for f in r.fields:
+            unit = f" [{f.unit}]" if f.unit else ""
+            values = f" (DV_{_c_enum_prefix(f.enum)}_*)" if f.enum else ""
+            h.append(f"    {f.c_type} {f.name}; /* @{f.offset}{unit} {f.doc}{values} */")
+        h.append(f"}} dv_{r.name.lower()}_t;")
+    h += ["", "#pragma pack(pop)", ""]
+    for r in rows:
+        t = f"dv_{r.name.lower()}_t"
+        h.append(
+            f"_Static_assert(sizeof({t}) == DV_{r.name}_PAYLOAD_SIZE, \"{t} size\");"
+        )
+        for f in r.fields:
+            h.append(
+                f"_Static_assert(offsetof({t}, {f.name}) == {f.offset}, \"{t}.{f.name}\");"
+            )
+    h += [
+        "_Static_assert(sizeof(float) == 4, \"float must be IEEE-754 binary32\");",
+        "",
+        "/* Payload size of a message id (bytes), -1 if unknown. */",
+        "static inline int dv_payload_size(uint8_t msg_id)",
+        "{",
+        "    switch (msg_id) {",
+    ]
+    for r in rows:
+        h.append(f"    case DV_MSG_{r.name}: return DV_{r.name}_PAYLOAD_SIZE;")
+    h += ["    default: return -1;", "    }", "}", "",
+          "/* Schema byte of a message id, -1 if unknown. */",
+          "static inline int dv_schema_byte(uint8_t msg_id)", "{", "    switch (msg_id) {"]
+    for r in rows:
+        h.append(f"    case DV_MSG_{r.name}: return DV_{r.name}_SCHEMA;")
+    h += ["    default: return -1;", "    }", "}"]
+    h.append(_C_FUNCTIONS.rstrip("\n"))
+    h += ["", "#endif /* DOZERVISION_PROTOCOL_H */", ""]
+    return "\n".join(h)
+
+
+def _check_registry(messages: Mapping[int, type[Message]]) -> None:
+    for mid, cls in messages.items():
+        if HEADER_SIZE + cls.PAYLOAD_SIZE + CRC_SIZE >= 254:
+            raise AssertionError(f"{cls.NAME}: frames must stay below 254 bytes (one COBS block)")
+        if mid != cls.MSG_ID:
+            raise AssertionError(cls.NAME)
+
+
+_check_registry(MESSAGES)

@@ -1,0 +1,622 @@
+"""Tests of dozervision.protocol (PC1 <-> PC2 serial protocol) and its C header."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import random
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dozervision import protocol as p
+
+ROOT = Path(__file__).resolve().parents[1]
+HEADER = ROOT / "include" / "dozervision_protocol.h"
+C_TEST = ROOT / "tests" / "c" / "test_header.c"
+CLASSES = [p.MESSAGES[k] for k in sorted(p.MESSAGES)]
+
+
+def _load_fuzz():
+    """benchmarks/protocol_fuzz.py (its message generator, corruptor and fuzz loop)."""
+    path = ROOT / "benchmarks" / "protocol_fuzz.py"
+    spec = importlib.util.spec_from_file_location("protocol_fuzz", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("protocol_fuzz", mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+fuzz = _load_fuzz()
+
+
+# --------------------------------------------------------------------------------------------
+# Strategies and helpers
+# --------------------------------------------------------------------------------------------
+
+_INT_RANGES = {
+    "u8": (0, 0xFF),
+    "u16": (0, 0xFFFF),
+    "u32": (0, 0xFFFF_FFFF),
+    "u64": (0, 2**64 - 1),
+    "i32": (-(2**31), 2**31 - 1),
+}
+
+
+def _field_strategy(f: p.FieldInfo) -> st.SearchStrategy:
+    if f.wire_type == "f32":
+        return st.floats(width=32, allow_nan=True, allow_infinity=True)
+    lo, hi = _INT_RANGES[f.wire_type]
+    return st.integers(lo, hi)
+
+
+def message_of(cls: type[p.Message]) -> st.SearchStrategy[p.Message]:
+    return st.builds(cls, *[_field_strategy(f) for f in cls.FIELDS])
+
+
+any_message = st.sampled_from(CLASSES).flatmap(message_of)
+seqs = st.integers(0, 0xFFFF)
+
+
+def same(a: p.Message, b: p.Message) -> bool:
+    """Field-by-field equality where NaN equals NaN (floats compared as f32)."""
+    if type(a) is not type(b):
+        return False
+    for f in a.FIELDS:
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.wire_type == "f32" and math.isnan(x) and math.isnan(y):
+            continue
+        if x != y:
+            return False
+    return True
+
+
+def f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def example(cls: type[p.Message]) -> p.Message:
+    """A fixed, representative message of each type."""
+    return {
+        p.Heartbeat: p.Heartbeat(1, p.Node.PC1, p.RigState.SCANNING, 123456, 7, 3, 99999,
+                                 -1234, 41),
+        p.Pose: p.Pose(1_700_000_123_456, 2100, 4242, 512.25, 250.5, 600.75, 255.0, 1.5,
+                       -35.25, 750.125, p.PoseStatus.TRACKED),
+        p.Profile: p.Profile(4242, 1_700_000_123_456, 12.5, 8.25, 3.0, 20.5, 19.75, 20.125,
+                             11.875, 127),
+        p.StepReq: p.StepReq(7, 61, 122),
+        p.StepDone: p.StepDone(7, 61, p.StepStatus.OK, 122),
+        p.ScanCtrl: p.ScanCtrl(7, p.ScanCommand.START),
+        p.Nack: p.Nack(p.StepReq.MSG_ID, 812, p.NackReason.BAD_STATE),
+    }[cls]
+
+
+def synced() -> p.Decoder:
+    d = p.Decoder()
+    d.feed(b"\x00")
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# CRC and COBS
+# --------------------------------------------------------------------------------------------
+
+
+def test_crc_check_value():
+    assert p.crc16_mcrf4xx(b"123456789") == 0x6F91
+    assert p.crc16_mcrf4xx_table(b"123456789") == 0x6F91
+    assert p.crc16_mcrf4xx(b"") == 0xFFFF
+    assert p.crc16_mcrf4xx(b"6789", p.crc16_mcrf4xx(b"12345")) == 0x6F91
+
+
+@given(st.binary(max_size=300), st.integers(0, 0xFFFF))
+def test_crc_fast_equals_table(data, init):
+    assert p.crc16_mcrf4xx(data, init) == p.crc16_mcrf4xx_table(data, init)
+
+
+def test_crc_table_is_reflected_0x1021():
+    assert p.CRC_TABLE[1] == 0x1189 and p.CRC_TABLE[128] == 0x8408 and len(p.CRC_TABLE) == 256
+
+
+_WIKI = bytes(range(1, 256))  # 01 02 .. FF
+COBS_VECTORS = [  # Wikipedia "Consistent Overhead Byte Stuffing", encoding examples 1-11
+    (b"\x00", b"\x01\x01"),
+    (b"\x00\x00", b"\x01\x01\x01"),
+    (b"\x00\x11\x00", b"\x01\x02\x11\x01"),
+    (b"\x11\x22\x00\x33", b"\x03\x11\x22\x02\x33"),
+    (b"\x11\x22\x33\x44", b"\x05\x11\x22\x33\x44"),
+    (b"\x11\x00\x00\x00", b"\x02\x11\x01\x01\x01"),
+    (_WIKI[:254], b"\xff" + _WIKI[:254]),
+    (b"\x00" + _WIKI[:254], b"\x01\xff" + _WIKI[:254]),
+    (_WIKI, b"\xff" + _WIKI[:254] + b"\x02\xff"),
+    (_WIKI[1:] + b"\x00", b"\xff" + _WIKI[1:] + b"\x01\x01"),
+    (_WIKI[2:] + b"\x00\x01", b"\xfe" + _WIKI[2:] + b"\x02\x01"),
+    (b"", b"\x01"),
+]
+
+
+@pytest.mark.parametrize(("raw", "enc"), COBS_VECTORS)
+def test_cobs_vectors(raw, enc):
+    assert p.cobs_encode(raw) == enc
+    assert p.cobs_decode(enc) == raw
+    assert len(enc) <= p.cobs_max_encoded_size(len(raw))
+
+
+@given(st.binary(max_size=1200))
+def test_cobs_roundtrip(data):
+    enc = p.cobs_encode(data)
+    assert b"\x00" not in enc
+    assert len(enc) <= p.cobs_max_encoded_size(len(data))
+    assert p.cobs_decode(enc) == data
+    assert p._cobs_decode_general(enc) == data
+
+
+@pytest.mark.parametrize("bad", [b"", b"\x05\x11\x22", b"\x02\x00", b"\x03\x11\x22\x03\x33",
+                                 b"\xff\x01"])
+def test_cobs_decode_rejects(bad):
+    with pytest.raises(p.CobsError):
+        p.cobs_decode(bad)
+
+
+# --------------------------------------------------------------------------------------------
+# Messages and round trips
+# --------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=300)
+@given(any_message, seqs)
+def test_roundtrip_every_message(msg, seq):
+    frame = p.encode(msg, seq)
+    assert frame[0] == 0 and frame[-1] == 0 and b"\x00" not in frame[1:-1]
+    assert len(frame) == p.frame_size(type(msg))  # always exact below 254 bytes
+    got = p.decode(frame)
+    assert got.seq == seq and same(got.msg, msg)
+    (again,) = synced().feed_frames(frame)
+    assert again.seq == seq and same(again.msg, msg)
+    assert same(type(msg).unpack(msg.pack()), msg)
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.NAME)
+def test_roundtrip_examples_exact(cls):
+    msg = example(cls)
+    for seq in (0, 1, 0x7FFF, 0xFFFF):
+        assert p.decode(p.encode(msg, seq)) == (msg, seq)
+    assert p.Decoder().feed(p.encode(msg, 5)) == [msg]
+
+
+def test_lost_pose_is_nan_and_roundtrips():
+    msg = p.Pose.lost(capture_time_us=10**12, age_us=1800, frame=77)
+    got = p.decode(p.encode(msg, 3)).msg
+    assert got.status is p.PoseStatus.LOST
+    assert (got.capture_time_us, got.age_us, got.frame) == (10**12, 1800, 77)
+    floats = [getattr(got, f.name) for f in p.Pose.FIELDS if f.wire_type == "f32"]
+    assert len(floats) == 7 and all(math.isnan(v) for v in floats)
+
+
+def test_enums_decoded_and_unknown_values_kept():
+    hb = p.decode(p.encode(example(p.Heartbeat), 1)).msg
+    assert hb.sender is p.Node.PC1 and hb.state is p.RigState.SCANNING
+    newer = p.Heartbeat(1, 2, 9, 0, 0, 0, 0)  # a state this version does not know
+    got = p.decode(p.encode(newer, 1)).msg
+    assert got.state == 9 and not isinstance(got.state, p.RigState)
+    assert got.stepper_position_usteps == 0 and got.last_scan_frame == -1  # PC2 defaults
+
+
+def test_profile_from_heights_sets_mask():
+    prof = p.Profile.from_heights(5, 6, h_b_mm=1.5, h_r_l_mm=2.0, h_r_r_mm=None,
+                                  h_dr_mm=math.nan)
+    assert prof.valid_mask == p.ProfileValid.H_B | p.ProfileValid.H_R_L
+    assert prof.is_known("h_b_mm") and not prof.is_known("h_r_r_mm")
+    assert math.isnan(prof.h_a_mm) and math.isnan(prof.h_dr_mm) and prof.h_b_mm == 1.5
+    got = p.decode(p.encode(prof, 0)).msg
+    assert isinstance(got.valid_mask, p.ProfileValid) and got.valid_mask == prof.valid_mask
+    with pytest.raises(TypeError):
+        p.Profile.from_heights(1, 2, h_x_mm=1.0)
+
+
+def test_heartbeat_from_stats_wraps_counters():
+    stats = p.DecoderStats(frames_ok=2**32 + 5, crc_errors=3, seq_gaps=2**33 + 1)
+    hb = p.Heartbeat.from_stats(stats, state=p.RigState.TRACKING, uptime_ms=2**32 + 10)
+    assert (hb.rx_frames_ok, hb.rx_crc_errors, hb.rx_seq_gaps, hb.uptime_ms) == (5, 3, 1, 10)
+    assert hb.sender is p.Node.PC2 and hb.protocol_version == p.PROTOCOL_VERSION
+    assert p.decode(p.encode(hb, 0)).msg == hb
+
+
+@pytest.mark.parametrize(
+    ("msg", "seq", "field"),
+    [
+        (p.StepReq(70000, 0, 0), 0, "scan_id"),
+        (p.StepReq(0, 0, 2**31), 0, "target_position_usteps"),
+        (p.ScanCtrl(1, 256), 0, "command"),
+        (p.Nack(-1, 0, 1), 0, "refused_msg_id"),
+        (p.Pose(0, 0, 0, 1e39, 0, 0, 0, 0, 0, 0, 0), 0, "x_c_mm"),
+        (p.StepReq(0, 0, 1.5), 0, "target_position_usteps"),
+        (p.StepReq(0, 0, 0), 65536, "seq"),
+    ],
+)
+def test_encode_rejects_out_of_range(msg, seq, field):
+    with pytest.raises(ValueError, match=field):
+        p.encode(msg, seq)
+
+
+def test_encoder_counts_per_message_id_and_wraps():
+    enc = p.Encoder(first_seq=0xFFFE)
+    d = synced()
+    frames = [enc.encode(p.StepReq(1, i, i)) for i in range(4)] + [enc.encode(p.ScanCtrl(1, 1))]
+    got = d.feed_frames(b"".join(frames))
+    assert [f.seq for f in got] == [0xFFFE, 0xFFFF, 0, 1, 0xFFFE]
+    assert enc.next_seq(p.StepReq) == 2 and enc.next_seq(p.Nack) == 0xFFFE
+    assert d.stats().seq_gaps == 0 and d.stats().seq_resets == 0
+
+
+def test_decode_raises_specific_errors():
+    good = p.encode(example(p.StepDone), 1)
+    body = p.cobs_decode(good[1:-1])
+    with pytest.raises(p.CrcError):
+        p.decode(b"\x00" + p.cobs_encode(body[:-1] + bytes([body[-1] ^ 1])) + b"\x00")
+    with pytest.raises(p.LengthError):
+        p.decode(p.encode_raw(p.StepDone.MSG_ID, 1, bytes(8)))
+    with pytest.raises(p.UnknownIdError):
+        p.decode(p.encode_raw(0xEE, 1, bytes(8), schema=0))
+    with pytest.raises(p.CobsError):
+        p.decode(b"\x00\x09\x01\x02\x00")
+    with pytest.raises(p.ProtocolError):
+        p.decode(b"\x00\x00")
+
+
+# --------------------------------------------------------------------------------------------
+# Layout, schema bytes, documentation table
+# --------------------------------------------------------------------------------------------
+
+
+def test_message_table():
+    rows = p.message_table()
+    assert [r.msg_id for r in rows] == sorted(p.MESSAGES) and len(rows) == 7
+    expected_payload = {"HEARTBEAT": 27, "POSE": 45, "PROFILE": 41, "STEP_REQ": 8,
+                        "STEP_DONE": 9, "SCAN_CTRL": 3, "NACK": 4}
+    for r in rows:
+        assert r.payload_size == expected_payload[r.name] == r.cls.PAYLOAD_SIZE
+        offsets = [f.offset for f in r.fields]
+        assert offsets == [sum(f.size for f in r.fields[:i]) for i in range(len(r.fields))]
+        assert r.body_size == r.payload_size + 5
+        assert r.frame_size == r.payload_size + 8 == p.frame_size(r.cls)  # COBS +1, 2 x 0x00
+        assert r.max_rate_hz == pytest.approx(11520 / r.frame_size)
+        assert p.max_rate_hz(r.cls, baud=9600) == pytest.approx(960 / r.frame_size)
+        assert r.cls.MSG_ID == r.msg_id and r.schema == r.cls.SCHEMA
+        assert all(f.unit or f.wire_type != "f32" for f in r.fields)  # every float has a unit
+    # one POSE + one PROFILE (+ even a HEARTBEAT) per 16 Hz tracker frame: < 20 % of the link
+    load = sum(r.frame_size for r in rows if r.name in ("POSE", "PROFILE", "HEARTBEAT")) * 16
+    assert load / 11520 < 0.20
+    md = p.message_table_markdown()
+    assert "| 0x02 | POSE | PC2->PC1 | 45 | 53 | 217 |" in md
+    assert "| 44 | `status` | u8 | - |" in md
+
+
+def test_schema_byte_definition_and_sensitivity():
+    pose_layout = [(f.name, f.wire_type) for f in p.Pose.FIELDS]
+    assert p.Pose.SCHEMA == p.schema_byte("POSE", pose_layout)
+    text = b"POSE " + b"".join(f"{f.c_type} {f.name} ".encode() for f in p.Pose.FIELDS)
+    crc = p.crc16_mcrf4xx(text)
+    assert p.Pose.SCHEMA == (crc & 0xFF) ^ (crc >> 8)
+    variants = [
+        pose_layout[:-1] + [("status", "u16")],  # retyped
+        [("x_c", t) if n == "x_c_mm" else (n, t) for n, t in pose_layout],  # renamed
+        pose_layout[:3] + [pose_layout[4], pose_layout[3]] + pose_layout[5:],  # reordered
+        pose_layout + [("y_a_mm", "f32")],  # field added
+    ]
+    for v in variants:
+        assert p.schema_byte("POSE", v) != p.Pose.SCHEMA
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.NAME)
+def test_other_schema_is_a_crc_error(cls):
+    """A peer whose layout differs (same id, same length) is rejected, never misread."""
+    payload = example(cls).pack()
+    d = synced()
+    for other in range(256):
+        if other == cls.SCHEMA:
+            continue
+        assert d.feed(p.encode_raw(cls.MSG_ID, 1, payload, schema=other)) == []
+    st_ = d.stats()
+    assert st_.crc_errors == 255 and st_.frames_ok == 0 and st_.frame_errors == 255
+    assert d.feed(p.encode_raw(cls.MSG_ID, 2, payload)) == [example(cls)]
+
+
+# --------------------------------------------------------------------------------------------
+# Decoder: resynchronisation, truncation, corruption, sequence numbers, chunking
+# --------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.binary(max_size=120), any_message), min_size=1, max_size=8),
+       st.binary(max_size=60))
+def test_garbage_between_frames(items, trailing):
+    stream = b"".join(g + p.encode(m, i) for i, (g, m) in enumerate(items)) + trailing
+    d = p.Decoder()
+    got = d.feed_frames(stream)
+    assert len(got) == len(items)
+    for i, (fr, (_, m)) in enumerate(zip(got, items, strict=True)):
+        assert fr.seq == i and same(fr.msg, m)
+    s = d.stats()
+    assert s.frames_ok == len(items)
+    # every garbage byte (except 0x00 delimiters) is discarded and accounted for, once the
+    # garbage is terminated by a 0x00 (an unterminated tail may still be the start of a frame)
+    garbage = sum(len(g) - g.count(0) for g, _ in items)
+    done = trailing[: trailing.rfind(0) + 1]
+    assert s.bytes_discarded == garbage + len(done) - done.count(0)
+    d.feed(b"\x00")
+    assert d.stats().bytes_discarded == garbage + len(trailing) - trailing.count(0)
+    assert d.stats().frames_ok == len(items)
+
+
+@settings(max_examples=60)
+@given(any_message, seqs)
+def test_truncation_never_yields_a_message(msg, seq):
+    frame = p.encode(msg, seq)
+    for k in range(len(frame) - 1):
+        d = synced()
+        assert d.feed(frame[:k] + b"\x00") == []
+        assert d.feed(frame[:k]) == []  # still pending
+        assert same(d.feed(frame)[0], msg)  # the next full frame resynchronises
+        if k > 1:
+            with pytest.raises(p.ProtocolError):
+                p.decode(frame[:k])
+
+
+def _no_flip_accepted(frame: bytes) -> None:
+    for i in range(len(frame)):
+        for bit in range(8):
+            bad = bytearray(frame)
+            bad[i] ^= 1 << bit
+            for d in (p.Decoder(), synced()):  # fresh (unsynchronised) and synchronised
+                assert d.feed(bytes(bad) + b"\x00") == [], (frame.hex(), i, bit)
+                s = d.stats()
+                assert s.frames_ok == 0 and s.bytes_discarded > 0
+
+
+@settings(max_examples=25, derandomize=True, deadline=None)
+@given(st.data())
+def test_every_single_bit_flip_is_rejected(data):
+    for cls in CLASSES:
+        _no_flip_accepted(p.encode(data.draw(message_of(cls)), data.draw(seqs)))
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.NAME)
+def test_every_single_bit_flip_is_rejected_examples(cls):
+    for seq in (0, 0x00FF, 0xFFFF):
+        _no_flip_accepted(p.encode(example(cls), seq))
+    _no_flip_accepted(p.encode(p.Pose.lost(0, 0, 0), 0))  # many zero bytes: many COBS codes
+
+
+def test_random_corruptions_1e5():
+    """10**5 corrupted frames, each followed by a clean one: no false accept, no clean loss."""
+    r = fuzz.run(10**5, seed=20240601)
+    assert r.false_accepts == 0
+    assert r.clean_lost == 0
+    assert r.corrupted_rejected + r.corrupted_harmless == r.trials
+    assert r.corrupted_rejected > 0.9 * r.trials
+    s = r.stats
+    assert s.frames_ok == r.trials + r.corrupted_harmless
+    assert min(s.crc_errors, s.length_errors, s.unknown_ids, s.cobs_errors) > 0
+
+
+def test_seq_gaps_wraparound_and_resets():
+    def run(seq_list, cls=p.StepReq):
+        d = synced()
+        for s in seq_list:
+            assert len(d.feed(p.encode(example(cls), s))) == 1
+        return d.stats()
+
+    s = run([65534, 65535, 0, 1])
+    assert (s.seq_gaps, s.seq_resets) == (0, 0)
+    s = run([65535, 2])  # 0 and 1 missing across the wrap
+    assert (s.seq_gaps, s.seq_resets) == (2, 0)
+    s = run([10, 10, 3, 4])  # repeat, then backwards
+    assert (s.seq_gaps, s.seq_resets) == (0, 2)
+    s = run([100, 100 + 0x7FFF])  # largest forward gap
+    assert (s.seq_gaps, s.seq_resets) == (0x7FFE, 0)
+    s = run([100, 100 + 0x8001])  # half-way round: treated as backwards
+    assert (s.seq_gaps, s.seq_resets) == (0, 1)
+
+
+@given(st.integers(0, 0xFFFF), st.lists(st.tuples(st.booleans(), st.integers(-50, 400)),
+                                         max_size=40))
+def test_seq_gaps_model(start, steps):
+    """Two interleaved message ids with independent counters, compared to a simple model."""
+    d = synced()
+    cur = {True: start, False: (start * 7) & 0xFFFF}
+    frames = [p.encode(example(p.Pose), cur[True]), p.encode(example(p.StepDone), cur[False])]
+    gaps = resets = 0
+    for which, step in steps:
+        cur[which] = (cur[which] + step) & 0xFFFF
+        if step >= 1:
+            gaps += step - 1
+        else:
+            resets += 1
+        frames.append(p.encode(example(p.Pose if which else p.StepDone), cur[which]))
+    got = d.feed_frames(b"".join(frames))
+    assert len(got) == len(frames)
+    s = d.stats()
+    assert (s.seq_gaps, s.seq_resets) == (gaps, resets)
+    assert d.last_seq(p.Pose) == cur[True] and d.last_seq(p.StepDone) == cur[False]
+
+
+def _stream() -> tuple[bytes, list[p.Message]]:
+    msgs = [example(c) for c in CLASSES] + [p.Pose.lost(1, 2, 3)]
+    enc = p.Encoder()
+    return b"garbage\x00" + b"".join(enc.encode(m) for m in msgs) + b"\x17\x00", msgs
+
+
+def test_chunked_feeding_split_at_every_position():
+    stream, msgs = _stream()
+    want = p.Decoder().feed(stream)
+    assert len(want) == len(msgs) and all(same(a, b) for a, b in zip(want, msgs, strict=True))
+    for i in range(len(stream) + 1):
+        d = p.Decoder()
+        got = d.feed(stream[:i]) + d.feed(stream[i:])
+        assert len(got) == len(msgs) and all(same(a, b) for a, b in zip(got, msgs, strict=True))
+    d = p.Decoder()
+    got = [m for b in stream for m in d.feed(bytes([b]))]
+    assert len(got) == len(msgs) and all(same(a, b) for a, b in zip(got, msgs, strict=True))
+    ref = p.Decoder()
+    ref.feed(stream)
+    assert d.stats() == ref.stats()
+
+
+@given(st.lists(st.integers(0, 80), max_size=40))
+def test_chunked_feeding_random_chunks(cuts):
+    stream, msgs = _stream()
+    ref = p.Decoder()
+    want = ref.feed_frames(stream)
+    d = p.Decoder()
+    got = []
+    pos = 0
+    for c in cuts:
+        got += d.feed_frames(memoryview(stream)[pos : pos + c])
+        pos += c
+    got += d.feed_frames(bytearray(stream[pos:]))
+    assert len(got) == len(want)
+    assert all(a.seq == b.seq and same(a.msg, b.msg) for a, b in zip(got, want, strict=True))
+    assert d.stats() == ref.stats()
+
+
+def test_garbage_without_zeros_is_bounded():
+    d = synced()
+    rng = random.Random(5)
+    total = 0
+    for _ in range(2000):
+        junk = bytes(rng.randrange(1, 256) for _ in range(rng.randrange(1, 100)))
+        total += len(junk)
+        assert d.feed(junk) == []
+        assert len(d._pending) <= p.MAX_ENCODED_SIZE
+    msg = example(p.Profile)
+    assert d.feed(p.encode(msg, 9)) == [msg]
+    s = d.stats()
+    assert s.length_errors == 1 and s.bytes_discarded == total and s.frames_ok == 1
+    with pytest.raises(ValueError):
+        p.Decoder(max_frame_size=10)
+
+
+def test_decoder_reset_and_stats_snapshot():
+    d = p.Decoder()
+    d.feed(p.encode(example(p.Nack), 1))
+    snap = d.stats()
+    with pytest.raises(AttributeError):
+        snap.frames_ok = 5  # type: ignore[misc]
+    d.feed(p.encode(example(p.Nack), 3))
+    assert snap.frames_ok == 1 and d.stats().frames_ok == 2 and d.stats().seq_gaps == 1
+    d.reset()
+    assert d.stats() == p.DecoderStats() and d.last_seq(p.Nack) is None
+
+
+# --------------------------------------------------------------------------------------------
+# C header
+# --------------------------------------------------------------------------------------------
+
+
+def test_header_is_generated_from_this_module():
+    assert HEADER.read_text() == p.c_header(), (
+        "include/dozervision_protocol.h is stale; regenerate it with: python -c \"from "
+        "dozervision.protocol import c_header; print(c_header(), end='')\" "
+        "> include/dozervision_protocol.h"
+    )
+
+
+@pytest.fixture(scope="module")
+def c_prog(tmp_path_factory) -> Path:
+    cc = shutil.which("cc")
+    if cc is None:
+        pytest.skip("no C compiler (cc)")
+    exe = tmp_path_factory.mktemp("c") / "test_header"
+    cmd = [cc, "-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", f"-I{HEADER.parent}",
+           str(C_TEST), "-o", str(exe)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return exe
+
+
+def _c(exe: Path, *args: str, lines: list[str] | None = None) -> list[str]:
+    res = subprocess.run([str(exe), *args], input="".join(x + "\n" for x in lines or []),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, (res.returncode, res.stderr)
+    return res.stdout.splitlines()
+
+
+def test_c_sizes_ids_schema(c_prog):
+    out = _c(c_prog, "info")
+    assert out[0] == f"version {p.PROTOCOL_VERSION}"
+    assert out[1] == "crc_check 6f91"
+    assert out[2] == f"max {p.MAX_BODY_SIZE} {p.MAX_ENCODED_SIZE} {p.MAX_ENCODED_SIZE + 2}"
+    rows = {r.name: r for r in p.message_table()}
+    assert len(out) == 3 + len(rows)
+    for line in out[3:]:
+        name, mid, sizeof, psize, schema, wire = line.split()
+        r = rows[name]
+        assert (int(mid), int(sizeof), int(psize), int(schema), int(wire)) == (
+            r.msg_id, r.payload_size, r.payload_size, r.schema, r.frame_size)
+
+
+def test_c_crc_and_cobs_agree(c_prog):
+    rng = random.Random(11)
+    blobs = [b"123456789", b""] + [rng.randbytes(rng.randrange(1, 600)) for _ in range(200)]
+    blobs += [bytes(rng.choice([0, 0, 1, 255]) for _ in range(rng.randrange(1, 600)))
+              for _ in range(100)]
+    crcs = _c(c_prog, "crc", lines=[b.hex() for b in blobs])
+    assert [int(x, 16) for x in crcs] == [p.crc16_mcrf4xx(b) for b in blobs]
+    raws = [raw for raw, _ in COBS_VECTORS if raw] + [b for b in blobs if b]
+    encs = _c(c_prog, "cobs", lines=[r.hex() for r in raws])
+    assert encs == [p.cobs_encode(r).hex() for r in raws]
+
+
+def _c_fields(msg: p.Message) -> str:
+    out = []
+    for f in msg.FIELDS:
+        v = getattr(msg, f.name)
+        out.append(struct.pack("<f", v)[::-1].hex() if f.wire_type == "f32" else str(int(v)))
+    return " ".join(out)
+
+
+def test_c_decodes_python_frames(c_prog):
+    rng = random.Random(12)
+    msgs = [example(c) for c in CLASSES] + [p.Pose.lost(5, 6, 7)]
+    msgs += [fuzz.random_message(rng) for _ in range(300)]
+    frames = [(m, rng.getrandbits(16)) for m in msgs]
+    out = _c(c_prog, "decode", lines=[p.encode(m, s).hex() for m, s in frames])
+    assert out == [f"{m.MSG_ID} {s} {_c_fields(m)}" for m, s in frames]
+
+
+def test_c_rejects_like_python(c_prog):
+    rng = random.Random(13)
+    codes = {p.CobsError: -1, p.LengthError: -2, p.UnknownIdError: -3, p.CrcError: -4}
+    bad = []
+    for _ in range(3000):
+        frame = fuzz.corrupt(p.encode(fuzz.random_message(rng), rng.getrandbits(16)), rng)
+        chunk = frame.strip(b"\x00")
+        if not chunk or len(chunk) > p.MAX_ENCODED_SIZE:
+            continue
+        bad.append(frame)
+    out = _c(c_prog, "decode", lines=[b.hex() for b in bad])
+    n_rejected = 0
+    for frame, line in zip(bad, out, strict=True):
+        try:
+            fr = p.decode(frame)
+        except p.ProtocolError as e:
+            assert line == f"ERR {codes[type(e)]}", frame.hex()
+            n_rejected += 1
+        else:  # a harmless corruption (e.g. an extra 0x00 at the edge)
+            assert line == f"{fr.msg.MSG_ID} {fr.seq} {_c_fields(fr.msg)}"
+    assert n_rejected > 2000
+
+
+def test_c_encodes_step_done(c_prog):
+    for seq, scan, idx, status, pos in [(9, 3, 4, 0, -5), (65535, 0, 0, 3, 2**31 - 1),
+                                        (0, 65535, 275, 1, -(2**31))]:
+        (line,) = _c(c_prog, "encode_step_done", *map(str, (seq, scan, idx, status, pos)))
+        assert line == p.encode(p.StepDone(scan, idx, status, pos), seq).hex()
+        assert p.decode(bytes.fromhex(line)) == (p.StepDone(scan, idx, status, pos), seq)

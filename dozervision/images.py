@@ -5,7 +5,6 @@ from __future__ import annotations
 import glob
 import os
 from collections.abc import Iterable
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -45,19 +44,12 @@ def read_grey(path: Path) -> np.ndarray:
     return img
 
 
-def read_all_grey(paths: list[Path], workers: int = 2) -> list[np.ndarray]:
-    """Read many images in parallel (decoding releases the GIL); all must share one size."""
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        images = list(pool.map(read_grey, paths))
-    check_same_size(paths, images)
-    return images
-
-
-def check_same_size(paths: list[Path], images: list[np.ndarray]) -> None:
-    h0, w0 = images[0].shape[:2]
-    for p, img in zip(paths, images, strict=True):
-        if img.shape[:2] != (h0, w0):
+def check_same_size(paths: list[Path], sizes: list[tuple[int, int]]) -> None:
+    """All images must share one size, (width, height) px; the first odd one is named."""
+    w0, h0 = sizes[0]
+    for p, (w, h) in zip(paths, sizes, strict=True):
+        if (w, h) != (w0, h0):
             raise UserError(
-                f"{p}: image is {img.shape[1]}x{img.shape[0]} px, but {paths[0]} is {w0}x{h0};"
+                f"{p}: image is {w}x{h} px, but {paths[0]} is {w0}x{h0};"
                 " all images must come from one camera"
             )

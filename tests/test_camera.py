@@ -188,3 +188,12 @@ def test_camera_file_for_another_image_size(tmp_path):
         load_camera(path, image_size=(1024, 768))
     with pytest.raises(UserError, match="not found"):
         load_camera(tmp_path / "nope.yaml")
+
+
+def test_reads_files_written_by_opencvs_calibration_sample():
+    from conftest import REPO
+
+    cam = load_camera(REPO / "fixtures" / "opencv_sample_format.yml", image_size=(640, 480))
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (533.0, 533.1, 342.0, 234.0)
+    assert cam.dist_coeffs[0] == -0.28 and cam.info.rms_px == 0.19
+    assert cam.info.views_used == 12 and cam.info.pattern == (9, 6)

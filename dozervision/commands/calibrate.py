@@ -15,7 +15,7 @@ from dozervision.camera_io import load_camera, save_camera, save_ros_camera_info
 from dozervision.chessboard import DETECTORS, Detection, detect_chessboard
 from dozervision.errors import UserError
 from dozervision.floor import calibrate_floor
-from dozervision.images import expand_images, read_grey
+from dozervision.images import check_same_size, expand_images, read_grey
 
 PROGRESS_MIN_IMAGES = 10
 
@@ -110,12 +110,7 @@ def detect_all(
     if bar:
         bar.close()
     sizes = [r[1] for r in results]
-    for p, s in zip(paths, sizes, strict=True):
-        if s != sizes[0]:
-            raise UserError(
-                f"{p}: image is {s[0]}x{s[1]} px, but {paths[0]} is {sizes[0][0]}x{sizes[0][1]};"
-                " all images must come from one camera"
-            )
+    check_same_size(paths, sizes)
     return [r[0] for r in results], sizes[0]
 
 

@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO.parent / "shared" / "data" / "chessboard"
+# the real image sets live beside the repository (../shared/data); the variable points elsewhere
+SHARED_DATA = Path(os.environ.get("DOZERVISION_SHARED_DATA", REPO.parent / "shared" / "data"))
+REAL_DATA = SHARED_DATA / "chessboard"
 
 
 @pytest.fixture(scope="session")

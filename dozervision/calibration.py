@@ -137,7 +137,6 @@ def calibrate_intrinsics(
     square_mm: float,
     image_size: tuple[int, int],
     options: CalibrationOptions | None = None,
-    workers: int = 2,
 ) -> CalibrationResult:
     """Calibrate from detections (one :class:`~dozervision.chessboard.Detection` per image).
 

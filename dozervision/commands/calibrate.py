@@ -131,7 +131,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         release_object=args.release_object, reject_outliers=not args.keep_outliers,
     )
     result = calibrate_intrinsics(
-        [str(p) for p in paths], dets, args.pattern, args.square, size, opts, workers=args.jobs
+        [str(p) for p in paths], dets, args.pattern, args.square, size, opts
     )
     save_camera(result.camera, args.output)
     if args.ros:

@@ -25,6 +25,7 @@ import numpy as np
 
 from dozervision.camera import CalibrationInfo, CameraModel
 from dozervision.camera_io import INTRINSIC_NAMES
+from dozervision.chessboard import board_points
 from dozervision.errors import UserError
 
 COVERAGE_GRID = (4, 4)  # (columns, rows) of the coarse coverage grid
@@ -88,15 +89,6 @@ class CalibrationResult:
         return [v for v in self.views if v.used]
 
 
-def board_points(pattern: tuple[int, int], square_mm: float) -> np.ndarray:
-    """Inner corners in the board frame, canonical order, (N, 3) float32 mm."""
-    cols, rows = pattern
-    j, i = np.mgrid[0:rows, 0:cols]
-    return (np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=-1) * square_mm).astype(
-        np.float32
-    )
-
-
 def _calibrate(obj, img, size, flags, k0=None, d0=None, release_object=False, fixed_point=-1):
     if k0 is not None:
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
@@ -149,7 +141,7 @@ def calibrate_intrinsics(
             f"only {len(found)} of {len(detections)} views have a usable board; "
             "calibration needs at least 3"
         )
-    obj_one = board_points(pattern, square_mm)
+    obj_one = board_points(pattern, square_mm).astype(np.float32)
     img_all = {i: detections[i].corners_px.astype(np.float32).reshape(-1, 1, 2) for i in found}
     fixed_point = pattern[0] - 1  # top-right inner corner, as OpenCV's sample does
     used = list(found)

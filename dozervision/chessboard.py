@@ -41,6 +41,16 @@ class Detection:
         return bool(self.subpix_shift_px > UNSTABLE_SHIFT_PX)
 
 
+def board_points(pattern: tuple[int, int], square_mm: float) -> np.ndarray:
+    """Inner corners in the board frame, canonical order: (rows*cols, 3) float64 mm.
+
+    Corner (i, j), i along a row, sits at (i * square, j * square, 0), row-major (i fastest).
+    """
+    cols, rows = pattern
+    j, i = np.mgrid[0:rows, 0:cols]
+    return np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=-1) * float(square_mm)
+
+
 def min_corner_spacing(corners_px: np.ndarray, pattern: tuple[int, int]) -> float:
     """Smallest distance between neighbouring inner corners along rows and columns, px."""
     cols, rows = pattern

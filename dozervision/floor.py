@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from dozervision.camera import CameraModel
+from dozervision.chessboard import board_points
 from dozervision.errors import UserError
 
 MAX_BOARD_MOTION_PX = 2.0
@@ -30,9 +31,7 @@ class FloorResult:
 
 def floor_world_points(pattern: tuple[int, int], square_mm: float) -> np.ndarray:
     """World coordinates (N, 3) mm of the floor board's inner corners, canonical order."""
-    cols, rows = pattern
-    j, i = np.mgrid[0:rows, 0:cols]
-    return np.stack([i.ravel(), -j.ravel(), np.zeros(i.size)], axis=-1) * float(square_mm)
+    return board_points(pattern, square_mm) * [1.0, -1.0, 1.0]  # board rows run along -Y
 
 
 def calibrate_floor(
@@ -58,13 +57,12 @@ def calibrate_floor(
             "images show it; give images of the board in one place"
         )
     world = floor_world_points(pattern, square_mm)
-    obj = world.astype(np.float64)
     img = mean.reshape(-1, 1, 2)
     k_mat, dist = np.asarray(camera.camera_matrix), np.asarray(camera.dist_coeffs)
-    ok, rvec, tvec = cv2.solvePnP(obj, img, k_mat, dist, flags=cv2.SOLVEPNP_IPPE)
+    ok, rvec, tvec = cv2.solvePnP(world, img, k_mat, dist, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
         raise UserError("the floor pose could not be solved from the board's corners")
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, k_mat, dist, rvec, tvec)
+    rvec, tvec = cv2.solvePnPRefineLM(world, img, k_mat, dist, rvec, tvec)
     rot = cv2.Rodrigues(rvec)[0]
     t = tvec.ravel()
     posed = camera.with_floor_pose(rot, t)

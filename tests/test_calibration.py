@@ -13,11 +13,10 @@ from conftest import real_set
 
 from dozervision.calibration import (
     CalibrationOptions,
-    board_points,
     calibrate_intrinsics,
     leave_one_out_errors,
 )
-from dozervision.chessboard import detect_chessboard
+from dozervision.chessboard import board_points, detect_chessboard
 from dozervision.floor import calibrate_floor, floor_world_points
 from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.rigs import tracking_camera
@@ -53,7 +52,7 @@ def test_synthetic_calibration_reaches_the_issue_figures(synth_result, calib_tru
 def test_leave_one_out_step_matches_recalibration(synth_result):
     """The one-step held-out errors against really recalibrating without each view."""
     _files, dets, res = synth_result
-    obj = board_points((9, 6), 30.0)
+    obj = board_points((9, 6), 30.0).astype(np.float32)
     img = [d.corners_px.astype(np.float32).reshape(-1, 1, 2) for d in dets]
     k, d = np.asarray(res.camera.camera_matrix), np.asarray(res.camera.dist_coeffs)
     _r, k, d, rvecs, tvecs = cv2.calibrateCamera([obj] * len(img), img, (640, 480), k.copy(),

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dozervision.chessboard import board_points
 from dozervision.synth.render import downsample, sample_rays
 
 
@@ -31,10 +32,8 @@ class Chessboard:
     white: float = 215.0
 
     def object_points(self) -> np.ndarray:
-        """Inner corners in the board frame, (rows*cols, 3) mm, row-major (i fastest)."""
-        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
-        pts = np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=-1)
-        return pts * self.square_mm
+        """Inner corners in the board frame, (rows*cols, 3) mm, canonical order."""
+        return board_points((self.cols, self.rows), self.square_mm)
 
     def outline_mm(self) -> np.ndarray:
         """The four outer corners of the printed board (incl. margin), board frame, mm."""

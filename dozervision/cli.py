@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from dozervision import __version__
 from dozervision.errors import UserError
+
+# modules of dozervision.commands; each registers its subcommands with add_parsers(sub)
+COMMANDS = ("calibrate", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dozervision", description=__doc__)
     parser.add_argument("--version", action="version", version=f"dozervision {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    from dozervision.commands import calibrate, demo
-
-    calibrate.add_parsers(sub)
-    demo.add_parsers(sub)
+    for name in COMMANDS:
+        importlib.import_module(f"dozervision.commands.{name}").add_parsers(sub)
     return parser
 
 

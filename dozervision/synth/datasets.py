@@ -226,3 +226,13 @@ def floor_set(
         (out / "truth.json").write_text(json.dumps(truth))
 
     return cached("floor", params, build)
+
+
+def tracking_set(
+    name: str, *, seed: int = 0, n_frames: int | None = None, fps: float = 16.0
+) -> Path:
+    """A rendered tracking scenario with ground truth (cached): see
+    :func:`dozervision.synth.tracking.tracking_set`."""
+    from dozervision.synth.tracking import tracking_set as build_tracking_set
+
+    return build_tracking_set(name, seed=seed, n_frames=n_frames, fps=fps)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -10,12 +11,15 @@ import numpy as np
 import pytest
 
 from dozervision.camera import CameraModel
+from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.render import SensorModel
 from dozervision.synth.rigs import floor_pose
 from dozervision.synth.tracking import (
     Lighting,
     Occluder,
     TrackingRenderer,
+    TrackingScene,
+    live_frames,
     make_scene,
     make_state,
     read_truth,
@@ -226,3 +230,19 @@ def test_tracking_set_round_trips(tmp_path, monkeypatch, path_scene, path_render
     img = cv2.imread(str(out / "frame_00003.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(img, path_renderer.render(truth[3]))
     assert tracking_set("path", n_frames=4) == out  # cached
+    meta = json.loads((out / "truth.json").read_text())
+    assert meta["n_frames"] == 4 and meta["files"][3] == "frame_00003.png"
+    again = TrackingScene.from_json(meta["scene"])
+    assert again.to_json() == path_scene[0].to_json()
+    assert camera_from_json(meta["camera"]).has_floor_pose
+
+
+def test_live_frames_match_the_renderer_and_keep_counting(path_renderer):
+    frames = live_frames("still", loop=True)
+    scene, states = scenario("still")
+    first = [next(frames) for _ in range(2)]
+    assert first[0][0] == states[0]
+    np.testing.assert_array_equal(first[1][1], path_renderer.render(states[1]))
+    for _ in range(len(states) - 1):
+        st, _img = next(frames)
+    assert st.frame == len(states) and st.x_c_mm == states[0].x_c_mm  # looped, still counting

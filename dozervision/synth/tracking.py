@@ -129,7 +129,8 @@ class FloorLook:
     """Loose stones on the floor: a power-Voronoi mosaic on a jittered grid, seeded."""
 
     cell_mm: float = 6.5  # mean stone spacing: stones of ~4-10 mm
-    grey_range: tuple[float, float] = (70.0, 170.0)
+    grey_range: tuple[float, float] = (85.0, 195.0)  # albedo; ~70-170 in the image
+    rim_darkening: float = 0.12  # a stone is this much darker at its rim than at its middle
     crack_mm: float = 0.8  # dark gaps between stones
     crack_grey_factor: float = 0.45
 
@@ -491,33 +492,34 @@ def _figure_eight(n: int = 4000) -> np.ndarray:
 
 
 def _leave_route(n: int = 4000) -> np.ndarray:
-    """Out of the image across its left edge (X < -150 mm at target height), U-turn, back in."""
+    """Out across the image's left edge (X ~ -150 mm at target height), U-turn outside, back.
+
+    Along Y = -150 mm from X = 550 to -300 (heading 180 deg), a half circle of radius 120 mm
+    outside the view, then back along Y = -390 mm to X = 600 (heading 0 deg).
+    """
     a = np.linspace(0, 1, n // 3)
-    out = np.stack([150 - 570 * a, np.full_like(a, -160.0)], axis=1)
+    out = np.stack([550 - 850 * a, np.full_like(a, -150.0)], axis=1)
     phi = np.linspace(np.pi / 2, 3 * np.pi / 2, n // 3)[1:]
-    turn = np.stack([-420 + 150 * np.cos(phi), -310 + 150 * np.sin(phi)], axis=1)
-    back = np.stack([-420 + 670 * a[1:], np.full_like(a[1:], -460.0)], axis=1)
+    turn = np.stack([-300 + 120 * np.cos(phi), -270 + 120 * np.sin(phi)], axis=1)
+    back = np.stack([-300 + 900 * a[1:], np.full_like(a[1:], -390.0)], axis=1)
     return np.concatenate([out, turn, back])
 
 
 # Table A.3 of the thesis: (x_c0, y_c0) -> (x_c1, y_c1) mm. Its Y runs the other way from the
-# world frame here (the task space is Y 0..-500 mm), so Y is negated.
+# world frame here (the task space is Y 0..-500 mm), so Y is negated. Row 5 prints y_c0 = 53,
+# 16 mm from its partner, against a calculated displacement of 399 mm in the same row; 453
+# (401 mm) is taken as what was meant.
 TABLE_A3_MM = (
     ((230, 66), (786, 66)), ((810, 261), (250, 273)), ((244, 472), (795, 479)),
-    ((815, 460), (802, 51)), ((552, 53), (568, 52)), ((235, 444), (220, 72)),
+    ((815, 460), (802, 51)), ((552, 453), (568, 52)), ((235, 444), (220, 72)),
     ((-68, 188), (638, 162)), ((-79, -110), (618, 396)), ((1237, -141), (5, 532)),
     ((-101, -113), (1028, 661)),
 )
 
 
-def _both_visible(scene: TrackingScene, x: float, y: float, heading: float, margin: float) -> bool:
+def _both_visible(scene: TrackingScene, x: float, y: float, heading: float) -> bool:
     st = make_state(scene, 0, x, y, heading)
-    if not (st.large_visible and st.small_visible):
-        return False
-    w, h = scene.camera.image_size
-    pts = np.array([st.large_px, st.small_px])
-    return bool(np.all(pts >= margin + 25) and np.all(pts[:, 0] <= w - 1 - margin - 25)
-                and np.all(pts[:, 1] <= h - 1 - margin - 25))
+    return st.large_visible and st.small_visible
 
 
 def _moves(scene: TrackingScene, hold: int, n_random: int) -> list[tuple[float, float, float, str]]:
@@ -527,7 +529,7 @@ def _moves(scene: TrackingScene, hold: int, n_random: int) -> list[tuple[float, 
     def heading_for(x, y):
         for _ in range(200):
             hd = float(rng.uniform(-180.0, 180.0))
-            if _both_visible(scene, x, y, hd, 5.0):
+            if _both_visible(scene, x, y, hd):
                 return hd
         return None
 
@@ -605,7 +607,8 @@ def scenario(
     if name in ("path", "distractors"):
         rows = [(x, y, h, "") for x, y, h in _drive(route, fps, hold_frames=8)]
     elif name == "leave":
-        rows = [(x, y, h, "") for x, y, h in _drive(_leave_route(), fps, hold_frames=8)]
+        rows = [(x, y, h, "") for x, y, h in _drive(_leave_route(), fps, lateral_accel=40.0,
+                                                    hold_frames=8)]
     elif name == "moves":
         rows = _moves(scene, hold=6, n_random=6)
     else:
@@ -726,14 +729,14 @@ def _stones(x: np.ndarray, y: np.ndarray, look: FloorLook, seed: int) -> np.ndar
             best_ix = np.where(closer, cx, best_ix)
             best_iy = np.where(closer, cy, best_iy)
     lo, hi = look.grey_range
-    grey = lo + (hi - lo) * _hash01(best_ix, best_iy, seed, 4) ** 1.2
+    grey = lo + (hi - lo) * _hash01(best_ix, best_iy, seed, 4)
     # gap between the nearest two stones, approximately in mm
     r1 = np.sqrt(np.maximum(best, 0.0))
     r2 = np.sqrt(np.maximum(second, 0.0))
     gap = (r2 - r1) * g
     crack = np.clip(gap / look.crack_mm, 0.0, 1.0)
     crack = look.crack_grey_factor + (1 - look.crack_grey_factor) * crack * crack * (3 - 2 * crack)
-    rim = 1.0 - 0.25 * np.clip(r1 / 0.75, 0.0, 1.0) ** 2
+    rim = 1.0 - look.rim_darkening * np.clip(r1 / 0.75, 0.0, 1.0) ** 2
     return (grey * crack * rim).astype(np.float32)
 
 

@@ -572,7 +572,7 @@ def _occlusion_schedule(scene: TrackingScene, states: list[RobotState], start: i
         st = states[j]
         th = math.radians(st.heading_deg)
         hx, hy = math.cos(th), math.sin(th)
-        length, half_w = 700.0, 230.0
+        length, half_w = 400.0, 150.0
         mid = e + length / 2
         sx, sy = st.x_c_mm + mid * hx, st.y_c_mm + mid * hy  # shadow centre, target plane
         occ = Occluder(
@@ -588,14 +588,19 @@ def scenario(
 ) -> tuple[TrackingScene, list[RobotState]]:
     """A named tracking sequence: its scene and the ground truth of every frame.
 
-    * ``path``: clean floor; a figure of eight over X 170-1030, Y -90..-410 mm, from rest to
-      rest, up to 92 mm/s, heading through every direction (~31 s).
-    * ``distractors``: the same path with every distractor on the floor, and a board at 600 mm
-      over the robot for 12 frames from frame 200 (2 partial, 8 full, 2 partial).
-    * ``leave``: drives out across the image's left edge, U-turns outside and comes back.
-    * ``moves``: still at pairs of positions 0.4-1.4 m apart, 6 frames each; Table A.3's pairs
-      (Y negated) first, then 6 random pairs in the task space. ``label`` names the pose.
-    * ``still``: 256 frames at one pose, for noise statistics.
+    Frame counts are at 16 fps:
+
+    * ``path`` (566 frames): clean floor; a figure of eight over X 170-1030, Y -90..-410 mm,
+      from rest to rest (8 still frames at the end), up to 92 mm/s, heading through every
+      direction; both targets always wholly in view.
+    * ``distractors`` (566): the same path with every distractor on the floor, and a board at
+      600 mm over the robot in frames 200-211: 200, 201 partial (half the small target; then
+      all of it and half the large one), 202-209 full, 210, 211 partial (the reverse).
+    * ``leave`` (425): out across the image's left edge, a U-turn outside, back in.
+    * ``moves`` (192): still at pairs of positions 0.4-1.4 m apart, 6 frames each; Table A.3's
+      ten pairs (Y negated) first, then 6 seeded random pairs in the task space; ``label``
+      names the pose ("A3-01a", "A3-01b", ..., "R-06b"). The robot jumps between poses.
+    * ``still`` (256): one pose, (430, -190) mm, heading 35 deg, for noise statistics.
 
     ``n_frames`` truncates the sequence or repeats it cyclically (frames keep counting).
     """
@@ -761,6 +766,19 @@ def _circle_pts(x: float, y: float, r: float, z: float, n: int = 32) -> np.ndarr
     return np.stack([x + r * np.cos(phi), y + r * np.sin(phi), np.full(n, z)], axis=-1)
 
 
+def _outline(occ: Occluder, n: int = 9) -> np.ndarray:
+    """Points (4n, 3) along the edges of the occluder's rectangle, world mm."""
+    ca, sa = math.cos(math.radians(occ.angle_deg)), math.sin(math.radians(occ.angle_deg))
+    t = np.linspace(-1, 1, n)
+    one = np.ones_like(t)
+    edge = []
+    for ea, eb in ((t, one), (t, -one), (one, t), (-one, t)):
+        a, b = ea * occ.half_length_mm, eb * occ.half_width_mm
+        edge.append(np.stack([occ.x_mm + a * ca - b * sa, occ.y_mm + a * sa + b * ca,
+                              np.full_like(t, occ.z_mm)], axis=-1))
+    return np.concatenate(edge)
+
+
 def _union(a, b):
     if a is None:
         return b
@@ -900,17 +918,8 @@ class TrackingRenderer:
             _circle_pts(state.x_b_mm, state.y_b_mm, sc.small_radius_mm + m, h),
         ])
         box = _pixel_box(sc.camera, np.concatenate([pts, plates]))
-        occ = state.occluder
-        if occ is not None:
-            ca, sa = math.cos(math.radians(occ.angle_deg)), math.sin(math.radians(occ.angle_deg))
-            t = np.linspace(-1, 1, 9)
-            edge = []
-            for ea, eb in ((t, np.ones_like(t)), (t, -np.ones_like(t)),
-                           (np.ones_like(t), t), (-np.ones_like(t), t)):
-                a, b = ea * occ.half_length_mm, eb * occ.half_width_mm
-                edge.append(np.stack([occ.x_mm + a * ca - b * sa, occ.y_mm + a * sa + b * ca,
-                                      np.full_like(t, occ.z_mm)], axis=-1))
-            box = _union(box, _pixel_box(sc.camera, np.concatenate(edge), pad=3))
+        if state.occluder is not None:
+            box = _union(box, _pixel_box(sc.camera, _outline(state.occluder), pad=3))
         w, hgt = sc.camera.image_size
         return _intersect(box, (0, hgt, 0, w))
 
@@ -1008,24 +1017,28 @@ class TrackingRenderer:
         occ = state.occluder
         if occ is not None:
             ca, sa = math.cos(math.radians(occ.angle_deg)), math.sin(math.radians(occ.angle_deg))
-            t = np.linspace(-1, 1, 9)
-            one = np.ones_like(t)
-            edge = []
-            for ea, eb in ((t, one), (t, -one), (one, t), (-one, t)):
-                a, b = ea * occ.half_length_mm, eb * occ.half_width_mm
-                edge.append(np.stack([occ.x_mm + a * ca - b * sa, occ.y_mm + a * sa + b * ca,
-                                      np.full_like(t, occ.z_mm)], axis=-1))
-            p = part(np.concatenate(edge), pad=3)
+            p = part(_outline(occ), pad=3)
             if p is not None:
                 rel, ab = p
-                ox_, oy_ = geom.plane(ab, occ.z_mm)
-                a = (ox_ - occ.x_mm) * ca + (oy_ - occ.y_mm) * sa
-                b = (oy_ - occ.y_mm) * ca - (ox_ - occ.x_mm) * sa
-                da, db = np.abs(a) - occ.half_length_mm, np.abs(b) - occ.half_width_mm
-                along = da > db
-                nx = np.where(along, np.sign(a) * ca, -np.sign(b) * sa)
-                ny = np.where(along, np.sign(a) * sa, np.sign(b) * ca)
-                cov = _coverage(np.maximum(da, db), geom.footprint(ab, occ.z_mm, nx, ny))
+                # board-frame coordinates: a along its length, b across; the coverage of the
+                # rectangle is the product of the box-filtered coverages of its two slabs
+                f = occ.z_mm - cz
+                cov = None
+                for ea, eb, half in ((ca, sa, occ.half_length_mm), (-sa, ca, occ.half_width_mm)):
+                    off = (geom.c[0] - occ.x_mm) * ea + (geom.c[1] - occ.y_mm) * eb
+                    e32, f32 = np.float32(ea), np.float32(eb)
+                    t = geom.qx32[ab] * np.float32(f * ea)
+                    t += geom.qy32[ab] * np.float32(f * eb)
+                    t += np.float32(off)
+                    w = np.abs(geom.dqx_u[ab] * e32 + geom.dqy_u[ab] * f32)
+                    w += np.abs(geom.dqx_v[ab] * e32 + geom.dqy_v[ab] * f32)
+                    w *= np.float32(abs(f))
+                    np.abs(t, out=t)
+                    t -= np.float32(half)
+                    t /= w
+                    np.subtract(np.float32(0.5), t, out=t)
+                    np.clip(t, 0.0, 1.0, out=t)
+                    cov = t if cov is None else cov * t
                 lit = float(light.factor(np.array(occ.x_mm), np.array(occ.y_mm)))
                 v = val[rel]
                 v += (cov * (occ.grey * lit - v)).astype(np.float32)

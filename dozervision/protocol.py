@@ -40,6 +40,7 @@ The C header ``include/dozervision_protocol.h`` for PC1 is generated from this m
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 import struct
@@ -64,6 +65,7 @@ __all__ = [
     "Decoder",
     "DecoderStats",
     "Encoder",
+    "FieldError",
     "FieldInfo",
     "Frame",
     "Heartbeat",
@@ -94,6 +96,7 @@ __all__ = [
     "encode",
     "encode_payload",
     "encode_raw",
+    "field_error",
     "frame_size",
     "max_rate_hz",
     "message_table",
@@ -141,6 +144,10 @@ class UnknownIdError(ProtocolError):
 
 class CrcError(ProtocolError):
     """The CRC (including the schema byte of the message id) does not match."""
+
+
+class FieldError(ProtocolError):
+    """The CRC matches but the field values are impossible (see :func:`field_error`)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,6 +424,8 @@ class Message:
     _GET: ClassVar[Callable[[Any], tuple[Any, ...]]]
     _NAMES: ClassVar[tuple[str, ...]]
     _CONVERT: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]]
+    #: semantic check of the payload values (in field order): None if valid, else the reason
+    _CHECK: ClassVar[Callable[[tuple[Any, ...]], str | None] | None] = None
 
     def pack(self) -> bytes:
         """The payload bytes of this message (without header and CRC)."""
@@ -678,6 +687,158 @@ class Nack(Message):
     reason: NackReason = _wire("u8", "", "why it was refused", enum=NackReason)
 
 
+# --------------------------------------------------------------------------------------------
+# Field validation
+# --------------------------------------------------------------------------------------------
+#
+# A frame whose CRC matches can still be wrong: a random corruption passes CRC-16 with
+# probability 2**-16 once it is not one of the errors the CRC detects for certain (at most three
+# flipped bits, or one burst of at most 16 bits, in the CRC-protected body). These checks reject
+# values no sender of this protocol version can produce, at the cost of a few comparisons per
+# frame. Every rule follows from the field documentation above: enum fields hold one of their
+# members, flag fields only known bits, a LOST pose is all NaN and a tracked one finite, a
+# PROFILE variable is finite exactly when its valid_mask bit is set. The checks see the raw
+# values in field order (ints and floats as unpacked).
+
+_isfinite = math.isfinite
+_NODE_VALUES = frozenset(int(m) for m in Node)
+_STATE_VALUES = frozenset(int(m) for m in RigState)
+_STEP_STATUS_VALUES = frozenset(int(m) for m in StepStatus)
+_SCAN_COMMAND_VALUES = frozenset(int(m) for m in ScanCommand)
+_NACK_REASON_VALUES = frozenset(int(m) for m in NackReason)
+_PROFILE_ALL_BITS = int(functools.reduce(operator.or_, ProfileValid))
+
+
+def _index(cls: type[Message], name: str) -> int:
+    return cls._NAMES.index(name)
+
+
+def _make_heartbeat_check() -> Callable[[tuple[Any, ...]], str | None]:
+    i_sender, i_state = _index(Heartbeat, "sender"), _index(Heartbeat, "state")
+    i_pos = _index(Heartbeat, "stepper_position_usteps")
+    i_last = _index(Heartbeat, "last_scan_frame")
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        if v[i_sender] not in _NODE_VALUES:
+            return "HEARTBEAT.sender is not a Node"
+        if v[i_state] not in _STATE_VALUES:
+            return "HEARTBEAT.state is not a RigState"
+        if not -1 <= v[i_last] <= 0xFFFF:
+            return "HEARTBEAT.last_scan_frame is neither -1 nor a frame index (0..65535)"
+        if v[i_sender] == Node.PC2 and (v[i_pos] != 0 or v[i_last] != -1):
+            return "a PC2 HEARTBEAT has stepper_position_usteps 0 and last_scan_frame -1"
+        return None
+
+    return check
+
+
+def _make_pose_check() -> Callable[[tuple[Any, ...]], str | None]:
+    i0 = _index(Pose, "x_c_mm")
+    i1 = _index(Pose, "x_a_mm") + 1
+    i_status = _index(Pose, "status")
+    order = ("x_c_mm", "y_c_mm", "x_b_mm", "y_b_mm", "heading_deg", "v_b_mm_s", "x_a_mm")
+    if Pose._NAMES[i0:i1] != order:
+        raise AssertionError("POSE float fields moved: update _make_pose_check")
+    lost, tracked, reacquired = (
+        int(PoseStatus.LOST), int(PoseStatus.TRACKED), int(PoseStatus.REACQUIRED))
+    inf, ninf = math.inf, -math.inf
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        status = v[i_status]
+        floats = v[i0:i1]
+        if status == tracked or status == reacquired:
+            x_c, y_c, x_b, y_b, heading, _v_b, x_a = floats
+            if inf in floats or ninf in floats:
+                return "a tracked POSE has no infinite value"
+            # NaN != NaN; v_b may be NaN (no previous frame), the rest may not
+            if x_c != x_c or y_c != y_c or x_b != x_b or y_b != y_b or x_a != x_a:
+                return "a tracked POSE has finite positions"
+            if not -180.0 <= heading <= 180.0:
+                return "POSE.heading_deg is outside [-180, 180]"
+            return None
+        if status == lost:
+            for x in floats:
+                if x == x:
+                    return "a LOST POSE has every float NaN"
+            return None
+        return "POSE.status is not a PoseStatus"
+
+    return check
+
+
+def _make_profile_check() -> Callable[[tuple[Any, ...]], str | None]:
+    i_mask = _index(Profile, "valid_mask")
+    idx = [_index(Profile, name) for name in _PROFILE_BITS]
+    bits = [int(bit) for bit in _PROFILE_BITS.values()]
+    i0, i1 = idx[0], idx[-1] + 1
+    if idx != list(range(i0, i1)) or bits != [1 << k for k in range(len(bits))]:
+        raise AssertionError("PROFILE fields moved: update _make_profile_check")
+    inf, ninf = math.inf, -math.inf
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        mask = v[i_mask]
+        if mask & ~_PROFILE_ALL_BITS:
+            return "PROFILE.valid_mask has bits that are not ProfileValid"
+        h = v[i0:i1]
+        if inf in h or ninf in h:
+            return "PROFILE heights are finite or NaN"
+        a, b, c, d, e, f, g = h
+        unknown = ((a != a) | (b != b) << 1 | (c != c) << 2 | (d != d) << 3 | (e != e) << 4
+                   | (f != f) << 5 | (g != g) << 6)
+        if unknown != _PROFILE_ALL_BITS & ~mask:
+            return "PROFILE.valid_mask disagrees with which heights are NaN (unknown)"
+        return None
+
+    return check
+
+
+def _make_enum_check(
+    cls: type[Message], name: str, values: frozenset[int], what: str
+) -> Callable[[tuple[Any, ...]], str | None]:
+    i = _index(cls, name)
+    reason = f"{cls.NAME}.{name} is not a {what}"
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        return None if v[i] in values else reason
+
+    return check
+
+
+def _make_nack_check() -> Callable[[tuple[Any, ...]], str | None]:
+    i_id, i_reason = _index(Nack, "refused_msg_id"), _index(Nack, "reason")
+    known_ids = frozenset(MESSAGES)
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        if v[i_id] not in known_ids:
+            return "NACK.refused_msg_id is not a message id"
+        if v[i_reason] not in _NACK_REASON_VALUES:
+            return "NACK.reason is not a NackReason"
+        return None
+
+    return check
+
+
+Heartbeat._CHECK = staticmethod(_make_heartbeat_check())  # type: ignore[assignment]
+Pose._CHECK = staticmethod(_make_pose_check())  # type: ignore[assignment]
+Profile._CHECK = staticmethod(_make_profile_check())  # type: ignore[assignment]
+StepDone._CHECK = staticmethod(  # type: ignore[assignment]
+    _make_enum_check(StepDone, "status", _STEP_STATUS_VALUES, "StepStatus"))
+ScanCtrl._CHECK = staticmethod(  # type: ignore[assignment]
+    _make_enum_check(ScanCtrl, "command", _SCAN_COMMAND_VALUES, "ScanCommand"))
+Nack._CHECK = staticmethod(_make_nack_check())  # type: ignore[assignment]
+# STEP_REQ: every value is possible (PC1 checks the sequence of frame indices and its range).
+
+
+def field_error(msg: Message) -> str | None:
+    """Why ``msg``'s field values are impossible for this protocol version, or None if valid.
+
+    The same rules reject received frames in a validating :class:`Decoder`; a sender should
+    check with this before sending (the link does).
+    """
+    check = type(msg)._CHECK
+    return None if check is None else check(msg._GET(msg))
+
+
 # Message class (or None) for each possible first body byte: the decoder's id lookup.
 _MESSAGES_BY_BYTE: tuple[type[Message] | None, ...] = tuple(MESSAGES.get(i) for i in range(256))
 
@@ -776,14 +937,17 @@ class Frame(NamedTuple):
 _tuple_new = tuple.__new__
 
 
-def decode(frame: bytes | bytearray) -> Frame:
-    """Decode exactly one wire frame (delimiters optional). Raises a :class:`ProtocolError`."""
+def decode(frame: bytes | bytearray, *, validate: bool = False) -> Frame:
+    """Decode exactly one wire frame (delimiters optional). Raises a :class:`ProtocolError`.
+
+    With ``validate``, a frame whose fields are impossible raises :class:`FieldError`.
+    """
     chunk = bytes(frame).strip(b"\x00")
     if b"\x00" in chunk:
         raise CobsError("0x00 inside a frame")
     if not chunk:
         raise LengthError("empty frame")
-    dec = Decoder()
+    dec = Decoder(validate=validate)
     dec._discarding = False
     out = dec.feed_frames(chunk + b"\x00")
     if out:
@@ -795,6 +959,12 @@ def decode(frame: bytes | bytearray) -> Frame:
         raise UnknownIdError("unknown message id")
     if st.crc_errors:
         raise CrcError("CRC mismatch (corrupted, or the peer uses another message layout)")
+    if st.invalid_fields:
+        body = cobs_decode(chunk)
+        cls = MESSAGES[body[0]]
+        check = cls._CHECK
+        reason = check(cls._PAYLOAD.unpack_from(body, HEADER_SIZE)) if check else None
+        raise FieldError(reason or "impossible field values")
     raise LengthError("wrong frame length for the message id")
 
 
@@ -814,11 +984,13 @@ class DecoderStats:
     seq_gaps: int = 0  #: missing sequence numbers (per message id; a gap of k adds k)
     seq_resets: int = 0  #: repeated or backwards sequence numbers (e.g. peer restarted)
     bytes_discarded: int = 0  #: bytes of rejected frames and of garbage before the first 0x00
+    invalid_fields: int = 0  #: CRC matched but the fields are impossible (validating decoder)
 
     @property
     def frame_errors(self) -> int:
-        """All rejected frames: crc + length + unknown id + COBS errors."""
-        return self.crc_errors + self.length_errors + self.unknown_ids + self.cobs_errors
+        """All rejected frames: crc + length + unknown id + COBS + invalid-field errors."""
+        return (self.crc_errors + self.length_errors + self.unknown_ids + self.cobs_errors
+                + self.invalid_fields)
 
 
 class Decoder:
@@ -828,12 +1000,17 @@ class Decoder:
     garbage the decoder resynchronises at the next 0x00. At most ``max_frame_size`` bytes
     (default :data:`MAX_ENCODED_SIZE`) of an unfinished frame are kept: a longer run without a
     0x00 is counted once as a length error and discarded up to the next 0x00.
+
+    With ``validate``, a frame that passes the CRC but whose field values are impossible
+    (:func:`field_error`) is rejected too and counted in ``invalid_fields``; its sequence number
+    is ignored. Without it (the default) unknown enum values are delivered as plain ints.
     """
 
-    def __init__(self, max_frame_size: int = MAX_ENCODED_SIZE) -> None:
+    def __init__(self, max_frame_size: int = MAX_ENCODED_SIZE, *, validate: bool = False) -> None:
         if max_frame_size < MAX_ENCODED_SIZE:
             raise ValueError(f"max_frame_size must be >= {MAX_ENCODED_SIZE}")
         self._max = max_frame_size
+        self.validate = validate
         self.reset()
 
     def reset(self) -> None:
@@ -842,13 +1019,13 @@ class Decoder:
         self._discarding = True  # until the first 0x00
         self._last_seq: dict[int, int] = {}
         self._ok = self._crc = self._length = self._unknown = self._cobs = 0
-        self._gaps = self._resets = self._discarded = 0
+        self._gaps = self._resets = self._discarded = self._invalid = 0
 
     def stats(self) -> DecoderStats:
         """Frozen snapshot of the counters."""
         return DecoderStats(
             self._ok, self._crc, self._length, self._unknown, self._cobs,
-            self._gaps, self._resets, self._discarded,
+            self._gaps, self._resets, self._discarded, self._invalid,
         )
 
     def last_seq(self, msg_cls: type[Message]) -> int | None:
@@ -930,6 +1107,13 @@ class Decoder:
             self._crc += 1
             self._discarded += n
             return
+        values = cls._PAYLOAD.unpack_from(body, HEADER_SIZE)
+        if self.validate:
+            check = cls._CHECK
+            if check is not None and check(values) is not None:
+                self._invalid += 1
+                self._discarded += n
+                return
         self._ok += 1
         seq = body[1] | (body[2] << 8)
         mid = body[0]
@@ -942,7 +1126,7 @@ class Decoder:
                 else:
                     self._resets += 1
         self._last_seq[mid] = seq
-        msg = cls._from_values(cls._PAYLOAD.unpack_from(body, HEADER_SIZE))
+        msg = cls._from_values(values)
         out.append(_tuple_new(Frame, (msg, seq)))  # = Frame(msg, seq), faster
 
 

@@ -24,11 +24,11 @@ CLASSES = [p.MESSAGES[k] for k in sorted(p.MESSAGES)]
 
 
 def _load_fuzz():
-    """benchmarks/protocol_fuzz.py (its message generator, corruptor and fuzz loop)."""
-    path = ROOT / "benchmarks" / "protocol_fuzz.py"
-    spec = importlib.util.spec_from_file_location("protocol_fuzz", path)
+    """benchmarks/bench_protocol.py (its message generator, corruptors and fuzz loop)."""
+    path = ROOT / "benchmarks" / "bench_protocol.py"
+    spec = importlib.util.spec_from_file_location("bench_protocol", path)
     mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("protocol_fuzz", mod)
+    sys.modules.setdefault("bench_protocol", mod)
     spec.loader.exec_module(mod)
     return mod
 
@@ -620,3 +620,134 @@ def test_c_encodes_step_done(c_prog):
         (line,) = _c(c_prog, "encode_step_done", *map(str, (seq, scan, idx, status, pos)))
         assert line == p.encode(p.StepDone(scan, idx, status, pos), seq).hex()
         assert p.decode(bytes.fromhex(line)) == (p.StepDone(scan, idx, status, pos), seq)
+
+
+# --------------------------------------------------------------------------------------------
+# Field validation (Decoder(validate=True), field_error) and the CRC's guarantees
+# --------------------------------------------------------------------------------------------
+
+_finite = st.floats(-1e6, 1e6, width=32)
+
+
+def _valid_pose() -> st.SearchStrategy[p.Message]:
+    ints = (st.integers(0, 2**64 - 1), st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1))
+    tracked = st.builds(
+        p.Pose, *ints, _finite, _finite, _finite, _finite, st.floats(-180, 180, width=32),
+        _finite | st.just(math.nan), _finite,
+        st.sampled_from([p.PoseStatus.TRACKED, p.PoseStatus.REACQUIRED]))
+    return tracked | st.builds(p.Pose.lost, *ints)
+
+
+def _valid_profile() -> st.SearchStrategy[p.Message]:
+    names = ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm")
+    return st.builds(
+        lambda f, t, hs: p.Profile.from_heights(f, t, **dict(zip(names, hs, strict=True))),
+        st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1),
+        st.tuples(*[_finite | st.none() for _ in names]))
+
+
+u16, u32, i32 = st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1), st.integers(-(2**31), 2**31 - 1)
+valid_message = st.one_of(
+    st.builds(p.Heartbeat, st.just(1), st.just(p.Node.PC1), st.sampled_from(list(p.RigState)),
+              u32, u32, u32, u32, i32, st.integers(-1, 0xFFFF)),
+    st.builds(p.Heartbeat, st.just(1), st.just(p.Node.PC2), st.sampled_from(list(p.RigState)),
+              u32, u32, u32, u32),
+    _valid_pose(), _valid_profile(), st.builds(p.StepReq, u16, u16, i32),
+    st.builds(p.StepDone, u16, u16, st.sampled_from(list(p.StepStatus)), i32),
+    st.builds(p.ScanCtrl, u16, st.sampled_from(list(p.ScanCommand))),
+    st.builds(p.Nack, st.sampled_from(sorted(p.MESSAGES)), u16,
+              st.sampled_from(list(p.NackReason))),
+)
+
+
+@settings(max_examples=300)
+@given(valid_message, seqs)
+def test_valid_messages_pass_validation(msg, seq):
+    assert p.field_error(msg) is None
+    assert same(p.decode(p.encode(msg, seq), validate=True).msg, msg)
+
+
+@settings(max_examples=300)
+@given(any_message, seqs)
+def test_validating_decoder_rejects_exactly_what_field_error_rejects(msg, seq):
+    frame = p.encode(msg, seq)
+    d = p.Decoder(validate=True)
+    got = d.feed_frames(b"\x00" + frame)
+    s = d.stats()
+    if p.field_error(msg) is None:
+        assert len(got) == 1 and same(got[0].msg, msg) and s.invalid_fields == 0
+    else:
+        assert got == [] and s.invalid_fields == 1 and s.frames_ok == 0
+        assert s.frame_errors == 1 and s.bytes_discarded == len(frame) - 2
+        assert d.last_seq(type(msg)) is None  # an impossible frame's seq is not trusted
+        with pytest.raises(p.FieldError):
+            p.decode(frame, validate=True)
+        assert len(p.Decoder().feed(b"\x00" + frame)) == 1  # the plain decoder delivers it
+
+
+@pytest.mark.parametrize(("msg", "reason"), [
+    (p.Heartbeat(1, 3, 0, 0, 0, 0, 0), "sender"),
+    (p.Heartbeat(1, 1, 4, 0, 0, 0, 0), "state"),
+    (p.Heartbeat(1, 1, 0, 0, 0, 0, 0, 5, -2), "last_scan_frame"),
+    (p.Heartbeat(1, 2, 0, 0, 0, 0, 0, 5, -1), "PC2 HEARTBEAT"),
+    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 3), "status"),
+    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, 6, 7, p.PoseStatus.LOST), "LOST POSE"),
+    (p.Pose(0, 0, 0, math.nan, 2, 3, 4, 5, 6, 7, 0), "finite positions"),
+    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, math.inf, 7, 0), "infinite"),
+    (p.Pose(0, 0, 0, 1, 2, 3, 4, 180.5, 6, 7, 1), "heading"),
+    (p.Profile(0, 0, *([1.0] * 7), 0x80 | 0x7F), "valid_mask"),
+    (p.Profile(0, 0, *([1.0] * 7), 0x7E), "disagrees"),
+    (p.Profile(0, 0, math.inf, *([1.0] * 6), 0x7F), "finite or NaN"),
+    (p.StepDone(0, 0, 4, 0), "StepStatus"),
+    (p.ScanCtrl(0, 0), "ScanCommand"),
+    (p.Nack(0x55, 0, 1), "refused_msg_id"),
+    (p.Nack(4, 0, 0), "NackReason"),
+])
+def test_field_error_rules(msg, reason):
+    assert reason in p.field_error(msg)
+    d = p.Decoder(validate=True)
+    assert d.feed(b"\x00" + p.encode(msg, 0)) == [] and d.stats().invalid_fields == 1
+    assert p.field_error(p.Pose(0, 0, 0, 1, 2, 3, 4, 5, math.nan, 7, 0)) is None  # v_b unknown
+
+
+def _reframe(body: bytes) -> bytes:
+    return b"\x00" + p.cobs_encode(body) + b"\x00"
+
+
+def _flip(body: bytes, bits: list[int]) -> bytes:
+    x = int.from_bytes(body, "little")
+    for b in bits:
+        x ^= 1 << b
+    return x.to_bytes(len(body), "little")
+
+
+@settings(max_examples=400)
+@given(valid_message, seqs, st.data())
+def test_body_errors_the_crc_always_detects(msg, seq, data):
+    """1-3 flipped bits or one burst of <= 16 bits anywhere in msg_id..crc16: never accepted."""
+    body = p.cobs_decode(p.encode(msg, seq)[1:-1])
+    n = 8 * len(body)
+    if data.draw(st.booleans()):
+        bits = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=3, unique=True))
+    else:
+        length = data.draw(st.integers(1, 16))
+        start = data.draw(st.integers(0, n - length))
+        inner = data.draw(st.lists(st.integers(start + 1, start + max(1, length - 2)),
+                                   max_size=14, unique=True)) if length > 2 else []
+        bits = sorted({start, start + length - 1, *inner})
+    for validate in (False, True):
+        d = synced()
+        d.validate = validate
+        assert d.feed(_reframe(_flip(body, bits))) == [], (body.hex(), bits)
+        assert d.stats().frames_ok == 0
+
+
+@settings(max_examples=200)
+@given(st.binary(max_size=600), st.booleans())
+def test_arbitrary_bytes_never_crash(data, validate):
+    d = p.Decoder(validate=validate)
+    got = d.feed_frames(data) + d.feed_frames(b"\x00")
+    s = d.stats()
+    assert s.frames_ok == len(got)
+    assert all(validate is False or p.field_error(f.msg) is None for f in got)
+    assert s.frames_ok + s.frame_errors <= data.count(0) + 1

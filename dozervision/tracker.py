@@ -1,0 +1,263 @@
+"""Robot pose from the two targets, frame by frame, with the adaptive region of interest (A.2.2).
+
+A pure step function: ``track_frame(model, state, grey, t_s, frame) -> (result, new_state)``.
+:class:`TrackerModel` holds what is fixed for a run (camera, target geometry, limits);
+:class:`TrackerState` what one frame hands to the next (the ROI, the last pose). The live loop
+(:mod:`dozervision.commands.track`) is a thin shell around it.
+
+ROI policy: the whole frame is searched until both targets are found; then a window centred on
+the midpoint of the two targets, of half-size half their separation plus the large target's
+radius plus a motion margin, follows them every frame. A frame in which they are not found
+doubles the window about its centre, step by step, back to the full frame. Every frame gets
+exactly one result: ``tracked`` (found in the window that followed them), ``reacquired`` (found
+by a larger search after a lost frame, or first found), or ``lost`` (no pose; never a stale one).
+
+World frame and units: see README "Coordinate frames": mm, heading in degrees from +X towards +Y.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dozervision.camera import CameraModel
+from dozervision.config import RigConfig
+from dozervision.targets import (
+    Blob,
+    Finder,
+    PlaneMapper,
+    TargetFit,
+    TargetGeometry,
+    detect_blobs,
+    find_blobs,
+    refine_targets,
+)
+
+__all__ = [
+    "FrameResult",
+    "Pose",
+    "TrackerModel",
+    "TrackerState",
+    "track_frame",
+]
+
+TRACKED, REACQUIRED, LOST = "tracked", "reacquired", "lost"
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The robot's pose from one frame (world frame, mm; heading in deg; v_b in mm/s).
+
+    ``x_c_mm, y_c_mm``: the large target (robot centre); ``x_b_mm, y_b_mm``: the small one (blade
+    edge); ``heading_deg`` = atan2(y_b - y_c, x_b - x_c) (A.17); ``v_b_mm_s`` the backward
+    difference of x_b over the previous frame's timestamp (NaN when the previous frame had no
+    pose); ``x_a_mm`` = x_b + delta_a cos(heading), where h_a is taken.
+    """
+
+    t_s: float
+    frame: int
+    x_c_mm: float
+    y_c_mm: float
+    x_b_mm: float
+    y_b_mm: float
+    heading_deg: float
+    v_b_mm_s: float
+    x_a_mm: float
+    large: TargetFit
+    small: TargetFit
+
+    @property
+    def separation_mm(self) -> float:
+        return math.hypot(self.x_b_mm - self.x_c_mm, self.y_b_mm - self.y_c_mm)
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What the tracker made of one frame. ``roi`` = (u0, v0, u1, v1) px, the region searched."""
+
+    t_s: float
+    frame: int
+    status: str
+    pose: Pose | None
+    roi: tuple[int, int, int, int]
+    candidates: tuple[Blob, ...] = ()
+    fits: tuple[TargetFit, ...] = ()
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """Carried from frame to frame: the next search region (None: full frame) and last pose."""
+
+    roi: tuple[int, int, int, int] | None = None
+    last_pose: Pose | None = None  # the previous frame's pose, None if it was lost
+    lost_frames: int = 0
+
+
+@dataclass(frozen=True)
+class TrackerModel:
+    """Everything fixed for a tracking run.
+
+    ``fixed_level``: the rig config's fixed threshold (None: automatic local levels).
+    ``margin_px``: motion margin added around the targets for the next frame's window.
+    """
+
+    camera: CameraModel
+    finder: Finder
+    centre_to_blade_mm: float
+    pair_tolerance_mm: float
+    delta_a_mm: float
+    fixed_level: float | None
+    margin_px: float
+
+    @classmethod
+    def from_rig(cls, camera: CameraModel, rig: RigConfig) -> TrackerModel:
+        """Build from a calibrated camera (with floor pose) and the rig configuration."""
+        t = rig.targets
+        mapper = PlaneMapper(camera, t.height_mm)
+        geometry = TargetGeometry(
+            large_diameter_mm=t.large_diameter_mm,
+            small_diameter_mm=t.small_diameter_mm,
+            height_mm=t.height_mm,
+            height_variation_mm=t.height_variation_mm,
+            # a target 30 mm lower than nominal looks 1.4 % smaller at 2.2 m: keep the margin
+            radius_tolerance=0.03 + t.height_variation_mm / max(
+                float(camera.centre_world_mm[2]) - t.height_mm, 1.0),
+        )
+        thr = rig.tracking_camera.threshold
+        res_min = float(mapper.mm_per_px.min())
+        # the robot moves at most max_speed; allow three frame periods of it, and 4 px
+        margin = 4.0 + 3.0 * rig.robot.max_speed_mm_per_s * rig.tracking_camera.frame_period_s / (
+            res_min)
+        return cls(
+            camera=camera, finder=Finder.create(mapper, geometry),
+            centre_to_blade_mm=t.centre_to_blade_mm,
+            pair_tolerance_mm=t.centre_to_blade_tolerance_mm,
+            delta_a_mm=rig.robot.delta_a_mm,
+            fixed_level=None if thr == "auto" else float(thr),
+            margin_px=margin,
+        )
+
+    @property
+    def full_frame(self) -> tuple[int, int, int, int]:
+        w, h = self.camera.image_size
+        return (0, 0, w, h)
+
+
+def track_frame(
+    model: TrackerModel, state: TrackerState, grey: np.ndarray, t_s: float, frame: int
+) -> tuple[FrameResult, TrackerState]:
+    """Find the robot in one grey frame (uint8, the calibrated size).
+
+    Returns the frame's result and the state for the next frame. Pure: no I/O, no globals.
+    """
+    roi = state.roi or model.full_frame
+    pair = None
+    blobs: list[Blob] = []
+    fits: list[TargetFit] = []
+    if state.roi is not None and state.last_pose is not None:
+        # fast path: each target near where it was, at the mid-level it showed (WhyCon)
+        blobs = _blobs_near(model, grey, state.last_pose)
+        fits = [f for f in refine_targets(grey, (0, 0), blobs, model.finder) if f]
+        pair = _best_pair(model, fits, state.last_pose)
+    if pair is None:
+        u0, v0, u1, v1 = roi
+        region = grey[v0:v1, u0:u1]
+        blobs = find_blobs(region, (u0, v0), model.finder, model.fixed_level)
+        fits = [f for f in refine_targets(region, (u0, v0), blobs, model.finder) if f]
+        pair = _best_pair(model, fits, state.last_pose)
+    if pair is None:
+        nxt = TrackerState(_grow(model, state.roi), None, state.lost_frames + 1)
+        return FrameResult(t_s, frame, LOST, None, roi, tuple(blobs), tuple(fits)), nxt
+    large, small = pair
+    pose = _pose(model, large, small, t_s, frame, state.last_pose)
+    followed = state.roi is not None and state.last_pose is not None
+    status = TRACKED if followed else REACQUIRED
+    nxt = TrackerState(_window(model, large, small), pose, 0)
+    return FrameResult(t_s, frame, status, pose, roi, tuple(blobs), tuple(fits)), nxt
+
+
+def _blobs_near(model: TrackerModel, grey: np.ndarray, last: Pose) -> list[Blob]:
+    """Blobs in a window about each target's last image position, at its last mid-level."""
+    h, w = grey.shape
+    blobs: list[Blob] = []
+    for t in (last.large, last.small):
+        half = 0.5 * t.ellipse.major_px + model.margin_px
+        u, v = t.centre_px
+        u0, v0 = max(int(u - half), 0), max(int(v - half), 0)
+        u1, v1 = min(int(u + half) + 2, w), min(int(v + half) + 2, h)
+        level = model.fixed_level
+        if level is None:
+            level = 0.5 * (t.level_in + t.level_out)
+        found = detect_blobs(grey[v0:v1, u0:u1], (u0, v0), model.finder, level)
+        blobs.extend(b for b in found if b.kind == t.kind)
+    return blobs
+
+
+def _best_pair(
+    model: TrackerModel, fits: list[TargetFit], last: Pose | None
+) -> tuple[TargetFit, TargetFit] | None:
+    """The (large, small) pair whose world distance is the centre-to-blade distance.
+
+    Among pairs within the tolerance, the one nearest the last pose if there is one, else the
+    one whose distance matches best.
+    """
+    best, best_score = None, math.inf
+    for lg in (f for f in fits if f.kind == "large"):
+        for sm in (f for f in fits if f.kind == "small"):
+            d = math.hypot(sm.centre_mm[0] - lg.centre_mm[0], sm.centre_mm[1] - lg.centre_mm[1])
+            err = abs(d - model.centre_to_blade_mm)
+            if err > model.pair_tolerance_mm:
+                continue
+            score = err
+            if last is not None:
+                score += math.hypot(lg.centre_mm[0] - last.x_c_mm, lg.centre_mm[1] - last.y_c_mm)
+            if score < best_score:
+                best, best_score = (lg, sm), score
+    return best
+
+
+def _pose(
+    model: TrackerModel, large: TargetFit, small: TargetFit, t_s: float, frame: int,
+    last: Pose | None,
+) -> Pose:
+    x_c, y_c = large.centre_mm[0], large.centre_mm[1]
+    x_b, y_b = small.centre_mm[0], small.centre_mm[1]
+    heading = math.atan2(y_b - y_c, x_b - x_c)  # A.17
+    v_b = math.nan
+    if last is not None and t_s > last.t_s:
+        v_b = (x_b - last.x_b_mm) / (t_s - last.t_s)  # backward difference of x_b
+    x_a = x_b + model.delta_a_mm * math.cos(heading)
+    return Pose(t_s, frame, x_c, y_c, x_b, y_b, math.degrees(heading), v_b, x_a, large, small)
+
+
+def _window(model: TrackerModel, large: TargetFit, small: TargetFit) -> tuple[int, int, int, int]:
+    """Next frame's search window: about the targets' midpoint, their separation plus margins."""
+    lu, lv = large.centre_px
+    su, sv = small.centre_px
+    r = 0.5 * large.ellipse.major_px + model.margin_px
+    hu = 0.5 * abs(su - lu) + r
+    hv = 0.5 * abs(sv - lv) + r
+    return _clip_roi(model, 0.5 * (lu + su), 0.5 * (lv + sv), hu, hv)
+
+
+def _grow(model: TrackerModel, roi: tuple[int, int, int, int] | None):
+    """Double the window about its centre; the full frame (None) once it covers it."""
+    if roi is None:
+        return None
+    u0, v0, u1, v1 = roi
+    w, h = model.camera.image_size
+    if u1 - u0 >= w and v1 - v0 >= h:
+        return None
+    grown = _clip_roi(model, 0.5 * (u0 + u1), 0.5 * (v0 + v1), u1 - u0, v1 - v0)
+    if grown == model.full_frame:
+        return None
+    return grown
+
+
+def _clip_roi(model: TrackerModel, cu: float, cv: float, hu: float, hv: float):
+    w, h = model.camera.image_size
+    u0, u1 = int(math.floor(cu - hu)), int(math.ceil(cu + hu))
+    v0, v1 = int(math.floor(cv - hv)), int(math.ceil(cv + hv))
+    return (max(u0, 0), max(v0, 0), min(u1, w), min(v1, h))

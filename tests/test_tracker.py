@@ -1,0 +1,295 @@
+"""The tracker against the synthetic rig's ground truth (rendered scenes, known geometry)."""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import pytest
+from conftest import REPO
+
+from dozervision.camera_io import load_camera
+from dozervision.config import default_rig
+from dozervision.synth.datasets import camera_from_json
+from dozervision.synth.rigs import tracking_camera
+from dozervision.targets import Finder, PlaneMapper, TargetGeometry, find_blobs, refine_targets
+from dozervision.tracker import LOST, REACQUIRED, TRACKED, TrackerModel, TrackerState, track_frame
+
+
+@lru_cache(maxsize=8)
+def tracked(name: str, camera_file: str | None = None):
+    """Track a whole cached synthetic sequence: (results, truth).
+
+    With the true camera, or with ``camera_file`` (a calibration of it).
+    """
+    from dozervision.synth.tracking import read_truth, tracking_set
+
+    d = tracking_set(name)
+    meta = json.loads((d / "truth.json").read_text())
+    camera = camera_from_json(meta["camera"]) if camera_file is None else load_camera(camera_file)
+    model = TrackerModel.from_rig(camera, default_rig())
+    truth = read_truth(d)
+    state = TrackerState()
+    results = []
+    for fname, st in zip(meta["files"], truth, strict=True):
+        grey = cv2.imread(str(d / fname), cv2.IMREAD_GRAYSCALE)
+        res, state = track_frame(model, state, grey, st.t_s, st.frame)
+        results.append(res)
+    return results, truth
+
+
+def errors(results, truth):
+    px, mm, hd = [], [], []
+    for r, t in zip(results, truth, strict=True):
+        if r.pose is None:
+            continue
+        p = r.pose
+        px += [math.dist(p.large.centre_px, t.large_px), math.dist(p.small.centre_px, t.small_px)]
+        mm += [math.hypot(p.x_c_mm - t.x_c_mm, p.y_c_mm - t.y_c_mm),
+               math.hypot(p.x_b_mm - t.x_b_mm, p.y_b_mm - t.y_b_mm)]
+        hd.append(abs((p.heading_deg - t.heading_deg + 180.0) % 360.0 - 180.0))
+    return np.array(px), np.array(mm), np.array(hd)
+
+
+def visible(t) -> bool:
+    return t.large_visible and t.small_visible
+
+
+# --- accuracy ------------------------------------------------------------------------------------
+def test_path_accuracy_meets_the_figures():
+    results, truth = tracked("path")
+    px, mm, hd = errors(results, truth)
+    assert len(px) >= 2 * 0.99 * sum(visible(t) for t in truth)
+    assert np.median(px) <= 0.04, np.median(px)
+    assert np.percentile(px, 95) <= 0.12, np.percentile(px, 95)
+    assert np.median(mm) <= 0.2, np.median(mm)
+    assert np.median(hd) <= 0.05, np.median(hd)
+
+
+def test_every_visible_frame_of_the_path_is_tracked_in_the_roi():
+    results, truth = tracked("path")
+    statuses = [r.status for r in results]
+    assert statuses[0] == REACQUIRED
+    assert all(s == TRACKED for s in statuses[1:]), {s: statuses.count(s) for s in set(statuses)}
+    # the ROI followed the robot: much smaller than the frame, and it contains both targets
+    for r in results[1:]:
+        u0, v0, u1, v1 = r.roi
+        assert (u1 - u0) * (v1 - v0) < 0.15 * 640 * 480
+        for t in (r.pose.large, r.pose.small):
+            assert u0 <= t.centre_px[0] < u1 and v0 <= t.centre_px[1] < v1
+
+
+def test_distractors_and_occlusion_never_give_a_false_pose():
+    results, truth = tracked("distractors")
+    _, mm, _ = errors(results, truth)
+    assert mm.max() < 1.0, mm.max()  # every pose reported is right (no pebble, ring or disc)
+    for r, t in zip(results, truth, strict=True):
+        if t.occluded == "full" or not (t.large_visible or t.small_visible):
+            assert r.pose is None, (r.frame, t.occluded)
+        if visible(t) and t.occluded == "":
+            assert r.pose is not None, r.frame  # clutter never costs a visible frame
+    # pose back on the first frame after the occlusion ends
+    occ = [k for k, t in enumerate(truth) if t.occluded]
+    assert occ, "the scenario has an occlusion"
+    first_clear = max(occ) + 1
+    assert results[first_clear].status == REACQUIRED
+    assert all(results[k].status == LOST for k in occ if truth[k].occluded == "full")
+
+
+def test_leaving_and_re_entering_the_view():
+    results, truth = tracked("leave")
+    _, mm, _ = errors(results, truth)
+    assert mm.max() < 1.0
+    out = [k for k, t in enumerate(truth) if not (t.large_visible or t.small_visible)]
+    assert out, "the robot leaves the image"
+    assert all(results[k].status == LOST for k in out)
+    # back on the first frame both targets are in view with room for their edge profiles
+    # (3 px beyond the rim); a target cut by the image border is not measured
+    def clear(t) -> bool:
+        return visible(t) and all(
+            min(u, v, 639 - u, 479 - v) > r_px + 4
+            for (u, v), r_px in ((t.large_px, 40 / 2.9), (t.small_px, 25 / 2.9)))
+
+    back = next(k for k in range(max(out), len(truth)) if clear(truth[k]))
+    assert results[back].pose is not None
+    assert results[back].status == REACQUIRED
+    assert all(results[k].pose is not None for k in range(back, len(truth)) if clear(truth[k]))
+    # a lost run ends with exactly one reacquired frame, then tracked frames
+    for k in range(1, len(results)):
+        if results[k].pose is not None and results[k - 1].pose is None:
+            assert results[k].status == REACQUIRED
+
+
+@pytest.mark.parametrize("camera_file", [None, str(REPO / "calib" / "tracking_camera.yaml")],
+                         ids=["true-camera", "calibrated-camera"])
+def test_table_a3_moves_displacement_error_without_sign(camera_file):
+    # the calibrated camera is calib/tracking_camera.yaml: `make demo`'s calibration of the
+    # synthetic rig from its chessboard views, so this is calibration + tracking end to end
+    results, truth = tracked("moves", camera_file)
+    # group the still frames by their label; each pose is held for several frames
+    by_label: dict[str, list] = {}
+    for r, t in zip(results, truth, strict=True):
+        if r.pose is not None and t.label:
+            by_label.setdefault(t.label, []).append((r.pose, t))
+    names = sorted({lbl[:-1] for lbl in by_label if f"{lbl[:-1]}a" in by_label
+                    and f"{lbl[:-1]}b" in by_label})
+    assert len(names) >= 10, sorted(by_label)
+    rel = []
+    for n in names:
+        p0, t0 = zip(*by_label[f"{n}a"], strict=True)
+        p1, t1 = zip(*by_label[f"{n}b"], strict=True)
+        meas = math.hypot(np.mean([p.x_c_mm for p in p1]) - np.mean([p.x_c_mm for p in p0]),
+                          np.mean([p.y_c_mm for p in p1]) - np.mean([p.y_c_mm for p in p0]))
+        true = math.hypot(t1[0].x_c_mm - t0[0].x_c_mm, t1[0].y_c_mm - t0[0].y_c_mm)
+        assert 350 <= true <= 1450  # Table A.3 spans 0.36-1.4 m
+        rel.append((meas - true) / true * 100)
+    rel = np.array(rel)
+    print("displacement errors %", np.round(rel, 4))
+    assert np.abs(rel).max() <= 0.1, rel
+    # no systematic sign: the thesis's system read 2.3 % long on every move
+    assert abs(rel.mean()) <= 0.5 * np.abs(rel).max() + 1e-3, rel
+
+
+# --- the parts -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def finder():
+    cam = tracking_camera()
+    return Finder.create(PlaneMapper(cam, 190.0), TargetGeometry(80.0, 50.0, 190.0))
+
+
+def test_plane_table_agrees_with_the_exact_mapping(finder):
+    cam = finder.mapper.camera
+    rng = np.random.default_rng(3)
+    uv = rng.uniform([0, 0], [639, 479], size=(500, 2))
+    exact = cam.pixel_to_world(uv, 190.0)[:, :2]
+    fast = finder.mapper.to_plane(uv)
+    mm_px = finder.mapper.resolution_mm_per_px(320, 240)
+    assert np.abs(fast - exact).max() / mm_px < 1e-3
+    back = finder.mapper.to_pixel(fast)
+    assert np.abs(back - uv).max() < 2e-3
+
+
+def disc_image(cam, discs, size=(640, 480), background=40.0, s=4):
+    """Anti-aliased bright discs on the plane Z=190 (supersampled), with mild noise."""
+    w, h = size
+    u = (np.arange(w * s) + 0.5) / s - 0.5
+    v = (np.arange(h * s) + 0.5) / s - 0.5
+    uu, vv = np.meshgrid(u, v)
+    xy = PlaneMapper(cam, 190.0).to_plane(np.stack([uu.ravel(), vv.ravel()], -1))
+    img = np.full(len(xy), background)
+    for x, y, r_out, r_in, grey in discs:
+        d = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
+        cov = np.clip(0.5 - (d - r_out) / 0.8, 0, 1)
+        if r_in:
+            cov *= np.clip(0.5 + (d - r_in) / 0.8, 0, 1)
+        img = img * (1 - cov) + grey * cov
+    img = img.reshape(h * s, w * s).reshape(h, s, w, s).mean(axis=(1, 3))
+    img = cv2.GaussianBlur(img, (0, 0), 0.6) + np.random.default_rng(0).normal(0, 2, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_a_ring_of_target_size_is_not_a_target(finder):
+    cam = finder.mapper.camera
+    img = disc_image(cam, [(400, -300, 40, 0, 220), (650, -300, 40, 27, 220)])
+    blobs = find_blobs(img, (0, 0), finder)
+    fits = [f for f in refine_targets(img, (0, 0), blobs, finder) if f]
+    assert len(fits) == 1
+    assert abs(fits[0].centre_mm[0] - 400) < 0.2 and fits[0].kind == "large"
+
+
+def test_a_half_hidden_target_is_rejected_not_biased(finder):
+    cam = finder.mapper.camera
+    img = disc_image(cam, [(400, -300, 40, 0, 220)])
+    u, v = cam.world_to_pixel(np.array([400.0, -300.0, 190.0]))
+    hidden = img.copy()
+    hidden[:, int(u) + 4:] = 35  # a dark board over the right third of the disc
+    ok = [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder) if f]
+    assert len(ok) == 1
+    cut = refine_targets(hidden, (0, 0), find_blobs(hidden, (0, 0), finder), finder)
+    assert all(f is None for f in cut)
+
+
+def test_wrong_size_discs_are_not_targets(finder):
+    cam = finder.mapper.camera
+    img = disc_image(cam, [(400, -300, 31, 0, 220), (700, -300, 18, 0, 220)])  # 62 and 36 mm
+    fits = refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder)
+    assert all(f is None for f in fits)
+
+
+def test_uneven_lighting_does_not_need_a_tuned_threshold(finder):
+    cam = finder.mapper.camera
+    img = disc_image(cam, [(300, -300, 40, 0, 220), (800, -300, 25, 0, 220)]).astype(float)
+    img *= np.linspace(0.45, 1.0, 640)[None, :]  # the left target at less than half the light
+    img = np.clip(img + 60 * np.linspace(1, 0, 640)[None, :], 0, 255).astype(np.uint8)
+    fits = [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder) if f]
+    assert sorted(f.kind for f in fits) == ["large", "small"]
+    for f in fits:
+        x_true = 300 if f.kind == "large" else 800
+        assert abs(f.centre_mm[0] - x_true) < 0.3 and abs(f.centre_mm[1] + 300) < 0.3
+
+
+def test_fixed_threshold_from_the_rig(finder):
+    cam = finder.mapper.camera
+    rig = default_rig()
+    import dataclasses
+
+    fixed = dataclasses.replace(rig, tracking_camera=dataclasses.replace(
+        rig.tracking_camera, threshold=130))
+    model = TrackerModel.from_rig(cam, fixed)
+    assert model.fixed_level == 130.0
+    img = disc_image(cam, [(400, -300, 40, 0, 220), (577, -300, 25, 0, 220)])
+    res, _ = track_frame(model, TrackerState(), img, 0.0, 0)
+    assert res.pose is not None
+    assert abs(res.pose.x_c_mm - 400) < 0.3 and abs(res.pose.x_b_mm - 577) < 0.3
+
+
+def two_targets(cam, x_c, y_c, heading_deg, sep=177.0):
+    h = math.radians(heading_deg)
+    return disc_image(cam, [(x_c, y_c, 40, 0, 220),
+                            (x_c + sep * math.cos(h), y_c + sep * math.sin(h), 25, 0, 220)])
+
+
+def test_pose_heading_velocity_and_x_a():
+    cam = tracking_camera()
+    model = TrackerModel.from_rig(cam, default_rig())
+    r0, s = track_frame(model, TrackerState(), two_targets(cam, 400, -300, 30.0), 1.0, 0)
+    r1, s = track_frame(model, s, two_targets(cam, 405, -300, 30.0), 1.0625, 1)
+    assert r0.status == REACQUIRED and r1.status == TRACKED
+    p0, p1 = r0.pose, r1.pose
+    assert math.isnan(p0.v_b_mm_s)  # no backward difference on the first found frame
+    assert abs(p1.heading_deg - 30.0) < 0.05  # A.17, degrees from +X towards +Y
+    assert p1.v_b_mm_s == pytest.approx((p1.x_b_mm - p0.x_b_mm) / 0.0625)
+    assert abs(p1.v_b_mm_s - 80.0) < 8.0
+    assert p1.x_a_mm == pytest.approx(p1.x_b_mm + 150.0 * math.cos(math.radians(p1.heading_deg)))
+    assert abs(p1.separation_mm - 177.0) < 0.3
+
+
+def test_a_pair_at_the_wrong_distance_is_no_robot():
+    cam = tracking_camera()
+    model = TrackerModel.from_rig(cam, default_rig())
+    res, st = track_frame(model, TrackerState(), two_targets(cam, 400, -300, 0.0, sep=230.0), 0, 0)
+    assert res.status == LOST and res.pose is None and len(res.fits) == 2
+
+
+def test_roi_follows_then_doubles_back_to_the_full_frame():
+    cam = tracking_camera()
+    model = TrackerModel.from_rig(cam, default_rig())
+    r0, s = track_frame(model, TrackerState(), two_targets(cam, 400, -300, 0.0), 0, 0)
+    assert r0.roi == (0, 0, 640, 480) and s.roi is not None
+    u0, v0, u1, v1 = s.roi
+    mid = np.mean([r0.pose.large.centre_px, r0.pose.small.centre_px], axis=0)
+    assert abs((u0 + u1) / 2 - mid[0]) <= 1 and abs((v0 + v1) / 2 - mid[1]) <= 1
+    blank = np.full((480, 640), 40, np.uint8)
+    areas = []
+    for k in range(1, 8):
+        r, s = track_frame(model, s, blank, k / 16, k)
+        assert r.status == LOST and r.pose is None
+        areas.append((r.roi[2] - r.roi[0]) * (r.roi[3] - r.roi[1]))
+        if s.roi is None:
+            break
+    assert s.roi is None, "the window grew back to the full frame"
+    assert all(b >= a for a, b in zip(areas, areas[1:], strict=False))
+    assert 2 <= len(areas) <= 5

@@ -1,0 +1,205 @@
+"""``dozervision track``: the live tracker, a thin loop around :func:`tracker.track_frame`."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dozervision.camera import CameraModel
+from dozervision.camera_io import load_camera
+from dozervision.config import load_rig
+from dozervision.errors import UserError
+from dozervision.tracker import (
+    LOST,
+    REACQUIRED,
+    TRACKED,
+    FrameResult,
+    TrackerModel,
+    TrackerState,
+    track_frame,
+)
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "track", help="track the robot's targets and log its pose every frame",
+        description="Track the robot's two targets with an adaptive ROI; one pose-log row per "
+                    "frame (tracked / reacquired / lost).",
+    )
+    p.add_argument("--source", required=True,
+                   help="camera index (0), video file, image glob or directory, or synth[:SCENE]")
+    p.add_argument("--camera", type=Path, default=None,
+                   help="tracking camera file with a floor pose (default: the rig config's "
+                        "tracking_camera.calibration)")
+    p.add_argument("--rig", type=Path, default=None, help="rig configuration (default: packaged)")
+    p.add_argument("--log", type=Path, default=None, help="pose log to write (CSV)")
+    p.add_argument("--preview", type=Path, default=None, metavar="DIR|FILE.mp4",
+                   help="draw ROI, ellipses and heading: PNGs into DIR, or a video file")
+    p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
+                   help="stop after N frames")
+    p.add_argument("--fps", type=float, default=None,
+                   help="frame rate for an image sequence (t_s = index / fps) or the synthetic rig")
+    p.add_argument("--timestamps", type=Path, default=None,
+                   help="CSV sidecar (file,t_s) with the capture times of an image sequence")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="synthetic rig: render as fast as possible instead of at --fps")
+    p.add_argument("--quiet", action="store_true", help="no summary on stdout")
+    p.set_defaults(func=run)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got '{text}'")
+    return v
+
+
+@dataclass
+class Summary:
+    """Counts and per-frame processing times (s) of a run; truth errors for the synthetic rig."""
+
+    frames: int = 0
+    counts: dict[str, int] = field(default_factory=lambda: {TRACKED: 0, REACQUIRED: 0, LOST: 0})
+    times_s: list[float] = field(default_factory=list)
+    read_errors: int = 0
+    wall_s: float = 0.0
+    centre_err_px: list[float] = field(default_factory=list)
+    world_err_mm: list[float] = field(default_factory=list)
+    false_poses: int = 0
+
+    def add(self, result: FrameResult, seconds: float) -> None:
+        self.frames += 1
+        self.counts[result.status] += 1
+        self.times_s.append(seconds)
+
+    def add_truth(self, result: FrameResult, truth: object) -> None:
+        """Compare with the synthetic rig's true state (a ``RobotState``)."""
+        p = result.pose
+        if p is None:
+            return
+        e_c = math.hypot(p.x_c_mm - truth.x_c_mm, p.y_c_mm - truth.y_c_mm)
+        e_b = math.hypot(p.x_b_mm - truth.x_b_mm, p.y_b_mm - truth.y_b_mm)
+        self.world_err_mm += [e_c, e_b]
+        self.centre_err_px += [math.dist(p.large.centre_px, truth.large_px),
+                               math.dist(p.small.centre_px, truth.small_px)]
+        if max(e_c, e_b) > FALSE_POSE_MM:
+            self.false_poses += 1
+
+    def lines(self) -> list[str]:
+        t = np.array(self.times_s or [math.nan]) * 1e3
+        fps = self.frames / self.wall_s if self.wall_s > 0 else math.nan
+        out = [
+            f"frames {self.frames}: tracked {self.counts[TRACKED]}, reacquired "
+            f"{self.counts[REACQUIRED]}, lost {self.counts[LOST]}"
+            + (f" ({self.read_errors} unreadable)" if self.read_errors else ""),
+            f"processing per frame: median {np.median(t):.2f} ms, 99th percentile "
+            f"{np.percentile(t, 99):.2f} ms; {fps:.1f} frames/s overall",
+        ]
+        if self.centre_err_px:
+            px, mm = np.array(self.centre_err_px), np.array(self.world_err_mm)
+            out.append(
+                f"against the synthetic truth: centre error median {np.median(px):.3f} px, "
+                f"95th percentile {np.percentile(px, 95):.3f} px; world error median "
+                f"{np.median(mm):.3f} mm; false poses {self.false_poses}")
+        return out
+
+
+FALSE_POSE_MM = 3.0  # a reported target this far from the truth counts as a false pose
+
+
+def load_tracking_camera(path: Path) -> CameraModel:
+    """The tracking camera; without a floor pose it cannot map pixels to the world."""
+    camera = load_camera(path)
+    if not camera.has_floor_pose:
+        raise UserError(
+            f"{path}: the camera file has no floor pose; run `dozervision calibrate-floor` "
+            f"with an image of the board lying on the floor first")
+    return camera
+
+
+def run(args: argparse.Namespace) -> int:
+    rig = load_rig(args.rig)
+    cam_path = args.camera or Path(rig.tracking_camera.calibration_path)
+    camera = load_tracking_camera(cam_path)
+    model = TrackerModel.from_rig(camera, rig)
+
+    from dozervision.sources import open_source
+
+    source = open_source(
+        args.source, fps=args.fps, default_fps=rig.tracking_camera.frame_rate_hz,
+        timestamps=args.timestamps, realtime=False if args.no_realtime else None,
+    )
+    log = preview = None
+    summary = Summary()
+    interrupted = False
+    try:
+        if args.log is not None:
+            from dozervision.poselog import PoseLogWriter
+
+            log = PoseLogWriter(args.log)
+        state = TrackerState()
+        start = time.perf_counter()
+        checked = False
+        for frame in source:
+            arrival = time.perf_counter()
+            grey = frame.image
+            if not checked:
+                h, w = grey.shape[:2]
+                camera.check_image_size(w, h, f"frame {frame.name}")
+                if args.preview is not None:
+                    from dozervision.preview import PreviewWriter
+
+                    fps = args.fps or rig.tracking_camera.frame_rate_hz
+                    preview = PreviewWriter(args.preview, fps, (w, h))
+                checked = True
+            if frame.error is not None:
+                summary.read_errors += 1
+                result = FrameResult(frame.t_s, frame.index, LOST, None, model.full_frame)
+                state = TrackerState(None, None, state.lost_frames + 1)
+            else:
+                result, state = track_frame(model, state, grey, frame.t_s, frame.index)
+            if log is not None:
+                log.write(result)
+            summary.add(result, time.perf_counter() - arrival)
+            if frame.truth is not None:
+                summary.add_truth(result, frame.truth)
+            if preview is not None:
+                from dozervision.preview import draw
+
+                preview.write(draw(grey, result), frame.index)
+            if args.max_frames is not None and summary.frames >= args.max_frames:
+                break
+        summary.wall_s = time.perf_counter() - start
+    except KeyboardInterrupt:
+        interrupted = True
+        summary.wall_s = time.perf_counter() - start
+    finally:
+        source.close()
+        if log is not None:
+            log.close()
+        if preview is not None:
+            preview.close()
+    if not args.quiet:
+        if interrupted:
+            print("interrupted")
+        for line in summary.lines():
+            print(line)
+        if args.log is not None:
+            print(f"pose log: {args.log}")
+    failed = getattr(source, "failed", False)
+    if failed:
+        print(f"dozervision: error: {source.end_reason}", file=sys.stderr)
+        return 1
+    if summary.frames == 0:
+        raise UserError(f"{args.source}: the source delivered no frames")
+    return 0
+

@@ -364,8 +364,10 @@ class Link:
     ``stamp_age``: set each POSE's ``age_us`` when it is sent, from its ``capture_time_us``
     (which must then be :func:`monotonic_us` clock; a capture time in the future is left alone).
     ``wait_for_port``: if the port cannot be opened at :meth:`start`, keep trying in the
-    background instead of raising :class:`LinkError`. ``on_message``: called in the reader
-    thread with every valid frame received (keep it short).
+    background instead of raising :class:`LinkError`. ``reconnect_backoff_s``: first and
+    longest wait between two attempts to reopen a vanished port, s (doubling in between).
+    ``on_message``: called in the reader thread with every valid frame received and its seq
+    (keep it short).
     """
 
     def __init__(
@@ -383,7 +385,7 @@ class Link:
         stamp_age: bool = True,
         state: p.RigState = p.RigState.TRACKING,
         wait_for_port: bool = False,
-        reconnect_backoff_s: tuple[float, float] = (0.05, 1.0),
+        reconnect_backoff_s: tuple[float, float] = (0.05, 0.5),
         latency_history: int = 200_000,
         on_message: Callable[[p.Message, int], None] | None = None,
     ) -> None:
@@ -728,11 +730,11 @@ class Link:
             self._port_lost += 1
             self._pc1 = None  # relearned from PC1's next heartbeat after the reconnect
             self._pc1_t = None
-            self._update_link_locked(time.monotonic())
             self._event("port_lost", why)
+            self._update_link_locked(time.monotonic(), "port lost")
             self._cv.notify_all()
 
-    def _update_link_locked(self, now: float) -> None:
+    def _update_link_locked(self, now: float, why: str = "") -> None:
         up = self._pc1_t is not None and now - self._pc1_t < (
             LINK_LOST_PERIODS * self.peer_heartbeat_period_s)
         if up != self._was_up:
@@ -741,7 +743,8 @@ class Link:
                 self._event("link_up", "PC1 heartbeat received")
             else:
                 self._link_lost += 1
-                self._event("link_lost", f"no PC1 heartbeat for {LINK_LOST_PERIODS} periods")
+                self._event("link_lost", why or f"no PC1 heartbeat for {LINK_LOST_PERIODS} "
+                                                "periods")
 
     # ---- internals: writer --------------------------------------------------------------
 

@@ -406,7 +406,7 @@ def test_rejects_what_pc1_would_reject(peer):
             link.publish_pose(bad_lost)
         with pytest.raises(ValueError, match="does not fit"):
             link.publish_pose(p.Pose(-1, 0, 1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 0))
-        with pytest.raises(ValueError, match="flagged unknown"):
+        with pytest.raises(ValueError, match="valid_mask disagrees"):
             link.publish_profile(p.Profile(1, 2, *([1.0] * 7), p.ProfileValid(0)))
         with pytest.raises(ValueError, match="own HEARTBEAT"):
             link.send(p.Heartbeat(1, p.Node.PC2, p.RigState.IDLE, 0, 0, 0, 0))

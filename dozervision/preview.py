@@ -38,10 +38,10 @@ def draw(grey: np.ndarray, result: FrameResult) -> np.ndarray:
     pose = result.pose
     if pose is not None:
         for fit, colour in ((pose.large, _LARGE), (pose.small, _SMALL)):
-            (cu, cv_), (w, h), ang = fit.ellipse.as_cv()
-            cv2.ellipse(img, _pt(cu, cv_), _pt(w / 2, h / 2), ang, 0, 360, colour, 1,
+            _, (w, h), ang = fit.ellipse.as_cv()
+            u, v = fit.centre_px  # the image of the fitted circle's centre
+            cv2.ellipse(img, _pt(u, v), _pt(w / 2, h / 2), ang, 0, 360, colour, 1,
                         cv2.LINE_AA, _SHIFT)
-            u, v = fit.centre_px
             cv2.drawMarker(img, (int(round(u)), int(round(v))), colour, cv2.MARKER_CROSS, 7, 1)
         (lu, lv), (su, sv) = pose.large.centre_px, pose.small.centre_px
         tip = (su + 0.6 * (su - lu), sv + 0.6 * (sv - lv))

@@ -101,6 +101,7 @@ class TargetFit:
     level_in: float
     level_out: float
     ellipse: Ellipse
+    edge_px: np.ndarray | None = None  # (K, 2) sub-pixel edge points used, if asked for
 
 
 @dataclass(frozen=True)
@@ -158,8 +159,7 @@ class PlaneMapper:
         uu, vv = np.meshgrid(tu, tv)
         table = self._exact(np.stack([uu.ravel(), vv.ravel()], axis=-1), self.z_mm)
         self._table = table.reshape(len(tv), len(tu), 2)
-        self._table_x = np.ascontiguousarray(self._table[..., 0]).ravel()
-        self._table_y = np.ascontiguousarray(self._table[..., 1]).ravel()
+        self._table_c = (self._table[..., 0] + 1j * self._table[..., 1]).ravel()
         self._table_shape = (len(tv), len(tu))
         self.grid_step_px = grid_step_px
         gu = np.arange(0, w + grid_step_px, grid_step_px, dtype=np.float64)
@@ -193,20 +193,23 @@ class PlaneMapper:
         if z_mm is not None and float(z_mm) != self.z_mm:
             return self._exact(uv, float(z_mm))
         uv = np.asarray(uv, dtype=np.float64)
-        inv = 1.0 / self.TABLE_STEP_PX
+        xy = self.to_plane_complex(uv[:, 0] + 1j * uv[:, 1])
+        return np.stack([xy.real, xy.imag], axis=-1)
+
+    def to_plane_complex(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels as complex u + i v (any shape) -> world X + i Y (mm) on the mapper's plane."""
         rows, cols = self._table_shape
-        fu = np.clip(uv[:, 0] * inv + 1.0, 0.0, cols - 1.000001)
-        fv = np.clip(uv[:, 1] * inv + 1.0, 0.0, rows - 1.000001)
+        inv = 1.0 / self.TABLE_STEP_PX
+        fu = np.clip(uv.real * inv + 1.0, 0.0, cols - 1.000001)
+        fv = np.clip(uv.imag * inv + 1.0, 0.0, rows - 1.000001)
         iu, iv = fu.astype(np.intp), fv.astype(np.intp)
         au, av = fu - iu, fv - iv
         i = iv * cols + iu
-        out = np.empty((len(uv), 2))
-        for c, t in enumerate((self._table_x, self._table_y)):
-            a = t[i]
-            top = a + (t[i + 1] - a) * au
-            b = t[i + cols]
-            out[:, c] = top + (b + (t[i + cols + 1] - b) * au - top) * av
-        return out
+        t = self._table_c
+        a = t[i]
+        top = a + (t[i + 1] - a) * au
+        b = t[i + cols]
+        return top + (b + (t[i + cols + 1] - b) * au - top) * av
 
     def to_pixel(self, xy_mm: np.ndarray, z_mm: float | None = None) -> np.ndarray:
         """(N, 2) world X, Y on the plane -> (N, 2) distorted pixels."""
@@ -397,11 +400,13 @@ _STEP_PX = 0.25
 _T = np.arange(-_HALF_LEN_PX, _HALF_LEN_PX + 1e-9, _STEP_PX)
 _PHI = np.linspace(0.0, 2 * np.pi, _N_PROFILES, endpoint=False)
 _COS, _SIN = np.cos(_PHI), np.sin(_PHI)
+_EXP = np.exp(1j * _PHI)  # radial directions as complex numbers
 _END = 3  # samples averaged at each end of a profile for the plateau and background levels
 
 
 def refine_targets(
-    grey: np.ndarray, offset: tuple[int, int], blobs: list[Blob], finder: Finder
+    grey: np.ndarray, offset: tuple[int, int], blobs: list[Blob], finder: Finder,
+    keep_edges: bool = False,
 ) -> list[TargetFit | None]:
     """Sub-pixel edges and plane circle fits for ``blobs`` (one batch); None where it fails.
 
@@ -414,7 +419,7 @@ def refine_targets(
     measured on that profile, so a lighting gradient across the target does not shift it.
     A blob fails when too few profiles show a clean edge (occluded, cut by the image border),
     when the edge points on the target plane are not a circle (residual), or when the circle's
-    radius is not the target's.
+    radius is not the target's. ``keep_edges`` keeps the edge points (full-image px) on each fit.
     """
     if not blobs:
         return []
@@ -445,19 +450,16 @@ def refine_targets(
     ok = (k >= 2) & (k <= m - 2) & (inner - outer >= geometry.min_contrast)
     ok &= inside[:, None]
     r_edge = np.where(ok, t_edge, 0.0) + e[:, 2:3]  # (n, P)
-    edge = np.empty((n, p, 2))
-    edge[..., 0] = (e[:, 0:1] + offset[0]) + _COS * r_edge
-    edge[..., 1] = (e[:, 1:2] + offset[1]) + _SIN * r_edge
-    plane = mapper.to_plane(edge.reshape(-1, 2)).reshape(n, p, 2)
-    fits = _fit_circles(plane, ok)
+    edge = (e[:, 0:1] + offset[0] + 1j * (e[:, 1:2] + offset[1])) + _EXP * r_edge  # u + i v
+    fits = _fit_circles(mapper.to_plane_complex(edge), ok)
     okf = ok.astype(np.float32)
     cnt = np.maximum(okf.sum(axis=1), 1)
     lv_in, lv_out = (inner * okf).sum(axis=1) / cnt, (outer * okf).sum(axis=1) / cnt
     out: list[TargetFit | None] = []
     min_edges = geometry.min_edge_fraction * p
     good = [i for i in range(n) if fits[i, 4] >= min_edges]
-    centres = mapper.to_pixel(fits[good, :2]) if good else np.empty((0, 2))
-    pix = dict(zip(good, centres.tolist(), strict=True))
+    centres = mapper.to_pixel(fits[good, :2]).tolist() if good else []
+    pix = dict(zip(good, centres, strict=True))
     for i, blob in enumerate(blobs):
         xc, yc, r, resid, n_used = fits[i].tolist()
         r_true = geometry.diameter_mm(blob.kind) / 2
@@ -465,9 +467,13 @@ def refine_targets(
                 or not resid <= geometry.max_residual_mm):
             out.append(None)
             continue
+        edges = None
+        if keep_edges:
+            pts = edge[i][ok[i]]
+            edges = np.stack([pts.real, pts.imag], axis=-1)
         out.append(TargetFit(
             blob.kind, (xc, yc, mapper.z_mm), tuple(pix[i]), r, resid, int(n_used),
-            float(lv_in[i]), float(lv_out[i]), blob.ellipse,
+            float(lv_in[i]), float(lv_out[i]), blob.ellipse, edges,
         ))
     return out
 
@@ -475,33 +481,30 @@ def refine_targets(
 _ROWS = np.arange(64 * _N_PROFILES) * len(_T)  # flat offset of each profile's first sample
 
 
-def _fit_circles(xy: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Batched algebraic (Kasa) circle fits of (n, P, 2) points where ``ok`` (n, P).
+def _fit_circles(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Batched algebraic (Kasa) circle fits of (n, P) points z = x + i y where ``ok`` (n, P).
 
-    Returns (n, 5): x centre, y centre, radius, RMS radial residual, points used (in xy's
-    units). In coordinates centred on the points' mean the normal equations split into a 2x2
-    system for the centre and the mean squared radius. A fit with points beyond 4 sigma (a
-    stone's edge, a glint) is redone once without them. The Kasa fit is unbiased to first order
-    on a whole circle, which is what a target gives.
+    Returns (n, 5): x centre, y centre, radius, RMS radial residual, points used (in z's
+    units). With q = z - mean, the Kasa normal equations for the centre c read
+    A c + B conj(c) = b with A = sum |q|^2, B = sum q^2, b = sum q |q|^2, so
+    c = (A b - B conj(b)) / (A^2 - |B|^2), and r^2 = mean |q|^2 + |c|^2. A fit with points
+    beyond 4 sigma (a stone's edge, a glint) is redone once without them. The Kasa fit is
+    unbiased to first order on a whole circle, which is what a target gives.
     """
     wgt = ok.astype(np.float64)
-    x, y = xy[..., 0], xy[..., 1]
     for attempt in range(2):
         cnt = np.maximum(wgt.sum(axis=1), 1.0)
-        mx = (wgt * x).sum(axis=1) / cnt
-        my = (wgt * y).sum(axis=1) / cnt
-        qx, qy = x - mx[:, None], y - my[:, None]
-        rr = qx * qx + qy * qy
-        wx, wy = wgt * qx, wgt * qy
-        sxx, sxy, syy = (wx * qx).sum(axis=1), (wx * qy).sum(axis=1), (wy * qy).sum(axis=1)
-        bx, by = (wx * rr).sum(axis=1), (wy * rr).sum(axis=1)
+        mu = (wgt * z).sum(axis=1) / cnt
+        q = z - mu[:, None]
+        qq = q.real * q.real + q.imag * q.imag
+        wq = wgt * q
+        a = (wgt * qq).sum(axis=1)
+        bq = (wq * q).sum(axis=1)
+        b = (wq * qq).sum(axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            det = 2.0 * (sxx * syy - sxy * sxy)
-            cx = (syy * bx - sxy * by) / det
-            cy = (sxx * by - sxy * bx) / det
-            r = np.sqrt((wgt * rr).sum(axis=1) / cnt + cx * cx + cy * cy)
-            dist = np.sqrt((qx - cx[:, None]) ** 2 + (qy - cy[:, None]) ** 2) - r[:, None]
-        d2 = dist * dist
+            c = (a * b - bq * b.conj()) / (a * a - (bq * bq.conj()).real)
+            r = np.sqrt(a / cnt + (c * c.conj()).real)
+        d2 = (np.abs(q - c[:, None]) - r[:, None]) ** 2
         var = (wgt * d2).sum(axis=1) / cnt
         if attempt == 1:
             break
@@ -509,10 +512,5 @@ def _fit_circles(xy: np.ndarray, ok: np.ndarray) -> np.ndarray:
         if not outlier.any():
             break
         wgt = np.where(outlier, 0.0, wgt)
-    out = np.empty((len(xy), 5))
-    out[:, 0] = mx + cx
-    out[:, 1] = my + cy
-    out[:, 2] = r
-    out[:, 3] = np.sqrt(var)
-    out[:, 4] = wgt.sum(axis=1)
-    return out
+    centre = mu + c
+    return np.stack([centre.real, centre.imag, r, np.sqrt(var), wgt.sum(axis=1)], axis=-1)

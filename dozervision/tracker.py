@@ -26,11 +26,11 @@ from dozervision.camera import CameraModel
 from dozervision.config import RigConfig
 from dozervision.targets import (
     Blob,
+    Ellipse,
     Finder,
     PlaneMapper,
     TargetFit,
     TargetGeometry,
-    detect_blobs,
     find_blobs,
     refine_targets,
 )
@@ -93,6 +93,8 @@ class TrackerState:
     roi: tuple[int, int, int, int] | None = None
     last_pose: Pose | None = None  # the previous frame's pose, None if it was lost
     lost_frames: int = 0
+    # image motion (du, dv) px of the large and small target over the last frame, if known
+    motion_px: tuple[tuple[float, float], tuple[float, float]] | None = None
 
 
 @dataclass(frozen=True)
@@ -157,8 +159,10 @@ def track_frame(
     blobs: list[Blob] = []
     fits: list[TargetFit] = []
     if state.roi is not None and state.last_pose is not None:
-        # fast path: each target near where it was, at the mid-level it showed (WhyCon)
-        blobs = _blobs_near(model, grey, state.last_pose)
+        # fast path: the edge profiles go straight to where each target's rim must be now
+        # (last ellipse moved by the last frame's motion); the same edge, circle, radius and
+        # pair checks as a full detection decide, and a miss falls back to the ROI search
+        blobs = _predicted_blobs(model, state)
         fits = [f for f in refine_targets(grey, (0, 0), blobs, model.finder) if f]
         pair = _best_pair(model, fits, state.last_pose)
     if pair is None:
@@ -174,25 +178,27 @@ def track_frame(
     pose = _pose(model, large, small, t_s, frame, state.last_pose)
     followed = state.roi is not None and state.last_pose is not None
     status = TRACKED if followed else REACQUIRED
-    nxt = TrackerState(_window(model, large, small), pose, 0)
+    motion = None
+    if state.last_pose is not None:
+        motion = (_shift(state.last_pose.large, large), _shift(state.last_pose.small, small))
+    nxt = TrackerState(_window(model, large, small), pose, 0, motion)
     return FrameResult(t_s, frame, status, pose, roi, tuple(blobs), tuple(fits)), nxt
 
 
-def _blobs_near(model: TrackerModel, grey: np.ndarray, last: Pose) -> list[Blob]:
-    """Blobs in a window about each target's last image position, at its last mid-level."""
-    h, w = grey.shape
-    blobs: list[Blob] = []
-    for t in (last.large, last.small):
-        half = 0.5 * t.ellipse.major_px + model.margin_px
-        u, v = t.centre_px
-        u0, v0 = max(int(u - half), 0), max(int(v - half), 0)
-        u1, v1 = min(int(u + half) + 2, w), min(int(v + half) + 2, h)
-        level = model.fixed_level
-        if level is None:
-            level = 0.5 * (t.level_in + t.level_out)
-        found = detect_blobs(grey[v0:v1, u0:u1], (u0, v0), model.finder, level)
-        blobs.extend(b for b in found if b.kind == t.kind)
-    return blobs
+def _predicted_blobs(model: TrackerModel, state: TrackerState) -> list[Blob]:
+    """Each target's last circle, moved on by its last frame-to-frame motion (image px)."""
+    last = state.last_pose
+    motion = state.motion_px or ((0.0, 0.0), (0.0, 0.0))
+    out = []
+    for t, (du, dv) in zip((last.large, last.small), motion, strict=True):
+        u, v = t.centre_px[0] + du, t.centre_px[1] + dv
+        d_px = 2.0 * t.radius_mm / model.finder.mapper.resolution_mm_per_px(u, v)
+        out.append(Blob(t.kind, Ellipse(u, v, d_px, d_px, 0.0), d_px, 1.0))
+    return out
+
+
+def _shift(a: TargetFit, b: TargetFit) -> tuple[float, float]:
+    return (b.centre_px[0] - a.centre_px[0], b.centre_px[1] - a.centre_px[1])
 
 
 def _best_pair(

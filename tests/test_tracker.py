@@ -293,3 +293,32 @@ def test_roi_follows_then_doubles_back_to_the_full_frame():
     assert s.roi is None, "the window grew back to the full frame"
     assert all(b >= a for a, b in zip(areas, areas[1:], strict=False))
     assert 2 <= len(areas) <= 5
+
+
+def test_the_plane_circle_centre_beats_the_image_ellipse_centre():
+    """The image ellipse's centre is not the image of the circle's centre (perspective and
+    distortion); the circle fitted on the target plane is. Far from the image centre the
+    difference is several hundredths of a pixel."""
+    from dozervision.synth.tracking import TrackingRenderer, make_scene, make_state
+
+    cam = tracking_camera()
+    scene = make_scene("corners", seed=5, camera=cam)
+    renderer = TrackingRenderer(scene)
+    model = TrackerModel.from_rig(cam, default_rig())
+    plane_err, ellipse_err, shift = [], [], []
+    for k, (x, y, hd) in enumerate([(-180, 40, 20), (1180, 40, 160), (-180, -700, -30),
+                                    (1180, -700, -150), (-150, -330, 90), (1150, -330, -90)]):
+        st = make_state(scene, k, x, y, hd, t_s=k / 16)
+        img = renderer.render(st)
+        blobs = find_blobs(img, (0, 0), model.finder)
+        fits = [f for f in refine_targets(img, (0, 0), blobs, model.finder, keep_edges=True) if f]
+        for f in fits:
+            true_px = st.large_px if f.kind == "large" else st.small_px
+            (eu, ev), _, _ = cv2.fitEllipse(f.edge_px.astype(np.float32))
+            plane_err.append(math.dist(f.centre_px, true_px))
+            ellipse_err.append(math.dist((eu, ev), true_px))
+            shift.append(math.dist((eu, ev), f.centre_px))
+    print(np.round(plane_err, 4), np.round(ellipse_err, 4), np.round(shift, 4))
+    assert len(plane_err) >= 8
+    assert np.median(plane_err) < 0.5 * np.median(ellipse_err), (plane_err, ellipse_err)
+    assert max(shift) > 0.03

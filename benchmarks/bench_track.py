@@ -1,0 +1,161 @@
+"""Benchmark: the tracker per frame, and the whole `dozervision track` process.
+
+Per frame, on decoded synthetic frames (the moving robot of the ``path`` scene), one OpenCV
+thread (the aim is one core):
+
+* ROI path: ``track_frame`` following the robot (targets near their last place, grey-level
+  edges, plane circle fits);
+* full-frame search: ``track_frame`` from a fresh state (coarse-to-fine over the frame);
+* against the plain pipeline of the thesis on the same pixels: a fixed threshold, findContours
+  and fitEllipse on contours of 20+ points (on the ROI crop for the ROI path, on the frame
+  for the full search). All variants run alternately on each frame; medians are reported.
+
+At 640x480 (the reference rig) and 1280x1024 (a 2x finer camera with the same floor pose).
+
+Process: `dozervision track` on the recorded PNG sequence (566 frames) as a subprocess, its
+frames per second against the rate of merely decoding the same PNGs with cv2.imread.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dozervision.camera import CameraModel
+from dozervision.camera_io import save_camera
+from dozervision.config import default_rig
+from dozervision.synth.datasets import camera_from_json
+from dozervision.synth.tracking import TrackingRenderer, make_scene, scenario, tracking_set
+from dozervision.tracker import TrackerModel, TrackerState, track_frame
+
+PLAIN_LEVEL = 150  # between the stones (< ~170 here) and the targets' plateau (~200)
+
+
+def plain(grey: np.ndarray) -> list:
+    _, binary = cv2.threshold(grey, PLAIN_LEVEL, 255, cv2.THRESH_BINARY)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return [cv2.fitEllipse(c) for c in contours if len(c) >= 20]
+
+
+def per_frame(model: TrackerModel, frames: list[np.ndarray]) -> dict:
+    state = TrackerState()
+    track_frame(model, state, frames[0], 0.0, 0)  # warm-up
+    t_roi, t_full, t_plain_roi, t_plain_full = [], [], [], []
+    for k, grey in enumerate(frames):
+        following = state.roi is not None
+        roi = state.roi
+        t0 = time.perf_counter()
+        res, state = track_frame(model, state, grey, k / 16, k)
+        t1 = time.perf_counter()
+        track_frame(model, TrackerState(), grey, k / 16, k)
+        t2 = time.perf_counter()
+        plain(grey)
+        t3 = time.perf_counter()
+        if following:
+            u0, v0, u1, v1 = roi
+            crop = grey[v0:v1, u0:u1]
+            t4 = time.perf_counter()
+            plain(crop)
+            t5 = time.perf_counter()
+            t_roi.append(t1 - t0)
+            t_plain_roi.append(t5 - t4)
+        t_full.append(t2 - t1)
+        t_plain_full.append(t3 - t2)
+    med = statistics.median
+    return {"roi_ms": med(t_roi) * 1e3, "full_ms": med(t_full) * 1e3,
+            "plain_roi_ms": med(t_plain_roi) * 1e3, "plain_full_ms": med(t_plain_full) * 1e3,
+            "roi_ratio": med(a / b for a, b in zip(t_roi, t_plain_roi, strict=True)),
+            "full_ratio": med(a / b for a, b in zip(t_full, t_plain_full, strict=True)),
+            "followed": len(t_roi), "frames": len(frames)}
+
+
+def camera_1280(cam: CameraModel) -> CameraModel:
+    k = np.array(cam.camera_matrix, dtype=float)
+    k[0, 0] *= 2.0
+    k[1, 1] *= 2.0
+    k[0, 2] = 2 * k[0, 2] + 0.5
+    k[1, 2] = 2 * k[1, 2] + 0.5 + 32  # 1024 rows instead of 960
+    return CameraModel((1280, 1024), k, cam.dist_coeffs, cam.rotation, cam.translation_mm)
+
+
+def frames_640(n: int) -> tuple[CameraModel, list[Path]]:
+    d = tracking_set("path")
+    meta = json.loads((d / "truth.json").read_text())
+    return camera_from_json(meta["camera"]), [d / f for f in meta["files"]][:n]
+
+
+def frames_1280(cam640: CameraModel, n: int) -> tuple[CameraModel, list[np.ndarray]]:
+    cam = camera_1280(cam640)
+    scene = make_scene("path", camera=cam, supersample=2)
+    _, states = scenario("path")
+    renderer = TrackingRenderer(scene)
+    from dozervision.synth.tracking import make_state
+
+    out = []
+    for st in states[100:100 + n]:
+        s2 = make_state(scene, st.frame, st.x_c_mm, st.y_c_mm, st.heading_deg, t_s=st.t_s)
+        out.append(renderer.render(s2))
+    return cam, out
+
+
+def process_rate(cam: CameraModel, files: list[Path]) -> dict:
+    """`dozervision track` on the PNG sequence vs decoding the same PNGs."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cam_file = Path(tmp) / "camera.yaml"
+        save_camera(cam, cam_file)
+        rates = []
+        decode = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for f in files:
+                cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            decode.append(len(files) / (time.perf_counter() - t0))
+            out = subprocess.run(
+                [sys.executable, "-m", "dozervision", "track", "--source",
+                 str(files[0].parent / "frame_*.png"), "--camera", str(cam_file),
+                 "--log", str(Path(tmp) / "poses.csv")],
+                capture_output=True, text=True, check=True)
+            m = re.search(r"([\d.]+) frames/s overall", out.stdout)
+            rates.append(float(m.group(1)))
+            m2 = re.search(r"frames (\d+): tracked (\d+)", out.stdout)
+    ratios = [r / d for r, d in zip(rates, decode, strict=True)]
+    return {"track_fps": statistics.median(rates), "decode_fps": statistics.median(decode),
+            "ratio": statistics.median(ratios), "frames": int(m2.group(1)),
+            "tracked": int(m2.group(2))}
+
+
+def main() -> dict:
+    rig = default_rig()
+    cv2.setNumThreads(1)
+    cam640, files = frames_640(240)
+    frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    r640 = per_frame(TrackerModel.from_rig(cam640, rig), frames)
+    cam1280, frames2 = frames_1280(cam640, 60)
+    r1280 = per_frame(TrackerModel.from_rig(cam1280, rig), frames2)
+    cv2.setNumThreads(-1)
+    print("tracker per frame, one OpenCV thread (medians over the frames; ratio = median of "
+          "per-frame ratios against the plain pipeline):")
+    for name, r in (("640x480", r640), ("1280x1024", r1280)):
+        print(f"  {name}: ROI path {r['roi_ms']:.3f} ms (plain on the ROI {r['plain_roi_ms']:.3f} "
+              f"ms, ratio {r['roi_ratio']:.1f}); full-frame search {r['full_ms']:.3f} ms (plain "
+              f"{r['plain_full_ms']:.3f} ms, ratio {r['full_ratio']:.1f}); "
+              f"{r['followed']}/{r['frames']} frames followed")
+    _, all_files = frames_640(10_000)
+    proc = process_rate(cam640, all_files)
+    print(f"  `dozervision track` on {proc['frames']} PNG frames: {proc['track_fps']:.0f} frames/s"
+          f" against {proc['decode_fps']:.0f} frames/s of bare cv2.imread: ratio "
+          f"{proc['ratio']:.2f} (aim >= 0.75); tracked {proc['tracked']}")
+    return {"640": r640, "1280": r1280, "process": proc}
+
+
+if __name__ == "__main__":
+    main()

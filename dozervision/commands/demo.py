@@ -13,11 +13,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="run the pipeline on the built-in synthetic rig",
         description="Render a synthetic calibration set and floor board for a camera like the "
-                    "reference rig's tracking camera, calibrate it, and compare with the truth.",
+                    "reference rig's tracking camera, calibrate it, compare with the truth, "
+                    "then track the synthetic robot with that calibration.",
     )
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
     p.add_argument("--seed", type=int, default=1, help="seed of the synthetic rig")
     p.add_argument("--views", type=int, default=20, help="calibration views to render")
+    p.add_argument("--track-frames", type=int, default=320,
+                   help="frames of the synthetic tracking pass (it includes an occlusion)")
     p.set_defaults(func=run_demo)
 
 
@@ -65,4 +68,13 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"pixel -> world at Z = {z:5.1f} mm over the image: mean error {err.mean():.3f} mm,"
               f" max {err.max():.3f} mm")
     print(f"\nreport figures in {out / 'report'}")
+
+    print(f"\n== dozervision track --source synth:distractors (the robot on its path, pebbles, a "
+          f"cable, a ring, an occlusion), {args.track_frames} frames, with the camera above")
+    rc = main(["track", "--source", "synth:distractors", "--camera", str(cam_file),
+               "--max-frames", str(args.track_frames), "--no-realtime",
+               "--log", str(out / "poses.csv"), "--preview", str(out / "track.mp4")])
+    if rc:
+        return rc
+    print(f"preview video: {out / 'track.mp4'}")
     return 0

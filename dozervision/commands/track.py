@@ -49,6 +49,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="CSV sidecar (file,t_s) with the capture times of an image sequence")
     p.add_argument("--no-realtime", action="store_true",
                    help="synthetic rig: render as fast as possible instead of at --fps")
+    p.add_argument("--serial", default=None, metavar="PORT",
+                   help="publish every frame's POSE to PC1 on this port (device path or pyserial "
+                        "URL, e.g. /dev/ttyUSB0, socket://host:port); baud from the rig config")
+    p.add_argument("--serial-log", type=Path, default=None, metavar="FILE.jsonl",
+                   help="JSON-lines log of every frame sent to and received from PC1")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
@@ -138,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         args.source, fps=args.fps, default_fps=rig.tracking_camera.frame_rate_hz,
         timestamps=args.timestamps, realtime=False if args.no_realtime else None,
     )
-    log = preview = None
+    log = preview = link = None
     summary = Summary()
     interrupted = False
     try:
@@ -146,11 +151,20 @@ def run(args: argparse.Namespace) -> int:
             from dozervision.poselog import PoseLogWriter
 
             log = PoseLogWriter(args.log)
+        if args.serial is not None:
+            from dozervision.link import Link
+
+            # a port that is not there yet (PC1 off, adapter unplugged) is waited for in the
+            # background: the tracker logs poses meanwhile
+            link = Link.from_config(rig.serial, port=args.serial, log=args.serial_log,
+                                    wait_for_port=True).start()
+        from_camera = type(source).__name__ == "CameraSource"  # t_s is time.monotonic()
         state = TrackerState()
         start = time.perf_counter()
         checked = False
         for frame in source:
             arrival = time.perf_counter()
+            arrival_mono = time.monotonic()
             grey = frame.image
             if not checked:
                 h, w = grey.shape[:2]
@@ -167,6 +181,9 @@ def run(args: argparse.Namespace) -> int:
                 state = TrackerState(None, None, state.lost_frames + 1)
             else:
                 result, state = track_frame(model, state, grey, frame.t_s, frame.index)
+            if link is not None:
+                capture_s = frame.t_s if from_camera else arrival_mono
+                link.publish_pose(pose_message(result, capture_s), arrival_s=arrival_mono)
             if log is not None:
                 log.write(result)
             summary.add(result, time.perf_counter() - arrival)
@@ -188,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
             log.close()
         if preview is not None:
             preview.close()
+        if link is not None:
+            link.close()
     if not args.quiet:
         if interrupted:
             print("interrupted")
@@ -195,6 +214,8 @@ def run(args: argparse.Namespace) -> int:
             print(line)
         if args.log is not None:
             print(f"pose log: {args.log}")
+        if link is not None:
+            print(f"serial link {args.serial}: {link.stats().summary()}")
     failed = getattr(source, "failed", False)
     if failed:
         print(f"dozervision: error: {source.end_reason}", file=sys.stderr)
@@ -203,3 +224,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{args.source}: the source delivered no frames")
     return 0
 
+
+def pose_message(result: FrameResult, capture_s: float):
+    """The POSE message of one frame; ``capture_s`` on the time.monotonic() clock."""
+    from dozervision import protocol as p
+
+    capture_us = int(round(capture_s * 1e6))
+    pose = result.pose
+    if pose is None:
+        return p.Pose.lost(capture_us, 0, result.frame)
+    status = p.PoseStatus.TRACKED if result.status == TRACKED else p.PoseStatus.REACQUIRED
+    return p.Pose(capture_us, 0, result.frame, pose.x_c_mm, pose.y_c_mm, pose.x_b_mm,
+                  pose.y_b_mm, pose.heading_deg, pose.v_b_mm_s, pose.x_a_mm, status)

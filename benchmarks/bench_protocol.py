@@ -1,4 +1,4 @@
-"""Benchmark: the protocol decoder against corrupted frames, by class of corruption; throughput.
+"""Benchmark: the protocol decoder against corrupted frames, by class of corruption.
 
 Each trial feeds the decoder one corrupted frame followed by one clean frame. The decoder must
 return the clean frame (resynchronisation) and, if it accepts the corrupted one at all, exactly
@@ -26,7 +26,8 @@ mixed          1 (80 %) or 2-4 substitutions / bit flips / insertions / deletion
     python benchmarks/bench_protocol.py              # 10**6 mixed + 10**6 garbage + 10**5 x 10
     python benchmarks/bench_protocol.py --scale 0.1  # a tenth of that
 
-tests/test_protocol.py runs :func:`run` (the mixed class) with 10**5 trials.
+tests/test_protocol.py runs :func:`run` (the mixed class) with 10**5 trials;
+benchmarks/bench_link.py reports the decoder's throughput (:func:`throughput`).
 """
 
 from __future__ import annotations
@@ -283,11 +284,6 @@ def main(argv: list[str] | None = None) -> dict:
                     help="multiply the trial counts (1: 10**6 mixed and garbage, 10**5 others)")
     ap.add_argument("--seed", type=int, default=1)
     args, _ = ap.parse_known_args(argv)
-    print("decoder throughput, clean stream of random valid frames (best of 3; need >= 2 MB/s):")
-    tp = throughput()
-    for k, v in tp.items():
-        print(f"  {k:<26} {v:6.2f} MB/s")
-    print()
     print("corrupted frame + clean frame per trial; FA = corrupted frame accepted as a frame "
           "never sent")
     print(f"{'class':<13} {'trials':>8} {'rejected':>8} {'harmless':>8} {'clean lost':>10} "
@@ -318,8 +314,7 @@ def main(argv: list[str] | None = None) -> dict:
             for sent, bad, fr in r.examples[:2]:
                 print(f"    sent {sent.hex()}\n    got  {bad.hex()}\n    -> {fr.msg.NAME} "
                       f"seq {fr.seq}: {p.field_error(fr.msg) or 'fields valid'}")
-    return {"throughput_mb_s": tp,
-            "classes": {k: {"trials": r.trials, "false_accepts": r.false_accepts,
+    return {"classes": {k: {"trials": r.trials, "false_accepts": r.false_accepts,
                             "false_accepts_validated": r.false_accepts_validated,
                             "clean_lost": r.clean_lost}
                         for k, r in results.items()}}

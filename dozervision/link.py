@@ -12,6 +12,11 @@
   carries them (``pace``): after each write it waits the bytes' transmission time at the baud
   rate (10 bits per byte, 8N1), which a real UART does by itself in ``flush()`` (tcdrain) but a
   pseudo-terminal, ``socket://`` or ``loop://`` does not.
+* **direct writes** (``direct_write``, device ports only): when the line is idle and nothing
+  else is waiting, :meth:`Link.publish_pose` writes the POSE itself, with one non-blocking
+  ``os.write`` that cannot wait for the port (whatever does not fit goes to the writer). The
+  pose then does not wait for the writer thread to get the GIL, which in a process busy in
+  Python code can take several switch intervals (5 ms each by default).
 * the **reader** feeds every received byte to a validating :class:`~dozervision.protocol.
   Decoder`, keeps PC1's last HEARTBEAT (its state, stepper position, last completed scan frame)
   and hands STEP_DONE and NACK to :meth:`Link.request_step`. When the port vanishes (USB
@@ -233,6 +238,8 @@ class PoseWrite:
     written_s: float  #: write() and flush() of the bytes returned, time.monotonic() s
     batch_bytes: int  #: bytes of that write (the POSE is its last frame, or followed by a
     #: heartbeat that rides along), bytes
+    direct: bool = False  #: written by publish_pose itself (write() only: no flush(), which
+    #: on a real UART would wait for the transmission)
 
     @property
     def latency_s(self) -> float:
@@ -345,6 +352,15 @@ class _Slot:
 
 
 @dataclass
+class _Carry:
+    """The unwritten rest of a direct write (the port's buffer was full): the writer's next."""
+
+    data: bytes
+    frames: list[tuple[p.Message, int, bytes]]
+    poses: list[tuple[int, float]]  # (frame, arrival_s)
+
+
+@dataclass
 class _Waiter:
     request: p.StepReq
     seqs: set[int] = field(default_factory=set)
@@ -363,6 +379,7 @@ class Link:
     ``pace``: never write faster than the baud rate (see the module docstring).
     ``stamp_age``: set each POSE's ``age_us`` when it is sent, from its ``capture_time_us``
     (which must then be :func:`monotonic_us` clock; a capture time in the future is left alone).
+    ``direct_write``: let :meth:`publish_pose` write an idle line itself (see the module doc).
     ``wait_for_port``: if the port cannot be opened at :meth:`start`, keep trying in the
     background instead of raising :class:`LinkError`. ``reconnect_backoff_s``: first and
     longest wait between two attempts to reopen a vanished port, s (doubling in between).
@@ -383,6 +400,7 @@ class Link:
         exclusive: bool = True,
         pace: bool = True,
         stamp_age: bool = True,
+        direct_write: bool = True,
         state: p.RigState = p.RigState.TRACKING,
         wait_for_port: bool = False,
         reconnect_backoff_s: tuple[float, float] = (0.05, 0.5),
@@ -402,6 +420,7 @@ class Link:
         self.exclusive = exclusive
         self.pace = pace
         self.stamp_age = stamp_age
+        self.direct_write = direct_write
         self.state = p.RigState(state)
         self.wait_for_port = wait_for_port
         self.reconnect_backoff_s = reconnect_backoff_s
@@ -418,6 +437,7 @@ class Link:
         self._reliable: collections.deque[_Out] = collections.deque()
         self._pose: _Slot | None = None
         self._profile: _Slot | None = None
+        self._carry: _Carry | None = None
         self._waiters: dict[tuple[int, int], _Waiter] = {}
         self._started = self._closing = self._closed = False
         self._t0 = time.monotonic()
@@ -492,10 +512,10 @@ class Link:
             self._stop.set()
             with self._cv:
                 left = len(self._reliable) + (self._pose is not None) + (
-                    self._profile is not None)
+                    self._profile is not None) + (len(self._carry.frames) if self._carry else 0)
                 self._unsent += left
                 self._reliable.clear()
-                self._pose = self._profile = None
+                self._pose = self._profile = self._carry = None
                 self._cv.notify_all()
                 ser = self._ser
             if ser is not None:
@@ -527,13 +547,27 @@ class Link:
         or is impossible (:func:`~dozervision.protocol.field_error`), since PC1 would reject it.
         """
         self._check(pose, p.Pose)
-        slot = _Slot(pose, time.monotonic() if arrival_s is None else arrival_s)
+        arrival = time.monotonic() if arrival_s is None else arrival_s
         with self._cv:
             self._poses += 1
-            if self._pose is not None:
-                self._poses_superseded += 1
-            self._pose = slot
-            self._cv.notify()
+            ser = self._ser
+            fd = getattr(ser, "fd", None) if isinstance(ser, serial.Serial) else None
+            if (self.direct_write and isinstance(fd, int) and not self._busy
+                    and self._pose is None and not self._reliable and self._profile is None
+                    and self._carry is None and not self._closing
+                    and time.monotonic() >= self._line_free_at):
+                frames = [self._encode_locked(self._stamped(pose))]
+                if time.monotonic() >= self._next_hb:
+                    frames.append(self._encode_locked(self._heartbeat()))
+                    self._advance_hb(time.monotonic())
+                self._busy = True
+            else:
+                if self._pose is not None:
+                    self._poses_superseded += 1
+                self._pose = _Slot(pose, arrival)
+                self._cv.notify()
+                return
+        self._write_direct(ser, fd, frames, pose.frame, arrival)
 
     def publish_profile(self, profile: p.Profile, arrival_s: float | None = None) -> None:
         """Hand the latest PROFILE to the writer (latest-wins like :meth:`publish_pose`)."""
@@ -636,7 +670,7 @@ class Link:
         t_end = time.monotonic() + timeout_s
         with self._cv:
             while self._reliable or self._pose is not None or self._profile is not None \
-                    or self._busy:
+                    or self._busy or self._carry is not None:
                 left = t_end - time.monotonic()
                 if left <= 0:
                     return False
@@ -696,7 +730,7 @@ class Link:
 
     # ---- internals: both threads --------------------------------------------------------
 
-    _busy = False  # the writer holds a batch it has not finished writing
+    _busy = False  # a write (by the writer thread or a direct one) is in progress
 
     def _check(self, msg: p.Message, cls: type[p.Message]) -> None:
         if not isinstance(msg, cls):
@@ -757,12 +791,12 @@ class Link:
                     now = time.monotonic()
                     self._update_link_locked(now)
                     has_data = bool(self._reliable) or self._pose is not None or (
-                        self._profile is not None)
+                        self._profile is not None) or self._carry is not None
                     if self._closing and (not has_data or self._ser is None or self._stop.
                                           is_set()):
                         return
-                    if self._ser is None:
-                        cv.wait(0.1)
+                    if self._ser is None or self._busy:  # no port, or a direct write
+                        cv.wait(0.1 if self._ser is None else 0.01)
                         continue
                     hb_due = now >= self._next_hb
                     if now < self._line_free_at:
@@ -775,6 +809,7 @@ class Link:
                     wake = min(wake, now + self.peer_heartbeat_period_s)
                     cv.wait(max(wake - now, 0.0))
                 ser = self._ser
+                carry, self._carry = self._carry, None
                 batch = list(self._reliable)
                 self._reliable.clear()
                 pose, self._pose = self._pose, None
@@ -782,22 +817,22 @@ class Link:
                 self._busy = True
                 frames: list[tuple[p.Message, int, bytes]] = [(o.msg, o.seq, o.data)
                                                               for o in batch]
+                poses: list[tuple[int, float]] = []
                 if pose is not None:
-                    msg = pose.msg
-                    if self.stamp_age:
-                        now_us = monotonic_us()
-                        cap = msg.capture_time_us  # type: ignore[attr-defined]
-                        if 0 < cap <= now_us:
-                            msg = replace(msg, age_us=min(now_us - cap, _U32))  # type: ignore
+                    msg = self._stamped(pose.msg)  # type: ignore[arg-type]
                     frames.append(self._encode_locked(msg))
+                    poses.append((msg.frame, pose.arrival_s))
                 if profile is not None:
                     frames.append(self._encode_locked(profile.msg))
                 if time.monotonic() >= self._next_hb:
                     frames.append(self._encode_locked(self._heartbeat()))
-                    self._next_hb += self.heartbeat_period_s
-                    if self._next_hb < now:  # fell behind (port was down): restart the grid
-                        self._next_hb = now + self.heartbeat_period_s
+                    self._advance_hb(now)
+                if carry is not None:
+                    poses = carry.poses + poses
             data = b"".join(f[2] for f in frames)
+            if carry is not None:
+                data = carry.data + data
+                frames = carry.frames + frames
             t0 = time.monotonic()
             failure = None
             with self._io_lock:
@@ -813,14 +848,7 @@ class Link:
             with cv:
                 self._busy = False
                 if failure is None:
-                    self._bytes_sent += len(data)
-                    for m, _, _ in frames:
-                        self._sent[m.NAME] += 1
-                    if self.pace:
-                        self._line_free_at = t0 + tx_time_s(len(data), self.baud)
-                    if pose is not None:
-                        self._writes.append(PoseWrite(pose.msg.frame, pose.arrival_s,  # type: ignore[attr-defined]
-                                                      t1, len(data)))
+                    self._written_locked(frames, len(data), t0, t1, poses, direct=False)
                 else:
                     if failure == "timeout":
                         self._write_timeouts += 1
@@ -837,6 +865,65 @@ class Link:
             if self._log is not None and failure is None:
                 for m, seq, _ in frames:
                     self._log.frame("tx", m, seq)
+
+    def _write_direct(self, ser: serial.SerialBase, fd: int,
+                      frames: list[tuple[p.Message, int, bytes]], frame: int,
+                      arrival_s: float) -> None:
+        """Write ``frames`` from the caller's thread: one non-blocking write, never waits."""
+        data = b"".join(f[2] for f in frames)
+        failure = None
+        n = 0
+        t0 = time.monotonic()
+        if self._io_lock.acquire(blocking=False):  # (not while the reader closes the port)
+            try:
+                n = os.write(fd, data)  # pyserial opens ports O_NONBLOCK
+            except BlockingIOError:
+                n = 0
+            except OSError as exc:
+                failure = f"{type(exc).__name__}: {exc}"
+                _cancel_read(ser)
+            finally:
+                self._io_lock.release()
+        t1 = time.monotonic()
+        with self._cv:
+            self._busy = False
+            if failure is not None:
+                self._write_errors += 1
+                self._unsent += len(frames)
+                self._lose_port(ser, failure)
+            elif n < len(data):  # buffer full (or port closing): the writer sends the rest
+                self._carry = _Carry(data[n:], frames, [(frame, arrival_s)])
+            else:
+                self._written_locked(frames, n, t0, t1, [(frame, arrival_s)], direct=True)
+            self._cv.notify_all()
+        if self._log is not None and failure is None and n == len(data):
+            for m, seq, _ in frames:
+                self._log.frame("tx", m, seq)
+
+    def _written_locked(self, frames: list[tuple[p.Message, int, bytes]], n_bytes: int,
+                        t0: float, t1: float, poses: list[tuple[int, float]],
+                        direct: bool) -> None:
+        self._bytes_sent += n_bytes
+        for m, _, _ in frames:
+            self._sent[m.NAME] += 1
+        if self.pace:
+            self._line_free_at = t0 + tx_time_s(n_bytes, self.baud)
+        for frame, arrival in poses:
+            self._writes.append(PoseWrite(frame, arrival, t1, n_bytes, direct))
+
+    def _stamped(self, pose: p.Pose) -> p.Pose:
+        """``pose`` with ``age_us`` = now - capture_time_us (if stamp_age and plausible)."""
+        if self.stamp_age:
+            now_us = monotonic_us()
+            cap = pose.capture_time_us
+            if 0 < cap <= now_us:
+                return replace(pose, age_us=min(now_us - cap, _U32))
+        return pose
+
+    def _advance_hb(self, now: float) -> None:
+        self._next_hb += self.heartbeat_period_s
+        if self._next_hb < now:  # fell behind (port was down): restart the grid
+            self._next_hb = now + self.heartbeat_period_s
 
     def _encode_locked(self, msg: p.Message) -> tuple[p.Message, int, bytes]:
         seq = self._encoder.next_seq(type(msg))

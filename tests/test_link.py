@@ -177,7 +177,7 @@ def test_roundtrip_of_every_message_over_a_pty(peer):
         st = link.stats()
     rx = peer.msgs()
     non_hb = [m for m in rx if not isinstance(m, p.Heartbeat)]
-    assert [type(m) for m in non_hb] == [p.StepReq, p.ScanCtrl, p.Nack, p.Pose, p.Profile]
+    assert sorted(m.MSG_ID for m in non_hb) == sorted(m.MSG_ID for m in [*sent, the_pose])
     by_type = {type(m): m for m in non_hb}
     for m in [*sent, the_pose]:
         assert same_fields(by_type[type(m)], m), m

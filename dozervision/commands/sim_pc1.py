@@ -23,7 +23,10 @@ What it does:
   acknowledgements; close the port for ``--close-for`` seconds ``--close-after`` seconds after
   the start (a pty then vanishes for the other side, like a pulled USB adapter);
 * at the end (``--duration``, Ctrl-C or SIGTERM) prints a summary, and writes it as JSON with
-  ``--summary``.
+  ``--summary``. ``pose.age_ms_*`` are the POSE's own ``age_us`` (capture to sending, by PC2's
+  clock); ``pose.transit_ms_*`` are reception time minus ``capture_time_us``, counted only
+  when that difference is plausible (0-10 s), i.e. when PC2 runs on the same machine and uses
+  the same monotonic clock (over a pty).
 """
 
 from __future__ import annotations
@@ -379,6 +382,7 @@ class Pc1Sim:
         self.pose_last: int | None = None
         self.pose_backwards = self.pose_skipped = self.pose_max_jump = 0
         self.pose_ages_us: list[int] = []
+        self.pose_transit_us: list[int] = []
         self.last_pose_t = -math.inf
         self._next_print = 0.0
         self.profiles_known = 0
@@ -551,6 +555,9 @@ class Pc1Sim:
                 self.pose_max_jump = max(self.pose_max_jump, jump)
         self.pose_last = f
         self.pose_ages_us.append(pose.age_us)
+        transit = int(now * 1e6) - pose.capture_time_us
+        if 0 <= transit < 10_000_000:  # same monotonic clock: PC2 on this machine (a pty)
+            self.pose_transit_us.append(transit)
         self.last_pose_t = now
         if not self.opts.quiet and now >= self._next_print:
             self._next_print = now + 1.0 / self.opts.print_rate_hz
@@ -675,11 +682,12 @@ class Pc1Sim:
         """Counters of the run as a JSON-friendly dict."""
         s = self.dec.stats()
         ages = sorted(self.pose_ages_us)
+        transit = sorted(self.pose_transit_us)
 
-        def pct(q: float) -> float | None:
-            if not ages:
+        def pct(q: float, values: list[int] = ages) -> float | None:
+            if not values:
                 return None
-            return round(ages[min(len(ages) - 1, int(q / 100 * len(ages)))] / 1000, 3)
+            return round(values[min(len(values) - 1, int(q / 100 * len(values)))] / 1000, 3)
 
         return {
             "port": self.port.describe(),
@@ -717,6 +725,9 @@ class Pc1Sim:
                 "backwards": self.pose_backwards,
                 "age_ms_median": pct(50),
                 "age_ms_p99": pct(99),
+                "transit_ms_median": pct(50, transit),
+                "transit_ms_p99": pct(99, transit),
+                "transit_samples": len(transit),
             },
             "profile": {"received": self.rx_frames.get("PROFILE", 0),
                         "with_known_values": self.profiles_known},

@@ -11,11 +11,14 @@ written from a seed into a temporary directory) are read:
   about as long as one decode), where read-ahead overlaps decoding with that work.
 
 All variants run alternately in one process (files in the page cache after a warm-up);
-medians over the repeats of the per-frame time.
+medians over the repeats of the per-frame time, and medians of the per-repeat ratios to bare
+(the machine is shared, so a ratio within one repeat is steadier than one of medians).
+Read-ahead can only help when the second core is free: the load average is printed.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import time
@@ -101,8 +104,10 @@ def main(repeats: int = 5) -> dict:
             for k, run in cases.items():
                 times[k].append(run())
     med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    ratio = {k: statistics.median(t / b for t, b in zip(v, times[
+        "bare+work" if k.endswith("+work") else "bare"], strict=True)) for k, v in times.items()}
     print(f"image sequence, {N_FRAMES} PNGs {SIZE[0]}x{SIZE[1]} ({repeats} repeats, medians,"
-          " ms per frame):")
+          f" ms per frame; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores):")
     print(f"  stand-in work alone            {statistics.median(t_work) * 1e3:6.3f}")
     for label, name in (("", "decode only"), ("+work", "decode + work")):
         b = med[f"bare{label}"]
@@ -111,8 +116,10 @@ def main(repeats: int = 5) -> dict:
         for depth, what in ((0, "no read-ahead"), (1, "read-ahead 1"),
                             (2, "read-ahead 2 (default)")):
             m = med[f"ahead{depth}{label}"]
-            print(f"    source, {what:22s}{m:6.3f}  ({m / b:4.2f}x bare)")
+            r = ratio[f"ahead{depth}{label}"]
+            print(f"    source, {what:22s}{m:6.3f}  ({r:4.2f}x bare)")
     results.update({f"{k}_ms": v for k, v in med.items()})
+    results.update({f"{k}_ratio": v for k, v in ratio.items()})
     results["work_ms"] = statistics.median(t_work) * 1e3
     return results
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from functools import lru_cache
 
@@ -13,7 +12,7 @@ from conftest import REPO
 
 from dozervision.camera_io import load_camera
 from dozervision.config import default_rig
-from dozervision.synth.datasets import camera_from_json
+from dozervision.synth.evaluate import displacement_errors_pct, track_sequence, tracking_errors
 from dozervision.synth.rigs import tracking_camera
 from dozervision.targets import Finder, PlaneMapper, TargetGeometry, find_blobs, refine_targets
 from dozervision.tracker import LOST, REACQUIRED, TRACKED, TrackerModel, TrackerState, track_frame
@@ -25,33 +24,15 @@ def tracked(name: str, camera_file: str | None = None):
 
     With the true camera, or with ``camera_file`` (a calibration of it).
     """
-    from dozervision.synth.tracking import read_truth, tracking_set
+    from dozervision.synth.tracking import tracking_set
 
-    d = tracking_set(name)
-    meta = json.loads((d / "truth.json").read_text())
-    camera = camera_from_json(meta["camera"]) if camera_file is None else load_camera(camera_file)
-    model = TrackerModel.from_rig(camera, default_rig())
-    truth = read_truth(d)
-    state = TrackerState()
-    results = []
-    for fname, st in zip(meta["files"], truth, strict=True):
-        grey = cv2.imread(str(d / fname), cv2.IMREAD_GRAYSCALE)
-        res, state = track_frame(model, state, grey, st.t_s, st.frame)
-        results.append(res)
-    return results, truth
+    camera = None if camera_file is None else load_camera(camera_file)
+    return track_sequence(tracking_set(name), camera)
 
 
 def errors(results, truth):
-    px, mm, hd = [], [], []
-    for r, t in zip(results, truth, strict=True):
-        if r.pose is None:
-            continue
-        p = r.pose
-        px += [math.dist(p.large.centre_px, t.large_px), math.dist(p.small.centre_px, t.small_px)]
-        mm += [math.hypot(p.x_c_mm - t.x_c_mm, p.y_c_mm - t.y_c_mm),
-               math.hypot(p.x_b_mm - t.x_b_mm, p.y_b_mm - t.y_b_mm)]
-        hd.append(abs((p.heading_deg - t.heading_deg + 180.0) % 360.0 - 180.0))
-    return np.array(px), np.array(mm), np.array(hd)
+    e = tracking_errors(results, truth)
+    return e.centre_px, e.world_mm, e.heading_deg
 
 
 def visible(t) -> bool:
@@ -129,28 +110,13 @@ def test_table_a3_moves_displacement_error_without_sign(camera_file):
     # the calibrated camera is calib/tracking_camera.yaml: `make demo`'s calibration of the
     # synthetic rig from its chessboard views, so this is calibration + tracking end to end
     results, truth = tracked("moves", camera_file)
-    # group the still frames by their label; each pose is held for several frames
-    by_label: dict[str, list] = {}
-    for r, t in zip(results, truth, strict=True):
-        if r.pose is not None and t.label:
-            by_label.setdefault(t.label, []).append((r.pose, t))
-    names = sorted({lbl[:-1] for lbl in by_label if f"{lbl[:-1]}a" in by_label
-                    and f"{lbl[:-1]}b" in by_label})
-    assert len(names) >= 10, sorted(by_label)
-    rel = []
-    for n in names:
-        p0, t0 = zip(*by_label[f"{n}a"], strict=True)
-        p1, t1 = zip(*by_label[f"{n}b"], strict=True)
-        meas = math.hypot(np.mean([p.x_c_mm for p in p1]) - np.mean([p.x_c_mm for p in p0]),
-                          np.mean([p.y_c_mm for p in p1]) - np.mean([p.y_c_mm for p in p0]))
-        true = math.hypot(t1[0].x_c_mm - t0[0].x_c_mm, t1[0].y_c_mm - t0[0].y_c_mm)
-        assert 350 <= true <= 1450  # Table A.3 spans 0.36-1.4 m
-        rel.append((meas - true) / true * 100)
-    rel = np.array(rel)
+    rel = np.array(list(displacement_errors_pct(results, truth).values()))
+    assert len(rel) >= 14
     print("displacement errors %", np.round(rel, 4))
     assert np.abs(rel).max() <= 0.1, rel
     # no systematic sign: the thesis's system read 2.3 % long on every move
     assert abs(rel.mean()) <= 0.5 * np.abs(rel).max() + 1e-3, rel
+    assert (rel > 0).any() and (rel < 0).any()
 
 
 # --- the parts -----------------------------------------------------------------------------------

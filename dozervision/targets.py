@@ -200,8 +200,8 @@ class PlaneMapper:
         """Pixels as complex u + i v (any shape) -> world X + i Y (mm) on the mapper's plane."""
         rows, cols = self._table_shape
         inv = 1.0 / self.TABLE_STEP_PX
-        fu = np.clip(uv.real * inv + 1.0, 0.0, cols - 1.000001)
-        fv = np.clip(uv.imag * inv + 1.0, 0.0, rows - 1.000001)
+        fu = np.minimum(np.maximum(uv.real * inv + 1.0, 0.0), cols - 1.000001)
+        fv = np.minimum(np.maximum(uv.imag * inv + 1.0, 0.0), rows - 1.000001)
         iu, iv = fu.astype(np.intp), fv.astype(np.intp)
         au, av = fu - iu, fv - iv
         i = iv * cols + iu
@@ -442,11 +442,11 @@ def refine_targets(
     outer = np.add.reduce(prof[..., -_END:], axis=-1) * (1.0 / _END)
     mid = 0.5 * (inner + outer)
     k = np.argmax(prof < mid[..., None], axis=-1)  # first sample darker than the mid-level
-    kc = np.clip(k, 1, m - 1) + _ROWS[: n * p].reshape(n, p)
+    kc = (k + (k == 0)) + _ROWS[: n * p].reshape(n, p)  # k >= 1 to index its predecessor
     pf = prof.ravel()
     p_hi = pf[kc - 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_edge = (k - 1 + (p_hi - mid) / (p_hi - pf[kc])) * _STEP_PX + _T[0]
+    # p_hi >= mid > p_lo wherever the crossing is valid; the epsilon keeps the rest finite
+    t_edge = (k - 1 + (p_hi - mid) / (p_hi - pf[kc] + 1e-6)) * _STEP_PX + _T[0]
     ok = (k >= 2) & (k <= m - 2) & (inner - outer >= geometry.min_contrast)
     ok &= inside[:, None]
     r_edge = np.where(ok, t_edge, 0.0) + e[:, 2:3]  # (n, P)

@@ -1,0 +1,335 @@
+"""Height-map files: ``.npz`` arrays, PNG pictures, PLY point clouds, the mean-height plot.
+
+matplotlib and open3d are imported inside the functions that need them, so importing this
+module (and the tracker) stays fast. Every bad file is a one-line :class:`UserError` naming it.
+
+The ``.npz`` format (numpy ``savez_compressed``, read without pickle):
+
+====================  ===========  =======  =====================================================
+key                   shape        dtype    meaning
+====================  ===========  =======  =====================================================
+``height_mm``         (ny, nx)     float64  mean height of each cell, mm, world Z up; NaN unknown
+``x_mm``              (nx,)        float64  cell centres along world X, mm, step ``cell_mm``
+``y_mm``              (ny,)        float64  cell centres along world Y, mm, step ``cell_mm``
+``count``             (ny, nx)     int64    points averaged in the cell (0: not measured)
+``filled``            (ny, nx)     bool     value from the small-hole fill, not measured
+``cell_mm``           ()           float64  side of a square cell, mm
+``points_outside``    ()           int64    points outside the grid or not finite (optional)
+``format``            ()           str      ``"dozervision.heightmap"`` (optional)
+``version``           ()           int64    1 (optional)
+====================  ===========  =======  =====================================================
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dozervision.errors import UserError
+from dozervision.heightmap import HeightMap, height_difference, mean_height_along_x
+
+FORMAT = "dozervision.heightmap"
+VERSION = 1
+REQUIRED_KEYS = ("height_mm", "x_mm", "y_mm", "count", "filled", "cell_mm")
+#: colour of unknown cells in pictures
+UNKNOWN_COLOUR = (0.6, 0.6, 0.6)
+HEIGHT_CMAP = "viridis"
+DIFF_CMAP = "RdBu"  # red: surface lowered (material removed), blue: raised (added)
+
+
+# --------------------------------------------------------------------------------------------
+# npz
+# --------------------------------------------------------------------------------------------
+
+
+def save_npz(hm: HeightMap, path: str | os.PathLike[str]) -> Path:
+    """Write a height map to ``path`` (``.npz``, compressed; keys in the module docstring)."""
+    path = Path(path)
+    if path.parent != Path():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(path, "wb") as f:  # an open file: numpy would otherwise append '.npz'
+            np.savez_compressed(
+                f, height_mm=hm.height_mm, x_mm=hm.x_mm, y_mm=hm.y_mm, count=hm.count,
+                filled=hm.filled, cell_mm=np.float64(hm.cell_mm),
+                points_outside=np.int64(hm.points_outside), format=np.str_(FORMAT),
+                version=np.int64(VERSION),
+            )
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write height map ({exc.strerror or exc})") from None
+    return path
+
+
+def load_npz(path: str | os.PathLike[str]) -> HeightMap:
+    """Read a height map written by :func:`save_npz`; any problem is a UserError naming it."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: height map not found")
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not a height map (.npz)")
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise UserError(f"{path}: not a height map (a bare .npy array, not an .npz)")
+        with data:
+            arrays = {k: data[k] for k in data.files}
+    except UserError:
+        raise
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read height map ({exc.strerror or exc})") from None
+    except (ValueError, zipfile.BadZipFile, zlib.error, EOFError) as exc:
+        raise UserError(f"{path}: not a height map (.npz): {_first_line(exc)}") from None
+    missing = [k for k in REQUIRED_KEYS if k not in arrays]
+    if missing:
+        raise UserError(f"{path}: not a height map (missing {', '.join(missing)})")
+    fmt = arrays.get("format")
+    if fmt is not None and str(fmt) != FORMAT:
+        raise UserError(f"{path}: not a height map (format '{fmt}')")
+    version = arrays.get("version")
+    if version is not None and int(version) > VERSION:
+        raise UserError(f"{path}: height map format version {int(version)} is newer than "
+                        f"this dozervision reads ({VERSION})")
+    try:
+        cell = arrays["cell_mm"]
+        if cell.shape != () or cell.dtype.kind not in "fiu":
+            raise ValueError("cell_mm must be one number")
+        for k in ("height_mm", "x_mm", "y_mm"):
+            if arrays[k].dtype.kind not in "fiu":
+                raise ValueError(f"{k} must hold numbers")
+        outside = arrays.get("points_outside", np.int64(0))
+        return HeightMap(arrays["height_mm"], arrays["x_mm"], arrays["y_mm"], arrays["count"],
+                         arrays["filled"], float(cell), int(outside))
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"{path}: not a valid height map: {_first_line(exc)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+# --------------------------------------------------------------------------------------------
+# Pictures
+# --------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _figure_size(hm: HeightMap) -> tuple[float, float]:
+    x0, x1, y0, y1 = hm.extent
+    aspect = (y1 - y0) / (x1 - x0)
+    width = 11.0
+    return width, min(12.0, max(3.0, width * aspect * 0.85 + 1.4))
+
+
+def _robust_range(values: np.ndarray, symmetric: bool) -> tuple[float, float, str]:
+    """Colour limits from the 0.5/99.5 percentiles, and matplotlib's colour-bar 'extend'."""
+    if values.size == 0:
+        return (-1.0, 1.0, "neither") if symmetric else (0.0, 1.0, "neither")
+    lo, hi = np.percentile(values, [0.5, 99.5])
+    if symmetric:
+        m = max(abs(lo), abs(hi), 1e-3)
+        lo, hi = -m, m
+    if hi - lo < 1e-3:
+        lo, hi = lo - 0.5, hi + 0.5
+    below, above = values.min() < lo, values.max() > hi
+    extend = {(False, False): "neither", (True, False): "min", (False, True): "max",
+              (True, True): "both"}[(bool(below), bool(above))]
+    return float(lo), float(hi), extend
+
+
+def _draw_map(fig, ax, hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool,
+              label: str):
+    import matplotlib as mpl
+
+    cmap = mpl.colormaps[cmap_name].with_extremes(bad=UNKNOWN_COLOUR)
+    finite = values[np.isfinite(values)]
+    lo, hi, extend = _robust_range(finite, symmetric)
+    im = ax.imshow(np.ma.masked_invalid(values), origin="lower", extent=hm.extent, cmap=cmap,
+                   vmin=lo, vmax=hi, interpolation="nearest", aspect="equal")
+    ax.set_xlabel("X (mm)")
+    ax.set_ylabel("Y (mm)")
+    bar = fig.colorbar(im, ax=ax, extend=extend, fraction=0.046, pad=0.02)
+    bar.set_label(label)
+    return im
+
+
+def save_png(hm: HeightMap, path: str | os.PathLike[str], title: str | None = None) -> Path:
+    """Picture of a height map: colour map of height (mm) with a colour scale bar, mm axes.
+
+    Top view of the world frame (X right, Y up). Unknown cells are grey. The colour range is
+    the 0.5..99.5 percentile of the known heights; the bar's arrows show heights beyond it.
+    """
+    plt = _pyplot()
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=_figure_size(hm))
+    _draw_map(fig, ax, hm, hm.height_mm, HEIGHT_CMAP, False, "height Z (mm)")
+    filled = int(np.count_nonzero(hm.filled))
+    sub = (f"{100 * hm.coverage:.1f} % of cells measured"
+           + (f", {filled} filled" if filled else "") + ", grey: unknown")
+    ax.set_title(f"{title}\n{sub}" if title else sub, fontsize=10)
+    return _save(fig, path, plt)
+
+
+def save_difference_png(
+    pre: HeightMap, post: HeightMap, path: str | os.PathLike[str], title: str | None = None,
+    use_filled: bool = False,
+) -> Path:
+    """Picture of post - pre (mm), diverging colours around 0, grey where either is unknown.
+
+    Red: the surface went down (material removed); blue: it went up (added). The colour range is
+    symmetric, from the 0.5..99.5 percentile of the absolute change.
+    """
+    plt = _pyplot()
+    path = Path(path)
+    d = height_difference(pre, post, use_filled)
+    fig, ax = plt.subplots(figsize=_figure_size(pre))
+    _draw_map(fig, ax, pre, d, DIFF_CMAP, True, "height change post - pre (mm)")
+    sub = "red: lowered (removed), blue: raised (added), grey: not known in both"
+    ax.set_title(f"{title}\n{sub}" if title else sub, fontsize=10)
+    return _save(fig, path, plt)
+
+
+def plot_mean_height_along_x(
+    maps: HeightMap | Sequence[HeightMap], path: str | os.PathLike[str],
+    labels: Sequence[str] | None = None, title: str | None = None,
+) -> Path:
+    """Mean height across Y for each X (mm), unknown cells excluded, and the fraction known.
+
+    The thesis's Fig. 5.1. Several maps (e.g. before and after a pass) share the axes. Upper
+    panel: mean height of the known cells of each X column (gaps where none is known); lower
+    panel: the percentage of each column's cells that are known.
+    """
+    if isinstance(maps, HeightMap):
+        maps = [maps]
+    labels = list(labels) if labels is not None else [None] * len(maps)
+    plt = _pyplot()
+    path = Path(path)
+    fig, (ax1, ax2) = plt.subplots(
+        2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    for hm, label in zip(maps, labels, strict=True):
+        x, mean, frac = mean_height_along_x(hm)
+        ax1.plot(x, mean, lw=1.0, label=label)
+        ax2.plot(x, 100 * frac, lw=1.0, label=label)
+    ax1.set_ylabel("mean height across Y (mm)")
+    ax1.grid(alpha=0.3)
+    if any(lb is not None for lb in labels):
+        ax1.legend(fontsize=8)
+    ax1.set_title(title or "mean height of the known cells across Y, per X", fontsize=10)
+    ax2.set_ylabel("known (%)")
+    ax2.set_ylim(0, 105)
+    ax2.set_xlabel("X (mm)")
+    ax2.grid(alpha=0.3)
+    return _save(fig, path, plt)
+
+
+def _save(fig, path: Path, plt) -> Path:
+    try:
+        if path.parent != Path():
+            path.parent.mkdir(parents=True, exist_ok=True)
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write picture ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# PLY
+# --------------------------------------------------------------------------------------------
+
+
+def cloud_points(points_or_hm: np.ndarray | HeightMap) -> np.ndarray:
+    """(N, 3) float64 world points (mm): the given points (non-finite rows dropped), or a height
+    map's known cells at their centres."""
+    if isinstance(points_or_hm, HeightMap):
+        hm = points_or_hm
+        xs, ys = hm.centres()
+        k = hm.known
+        return np.column_stack([xs[k], ys[k], hm.height_mm[k]])
+    p = np.asarray(points_or_hm, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be an (N, 3) array of X, Y, Z in mm, got {p.shape}")
+    return p[np.all(np.isfinite(p), axis=1)]
+
+
+def height_colours(z_mm: np.ndarray, vmin: float | None = None, vmax: float | None = None,
+                   cmap: str = HEIGHT_CMAP) -> np.ndarray:
+    """(N, 3) float64 RGB in 0..1 of heights through a matplotlib colour map.
+
+    The default range is the 0.5..99.5 percentile of ``z_mm``; values beyond it saturate.
+    """
+    import matplotlib as mpl
+
+    if z_mm.size == 0:
+        return np.zeros((0, 3))
+    lo, hi, _ = _robust_range(z_mm, False)
+    lo = lo if vmin is None else vmin
+    hi = hi if vmax is None else vmax
+    t = np.clip((z_mm - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
+    return mpl.colormaps[cmap](t)[:, :3].astype(np.float64)
+
+
+def save_ply(
+    points_or_hm: np.ndarray | HeightMap, path: str | os.PathLike[str],
+    vmin: float | None = None, vmax: float | None = None,
+) -> Path:
+    """Write a point cloud coloured by height (binary PLY, x y z in mm, 8-bit RGB).
+
+    Points: (N, 3) world points in mm (rows with a non-finite value dropped). A height map: one
+    point per known cell at its centre and height. Colours: viridis over ``vmin..vmax`` (mm;
+    default the 0.5..99.5 percentile of the heights). Written with open3d, imported here only;
+    if open3d cannot be imported, a plain numpy writer produces the same file layout.
+    """
+    path = Path(path)
+    pts = cloud_points(points_or_hm)
+    rgb = height_colours(pts[:, 2], vmin, vmax)
+    if path.parent != Path():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import open3d as o3d
+    except Exception:  # ImportError, or OSError for a missing system library (libGL)
+        return write_ply_numpy(pts, rgb, path)
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(pts)
+    pcd.colors = o3d.utility.Vector3dVector(rgb)
+    if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False, print_progress=False):
+        raise UserError(f"{path}: cannot write point cloud")
+    return path
+
+
+def write_ply_numpy(points_mm: np.ndarray, rgb: np.ndarray, path: str | os.PathLike[str]) -> Path:
+    """Binary little-endian PLY of (N, 3) points (float64) and (N, 3) RGB in 0..1 (uchar)."""
+    path = Path(path)
+    n = points_mm.shape[0]
+    rec = np.empty(n, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
+                             ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rec["x"], rec["y"], rec["z"] = points_mm[:, 0], points_mm[:, 1], points_mm[:, 2]
+    c = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+    rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment dozervision height cloud, mm\n"
+        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    try:
+        with open(path, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(rec.tobytes())
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write point cloud ({exc.strerror or exc})") from None
+    return path

@@ -1,0 +1,99 @@
+"""``dozervision diff`` as a user runs it: real subprocesses, real files, one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_cli
+
+from dozervision.heightmap import GridSpec, HeightMap
+from dozervision.heightmap_io import save_npz
+
+
+def box_map(grid: GridSpec, height_mm: float, box: tuple[float, float, float, float],
+            unknown_x_from: float | None = None) -> HeightMap:
+    """A floor at 0 with a flat box of ``height_mm`` over box = (x0, x1, y0, y1), mm."""
+    xs, ys = np.meshgrid(grid.x_mm, grid.y_mm)
+    x0, x1, y0, y1 = box
+    h = np.where((xs >= x0) & (xs < x1) & (ys >= y0) & (ys < y1), height_mm, 0.0)
+    if unknown_x_from is not None:
+        h[xs >= unknown_x_from] = np.nan
+    count = np.isfinite(h).astype(np.int64) * 3
+    return HeightMap(h, grid.x_mm, grid.y_mm, count, np.zeros(h.shape, bool), grid.cell_mm)
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scans")
+    grid = GridSpec(0.0, -500.0, 600, 250, 2.0)
+    # a 20 mm pile over 300 x 100 mm lowered to 15 mm; after the pass X >= 1100 is unknown
+    # (outside the pile): 150 cm^3 removed, nothing added
+    save_npz(box_map(grid, 20.0, (200, 500, -300, -200)), d / "pre.npz")
+    save_npz(box_map(grid, 15.0, (200, 500, -300, -200), unknown_x_from=1100), d / "post.npz")
+    save_npz(box_map(GridSpec(0.0, -500.0, 400, 167, 3.0), 15.0, (200, 500, -300, -200)),
+             d / "coarse.npz")
+    np.savez(d / "other.npz", image=np.zeros((4, 4)))
+    return d
+
+
+def test_diff_prints_volumes_and_writes_the_picture(scans, tmp_path):
+    out = tmp_path / "out"
+    proc = run_cli("diff", str(scans / "pre.npz"), str(scans / "post.npz"), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+    assert "removed 150.00 cm^3 (7500 cells lowered, up to 5.00 mm)" in text
+    assert "added   0.00 cm^3" in text
+    assert "net     -150.00 cm^3" in text
+    assert "compared 137500 cells known in both (91.7 % of the grid" in text
+    for name in ("diff.png", "diff_profile.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape[1] > 800, name
+        assert f"wrote {out / name}" in text
+
+
+def test_diff_json_and_default_output_beside_post(scans, tmp_path):
+    pre, post = tmp_path / "a.npz", tmp_path / "b.npz"
+    pre.write_bytes((scans / "pre.npz").read_bytes())
+    post.write_bytes((scans / "post.npz").read_bytes())
+    # swapped: the pile grows back, 150 cm^3 added
+    proc = run_cli("diff", str(post), str(pre), "--json", "--threshold", "0.5")
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(proc.stdout)
+    assert s["added_cm3"] == pytest.approx(150.0) and s["removed_cm3"] == 0.0
+    assert s["net_cm3"] == pytest.approx(150.0) and s["threshold_mm"] == 0.5
+    assert s["cells_compared"] == 137500 and s["cell_mm"] == 2.0
+    assert s["post_measured_fraction"] == 1.0
+    assert (tmp_path / "diff.png").is_file() and s["pictures"][0] == str(tmp_path / "diff.png")
+    proc = run_cli("diff", str(pre), str(post), "--json", "--no-picture")
+    assert proc.returncode == 0 and json.loads(proc.stdout)["pictures"] == []
+
+
+def test_diff_errors_are_one_line(scans, tmp_path):
+    pre, post = str(scans / "pre.npz"), str(scans / "post.npz")
+    missing = str(tmp_path / "nope.npz")
+    assert_one_line_error(run_cli("diff", pre, missing), missing, "not found")
+    other = str(scans / "other.npz")
+    assert_one_line_error(run_cli("diff", other, post), other, "not a height map")
+    text = tmp_path / "text.npz"
+    text.write_text("hello\n")
+    assert_one_line_error(run_cli("diff", pre, str(text)), str(text), "not a height map")
+    coarse = str(scans / "coarse.npz")
+    assert_one_line_error(run_cli("diff", pre, coarse), pre, coarse, "different grids",
+                          "cell 2 mm vs 3 mm")
+    bad = run_cli("diff", pre, post, "--threshold", "-1")  # argparse: usage, then the error
+    assert bad.returncode == 2 and "threshold must be >= 0 mm" in bad.stderr.splitlines()[-1]
+
+
+def test_diff_with_no_cell_known_in_both(tmp_path):
+    grid = GridSpec(0.0, 0.0, 10, 10, 2.0)
+    a = box_map(grid, 1.0, (0, 20, 0, 20), unknown_x_from=10)
+    h = np.where(np.isnan(a.height_mm), 2.0, np.nan)
+    b = HeightMap(h, grid.x_mm, grid.y_mm, np.isfinite(h).astype(np.int64),
+                  np.zeros(h.shape, bool), 2.0)
+    save_npz(a, tmp_path / "a.npz")
+    save_npz(b, tmp_path / "b.npz")
+    assert_one_line_error(run_cli("diff", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")),
+                          "no cell is known in both")

@@ -1,0 +1,858 @@
+"""Laser stripe extraction from one scan-camera image (A.6.3, SPEC pipeline 3).
+
+The steps, for one laser-on image and the scan's laser-off image:
+
+1. **Beam only**: ``on - off``, saturating at 0 (:func:`subtract_background`); 8-bit images are
+   never subtracted in ``uint8`` arithmetic, which wraps. Without a laser-off image the
+   background is estimated from the laser-on image itself (:func:`estimate_background`).
+2. **Search band**: every *line* of the image (a column when the stripe runs across the image,
+   a row when it runs down it, see ``orientation``) is searched only between its band limits,
+   the stretch the stripe can physically occupy (:func:`band_from_line`). A reflection
+   brighter than the stripe outside the band is never taken.
+3. **Peak and threshold**: the brightest pixel of the line; the beam is what lies above
+   ``threshold_fraction`` of that peak (15 % by default, A.6.3 step 2). Lines whose peak is
+   below ``min_peak`` have no stripe (NaN).
+4. **Sub-pixel centre**: one of :data:`ESTIMATORS` on the profile around the peak: the
+   reference rig's mean of the thresholded pixels (``"mean"``, A.6.3 step 3), an intensity
+   weighted centroid (``"centroid"``, the default), a 3-point Gaussian fit (``"gauss3"``) or a
+   1-D Steger line detector (``"steger"``).
+5. **Two pieces**: a line with a second beam piece more than ``max_beam_width_px`` away keeps
+   the piece nearer the running mean of the stripe (A.6.3 step 4) and is flagged ``ambiguous``.
+6. **Reference line and c'**: a robust fit of the stripe on the known bare floor
+   (:func:`fit_reference_line`, A.6.3 step 5) and every point's offset from it
+   (:func:`offsets`, the c' of A.24-A.26).
+
+Everything here is a pure function of numpy arrays. Pixel coordinates are full-image: u to the
+right (the column index), v down (the row index), pixel centres at integers, so pixel ``i``
+covers ``[i - 0.5, i + 0.5]``. Grey levels are the image's own units (0-255 for 8-bit
+images). "Position" is the coordinate along the search axis (v for ``"columns"``, u for
+``"rows"``); "line" is the index of the column (or row) the position belongs to.
+
+Measured on exact synthetic stripes (``python tests/test_stripe.py`` prints the table): the
+windowed centroid is the default, because it is unbiased, within 0.1 px RMS at realistic
+sensor noise and the only estimator that stays so on saturated stripes; ``"steger"`` is a
+little better on clean unsaturated stripes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DEFAULT_ESTIMATOR",
+    "ESTIMATORS",
+    "ORIENTATIONS",
+    "Profiles",
+    "ReferenceLine",
+    "Stripe",
+    "band_from_line",
+    "beam_sigma_from_width",
+    "estimate_background",
+    "extract_stripe",
+    "fit_reference_line",
+    "offsets",
+    "orientation_from_direction",
+    "subtract_background",
+]
+
+ORIENTATIONS: tuple[str, ...] = ("columns", "rows")
+DEFAULT_ESTIMATOR = "centroid"
+
+_GAP_CLOSE_PX = 2  # below-threshold gaps this short (speckle holes) do not split a beam piece
+
+
+# --------------------------------------------------------------------------------------------
+# The result
+
+
+@dataclass(frozen=True)
+class Stripe:
+    """The stripe found in one image: one entry per image line (column or row).
+
+    All arrays have one element per line, in line order (line ``i`` is column ``u = i`` for
+    ``orientation == "columns"``, row ``v = i`` for ``"rows"``).
+
+    - ``position_px``: sub-pixel stripe centre along the search axis (v for columns, u for
+      rows), full-image px; NaN where the line has no stripe.
+    - ``peak``: beam peak above background, grey levels (0 where no stripe). On a saturated
+      line it is the saturation level minus the background there, a lower bound.
+    - ``width_px``: width of the beam piece above the threshold, px (pixels counted).
+    - ``saturated``: the laser-on image reached ``saturation_level`` inside the beam piece.
+    - ``ambiguous``: a second beam piece more than ``max_beam_width_px`` away was present; the
+      piece nearer the running mean of the stripe was kept (A.6.3 step 4).
+    - ``orientation``: ``"columns"`` (one position per image column; the stripe runs roughly
+      along the image rows) or ``"rows"`` (the transpose).
+    - ``estimator``: the name in :data:`ESTIMATORS` that gave ``position_px``.
+    """
+
+    position_px: np.ndarray
+    peak: np.ndarray
+    width_px: np.ndarray
+    saturated: np.ndarray
+    ambiguous: np.ndarray
+    orientation: str
+    estimator: str
+
+    def __post_init__(self) -> None:
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {self.orientation!r}")
+        n = len(self.position_px)
+        for name in ("peak", "width_px", "saturated", "ambiguous"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"Stripe.{name} has {len(getattr(self, name))} entries, not {n}")
+
+    def __len__(self) -> int:
+        return len(self.position_px)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Bool per line: the line has a stripe position."""
+        return np.isfinite(self.position_px)
+
+    @property
+    def lines(self) -> np.ndarray:
+        """Line index of every valid point (column u for ``"columns"``, row v for ``"rows"``)."""
+        return np.flatnonzero(self.valid)
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the image's lines that have a stripe position."""
+        return float(np.mean(self.valid)) if len(self) else 0.0
+
+    def uv(self) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (u, v) px of every line, NaN where it has no stripe."""
+        line = np.arange(len(self), dtype=np.float64)
+        line[~self.valid] = np.nan
+        if self.orientation == "columns":
+            return line, self.position_px.astype(np.float64)
+        return self.position_px.astype(np.float64), line
+
+    def points_uv(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """(N, 2) array of the (u, v) px of the valid points, in line order.
+
+        ``mask`` (bool per line) selects further, e.g. ``~stripe.ambiguous``.
+        """
+        keep = self.valid if mask is None else self.valid & np.asarray(mask, dtype=bool)
+        u, v = self.uv()
+        return np.stack([u[keep], v[keep]], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Background
+
+
+def subtract_background(on: np.ndarray, off: np.ndarray, *, signed: bool = False) -> np.ndarray:
+    """The "beam only" image ``on - off`` (A.6.3 step 1), grey levels, same frame as the inputs.
+
+    ``signed=False`` (the default) saturates at 0 and keeps the input dtype (``cv2.subtract``
+    for integer images); ``signed=True`` returns the signed difference (int16 for 8-bit
+    images, int32 for 16-bit, float32 otherwise). Neither wraps around, as ``uint8``
+    arithmetic would.
+    """
+    on = np.asarray(on)
+    off = np.asarray(off)
+    if on.shape != off.shape:
+        raise ValueError(f"laser-on image is {on.shape}, laser-off image is {off.shape}")
+    if on.dtype != off.dtype:
+        raise ValueError(f"laser-on image is {on.dtype}, laser-off image is {off.dtype}")
+    if signed:
+        wide = {np.dtype(np.uint8): np.int16, np.dtype(np.uint16): np.int32}.get(
+            on.dtype, np.float32)
+        return on.astype(wide) - off.astype(wide)
+    if on.dtype in (np.uint8, np.uint16):
+        return cv2.subtract(on, off)
+    diff = on.astype(np.float32) - off.astype(np.float32)
+    np.maximum(diff, 0, out=diff)
+    return diff
+
+
+def estimate_background(
+    on: np.ndarray,
+    *,
+    orientation: str = "columns",
+    length_px: int | None = None,
+    max_beam_width_px: float = 5.0,
+) -> np.ndarray:
+    """Background of a laser-on image without a laser-off image (``--no-laser-off``).
+
+    Per line (column for ``"columns"``), a grey-level opening along the search axis with a
+    segment ``length_px`` long (default ``4 * max_beam_width_px + 1``): whatever is narrower
+    than that along the line, the stripe included, is removed, and the rest is taken as
+    background.
+
+    What it assumes: the beam (a saturated beam included) is narrower than ``length_px``
+    along the search axis; the ambient image varies slowly over that length (texture finer
+    than it, such as small bright stones, is kept in the "beam only" image and can be taken
+    for stripe if brighter than the threshold); and the opening follows the lower envelope of
+    the sensor noise, so the background comes out about one noise sd too low. Prefer a real
+    laser-off image.
+    """
+    _check_orientation(orientation)
+    on = np.asarray(on)
+    if on.ndim != 2:
+        raise ValueError(f"expected a grey image, got shape {on.shape}")
+    n = int(length_px) if length_px is not None else int(4 * math.ceil(max_beam_width_px) + 1)
+    if n < 1:
+        raise ValueError(f"length_px must be >= 1, got {n}")
+    ksize = (1, n) if orientation == "columns" else (n, 1)  # (width, height) in OpenCV
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, ksize)
+    src = on if on.dtype in (np.uint8, np.uint16, np.float32) else on.astype(np.float32)
+    return cv2.morphologyEx(src, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
+# --------------------------------------------------------------------------------------------
+# Estimators
+
+
+@dataclass(frozen=True)
+class Profiles:
+    """Background-subtracted profiles around the peak of ``m`` lines: the estimators' input.
+
+    Arrays are ``(m, K)``, one row per line, ``K = 2 * R + 1`` pixels along the search axis
+    centred on the line's peak pixel (offsets ``-R .. R`` px). Pixels outside the image or the
+    search band are 0 and never saturated.
+
+    - ``values``: grey levels above background (float32).
+    - ``offsets``: (K,) px of each column of ``values`` relative to ``centre``.
+    - ``centre``: (m,) full-image index along the search axis of each line's peak pixel.
+    - ``threshold``: (m,) grey levels: the beam is what lies above it.
+    - ``saturated``: (m, K) bool, the laser-on image reached the saturation level there.
+    - ``core_lo``, ``core_hi``: (m,) px offsets of the first and last saturated pixel of the
+      beam piece around the peak (0, 0 on an unsaturated line).
+    - ``sigma_px``: (m,) beam sd along the search axis, px (from the beam width).
+    """
+
+    values: np.ndarray
+    offsets: np.ndarray
+    centre: np.ndarray
+    threshold: np.ndarray
+    saturated: np.ndarray
+    core_lo: np.ndarray
+    core_hi: np.ndarray
+    sigma_px: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def radius(self) -> int:
+        return (len(self.offsets) - 1) // 2
+
+    @property
+    def core_mid(self) -> np.ndarray:
+        """(m,) px offset of the middle of the saturated plateau (0 when unsaturated)."""
+        return 0.5 * (self.core_lo + self.core_hi)
+
+    @property
+    def above(self) -> np.ndarray:
+        """(m, K) bool: above the threshold."""
+        if "above" not in self._cache:
+            self._cache["above"] = self.values > self.threshold[:, None]
+        return self._cache["above"]
+
+    @property
+    def run(self) -> np.ndarray:
+        """(m, K) bool: the connected run of above-threshold pixels containing the peak."""
+        if "run" not in self._cache:
+            self._cache["run"] = _run_through_centre(self.above, self.radius)
+        return self._cache["run"]
+
+
+Estimator = Callable[[Profiles], np.ndarray]
+"""Maps :class:`Profiles` of ``m`` lines to (m,) sub-pixel offsets from ``centre``, px (NaN
+where it cannot estimate)."""
+
+
+def _run_through_centre(mask: np.ndarray, r: int) -> np.ndarray:
+    """(m, K) bool: the connected run of ``mask`` that contains index ``r`` of each row."""
+    fwd = np.cumprod(mask[:, r:], axis=1, dtype=np.uint8).astype(bool)
+    bwd = np.cumprod(mask[:, r::-1], axis=1, dtype=np.uint8).astype(bool)
+    out = np.zeros_like(mask)
+    out[:, r:] = fwd
+    out[:, : r + 1] |= bwd[:, ::-1]
+    return out
+
+
+def est_mean(p: Profiles) -> np.ndarray:
+    """The reference rig's estimator (A.6.3 step 3): mean index of the thresholded pixels.
+
+    Unweighted, over the beam piece (the connected run above the threshold around the peak);
+    its resolution is half a pixel at best and speckle moves whole pixels in or out.
+    """
+    run = p.run
+    n = run.sum(axis=1)
+    s = (run * p.offsets[None, :]).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, s / np.maximum(n, 1), np.nan)
+
+
+def est_centroid(p: Profiles) -> np.ndarray:
+    """Intensity-weighted centroid above the threshold in a window of 3 sd around the peak.
+
+    Weights ``max(value - threshold, 0)`` inside ``|offset - plateau middle| <= 3 sd + plateau
+    half-width``: the window holds the whole above-threshold beam wherever the true centre
+    lies within the peak pixel, so it does not truncate one side; on a saturated line the flat
+    top is symmetric about the centre and still centres the estimate.
+    """
+    half = 3.0 * p.sigma_px + 0.5 * (p.core_hi - p.core_lo)
+    win = np.abs(p.offsets[None, :] - p.core_mid[:, None]) <= half[:, None]
+    w = np.where(win, p.values - p.threshold[:, None], 0.0)
+    np.maximum(w, 0.0, out=w)
+    sw = w.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(sw > 0, (w * p.offsets[None, :]).sum(axis=1) / sw, np.nan)
+
+
+def _gauss3_raw(p: Profiles) -> np.ndarray:
+    """3-point Gaussian fit (a parabola through the logs of the peak and its two neighbours).
+
+    Exact for a sampled Gaussian; on a saturated line the top is flat and it is wrong by up
+    to half the plateau (see :func:`est_gauss3`).
+    """
+    r = p.radius
+    a = np.log(np.maximum(p.values[:, r - 1], 0.5))
+    b = np.log(np.maximum(p.values[:, r], 0.5))
+    c = np.log(np.maximum(p.values[:, r + 1], 0.5))
+    den = a - 2.0 * b + c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = 0.5 * (a - c) / den
+    ok = (den < 0) & (np.abs(d) <= 1.0)
+    return np.where(ok, d, np.nan)
+
+
+def est_gauss3(p: Profiles) -> np.ndarray:
+    """3-point Gaussian fit; saturated lines fall back to the windowed centroid.
+
+    A saturated peak has no curvature to fit (the log-parabola through a flat top lands
+    anywhere on the plateau), so those lines are measured by :func:`est_centroid` instead;
+    they remain flagged in :attr:`Stripe.saturated`.
+    """
+    d = _gauss3_raw(p)
+    sat = (p.saturated & p.run).any(axis=1)
+    if sat.any():
+        d = np.where(sat, est_centroid(p), d)
+    return d
+
+
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+
+
+def est_steger(p: Profiles) -> np.ndarray:
+    """1-D Steger: zero of the first derivative of the Gaussian-smoothed profile.
+
+    The profile is taken as a sum of pixel-centred samples and smoothed with a Gaussian of sd
+    matched to the beam (its own sd; on a saturated line at least ``plateau / (2 sqrt 3)``,
+    Steger's condition for a bar-shaped line). The zero of the derivative is found by two
+    Newton steps from the plateau middle with the analytic first and second derivatives, so
+    it is the zero of the continuous smoothed profile, not of a resampled one. Uses every
+    pixel of the window, below the threshold too, so it averages noise over more pixels than
+    the centroid does; it is best at low noise.
+    """
+    plateau = (p.core_hi - p.core_lo + 1).astype(np.float64)
+    s = np.maximum(p.sigma_px, np.where(plateau > 1, plateau / math.sqrt(3.0), 0.0))
+    win = np.abs(p.offsets[None, :] - p.core_mid[:, None]) <= (4.0 * s + 1.0)[:, None]
+    vals = np.where(win, p.values, 0.0).astype(np.float64)
+    k = p.offsets[None, :].astype(np.float64)
+    x = p.core_mid.astype(np.float64)
+    inv2 = 1.0 / (s * s)
+    for _ in range(4):
+        dx = x[:, None] - k
+        g = np.exp(-0.5 * dx * dx * inv2[:, None])
+        d1 = (vals * (-dx) * g).sum(axis=1)  # x sigma^2 x sqrt(2 pi) sigma: signs only matter
+        d2 = (vals * (dx * dx * inv2[:, None] - 1.0) * g).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # Newton where the smoothed profile is concave, else half a pixel uphill
+            step = np.where(d2 < 0, -d1 / d2, 0.5 * np.sign(d1))
+        x = x + np.clip(step, -1.0, 1.0)
+    ok = np.isfinite(x) & (np.abs(x - p.core_mid) <= 1.5 + 0.5 * plateau)
+    return np.where(ok, x, np.nan)
+
+
+ESTIMATORS: dict[str, Estimator] = {
+    "mean": est_mean,
+    "centroid": est_centroid,
+    "gauss3": est_gauss3,
+    "steger": est_steger,
+}
+"""Sub-pixel stripe-centre estimators by name (the rig config's choice)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry helpers
+
+
+def _check_orientation(orientation: str) -> None:
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+
+
+def orientation_from_direction(du: float, dv: float) -> str:
+    """Orientation for a stripe whose image direction is (du, dv) px.
+
+    ``"columns"`` (one position per column) when the stripe runs closer to the image rows
+    (``|du| >= |dv|``), else ``"rows"``. The direction comes from the laser geometry: the
+    image of two points of the laser line on the floor.
+    """
+    return "columns" if abs(du) >= abs(dv) else "rows"
+
+
+def beam_sigma_from_width(width_px: float, threshold_fraction: float = 0.15) -> float:
+    """Gaussian beam sd, px, whose full width at ``threshold_fraction`` of the peak is
+    ``width_px`` (for 15 %: width = 3.90 sd)."""
+    return float(width_px) / (2.0 * math.sqrt(2.0 * math.log(1.0 / threshold_fraction)))
+
+
+def band_from_line(
+    floor_px: np.ndarray | ReferenceLine,
+    n_lines: int,
+    *,
+    shift_px: float | np.ndarray,
+    margin_px: float = 5.0,
+) -> np.ndarray:
+    """Search band, (n_lines, 2) px, from the floor line to the tallest material plus a margin.
+
+    ``floor_px`` is the floor line's position on every line (an array, NaN where unknown) or a
+    :class:`ReferenceLine`; ``shift_px`` (scalar or per line) is the signed displacement of
+    the stripe along the search axis, px, that the tallest expected material causes (it comes
+    from the triangulation geometry; its sign says which way raised material moves the
+    stripe). Limits are inclusive, in full-image px along the search axis.
+    """
+    lines = np.arange(n_lines, dtype=np.float64)
+    if isinstance(floor_px, ReferenceLine):
+        base = floor_px.position_at(lines)
+    else:
+        base = np.asarray(floor_px, dtype=np.float64)
+        if base.shape != (n_lines,):
+            raise ValueError(f"floor line has shape {base.shape}, expected ({n_lines},)")
+    top = base + np.asarray(shift_px, dtype=np.float64)
+    return np.stack([np.minimum(base, top) - margin_px, np.maximum(base, top) + margin_px], 1)
+
+
+def _band_limits(band, n_lines: int, n_search: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-line inclusive integer limits (lo, hi) along the search axis, or None (no band)."""
+    if band is None:
+        return None
+    b = np.asarray(band, dtype=np.float64)
+    if b.shape == (2,):
+        b = np.broadcast_to(b, (n_lines, 2))
+    elif b.shape == (2, n_lines) and n_lines != 2:
+        b = b.T
+    if b.shape != (n_lines, 2):
+        raise ValueError(f"band must be (lo, hi) or shape ({n_lines}, 2), got {b.shape}")
+    bad = ~np.isfinite(b).all(axis=1)
+    lo = np.where(bad, n_search, np.floor(np.nan_to_num(b[:, 0])))
+    hi = np.where(bad, -1, np.ceil(np.nan_to_num(b[:, 1])))
+    lo = np.clip(lo, 0, n_search).astype(np.int64)
+    hi = np.clip(hi, -1, n_search - 1).astype(np.int64)
+    return lo, hi
+
+
+# --------------------------------------------------------------------------------------------
+# Extraction
+
+
+def _lines_view(img: np.ndarray, orientation: str) -> np.ndarray:
+    """The image as (n_lines, n_search), C-contiguous (one row per line)."""
+    if orientation == "rows":
+        return np.ascontiguousarray(img)
+    if img.dtype in (np.uint8, np.uint16, np.float32, np.int16, np.float64):
+        return cv2.transpose(img)
+    return np.ascontiguousarray(img.T)
+
+
+def _profiles(
+    lines_img: np.ndarray,
+    on: np.ndarray,
+    orientation: str,
+    rows: np.ndarray,
+    centre: np.ndarray,
+    limits: tuple[np.ndarray, np.ndarray],
+    radius: int,
+    threshold_fraction: float,
+    saturation_level: float,
+    sigma: float | None,
+) -> Profiles:
+    """Gather the profiles of lines ``rows`` around their peak pixel ``centre``."""
+    n_search = lines_img.shape[1]
+    offs = np.arange(-radius, radius + 1)
+    idx = centre[:, None] + offs[None, :]
+    lo, hi = limits
+    inside = (idx >= lo[rows, None]) & (idx <= hi[rows, None])
+    idxc = np.clip(idx, 0, n_search - 1)
+    vals = lines_img[rows[:, None], idxc].astype(np.float32)
+    vals[~inside] = 0.0
+    if orientation == "columns":
+        raw = on[idxc, rows[:, None]]
+    else:
+        raw = on[rows[:, None], idxc]
+    sat = (raw >= saturation_level) & inside
+    if sat.any():
+        # a saturated pixel's value above background is unknown (>= saturation - background,
+        # which varies with the background): give the whole plateau one level, so the flat
+        # top is symmetric and does not lean towards the darker background
+        top = np.where(sat, vals, 0.0).max(axis=1)
+        vals = np.where(sat, top[:, None], vals)
+    peak = vals[:, radius]
+    thr = (threshold_fraction * peak).astype(np.float32)
+    # the saturated plateau: the saturated pixels of the beam piece around the peak (the peak
+    # pixel itself may be an unsaturated one beside the plateau, on a darker background)
+    run = _run_through_centre(vals > thr[:, None], radius)
+    sat_run = sat & run
+    any_sat = sat_run.any(axis=1)
+    core_lo = np.where(any_sat, np.argmax(sat_run, axis=1) - radius, 0).astype(np.int64)
+    core_hi = np.where(any_sat, radius - np.argmax(sat_run[:, ::-1], axis=1), 0).astype(np.int64)
+    if sigma is None:
+        sig = np.full(len(rows), np.nan)
+    else:
+        sig = np.full(len(rows), float(sigma))
+    p = Profiles(vals, offs, centre, thr, sat, core_lo, core_hi, sig)
+    p._cache["run"] = run
+    if sigma is None:
+        # sd from this line's width at the threshold (sampled widths are whole pixels, so
+        # take the frame's median over unsaturated lines, kept within sensible bounds)
+        width = p.run.sum(axis=1).astype(np.float64)
+        ok = ~any_sat & (width > 0)
+        if ok.any():
+            med = float(np.median(width[ok]))
+            w = float(np.mean(width[ok][np.abs(width[ok] - med) <= 2.0]))
+        else:
+            w = 5.0
+        s = beam_sigma_from_width(w, threshold_fraction)
+        p.sigma_px[:] = min(max(s, 0.6), radius / 3.0)
+    return p
+
+
+def _pieces(profile: np.ndarray, thr: float, min_peak: float) -> list[tuple[int, int, int]]:
+    """Beam pieces of one line's band-masked profile: (start, stop, peak index) each.
+
+    Runs above ``thr`` separated by gaps of up to ``_GAP_CLOSE_PX`` px are one piece; a piece
+    counts only if its peak reaches ``min_peak``.
+    """
+    above = np.flatnonzero(profile > thr)
+    if above.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(above) > _GAP_CLOSE_PX + 1)
+    starts = np.concatenate([[0], breaks + 1])
+    stops = np.concatenate([breaks, [above.size - 1]])
+    out = []
+    for a, b in zip(starts, stops, strict=True):
+        s, e = int(above[a]), int(above[b]) + 1
+        k = s + int(np.argmax(profile[s:e]))
+        if profile[k] >= min_peak:
+            out.append((s, e, k))
+    return out
+
+
+def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarray:
+    """Running mean of ``pos`` over the ``good`` lines within ``half`` lines, on every line.
+
+    Lines with no good neighbour within ``half`` take the value interpolated between the
+    nearest good lines on either side; NaN everywhere if no line is good.
+    """
+    n = len(pos)
+    if not good.any():
+        return np.full(n, np.nan)
+    v = np.where(good, pos, 0.0)
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    k = np.concatenate([[0], np.cumsum(good.astype(np.int64))])
+    i = np.arange(n)
+    a = np.clip(i - half, 0, n)
+    b = np.clip(i + half + 1, 0, n)
+    cnt = k[b] - k[a]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (c[b] - c[a]) / cnt
+    have = cnt > 0
+    if not have.all():
+        gl = np.flatnonzero(have)
+        mean[~have] = np.interp(np.flatnonzero(~have), gl, mean[gl])
+    return mean
+
+
+def extract_stripe(
+    on: np.ndarray,
+    off: np.ndarray | None,
+    *,
+    orientation: str = "columns",
+    band: np.ndarray | tuple[float, float] | None = None,
+    threshold_fraction: float = 0.15,
+    max_beam_width_px: float = 5.0,
+    estimator: str = DEFAULT_ESTIMATOR,
+    saturation_level: float = 255,
+    min_peak: float = 20.0,
+    beam_sigma_px: float | None = None,
+    running_mean_lines: int = 25,
+) -> Stripe:
+    """Find the laser stripe in one laser-on image (A.6.3 steps 1-4).
+
+    - ``on``, ``off``: grey images (H, W) of one dtype, full-image px. ``off=None`` estimates
+      the background from ``on`` (:func:`estimate_background`, which says what it assumes).
+    - ``orientation``: ``"columns"`` gives one position per image column (the stripe runs
+      roughly along the rows); ``"rows"`` one per image row. Take it from the laser geometry
+      (:func:`orientation_from_direction`) or the rig config; it is never guessed here.
+    - ``band``: search limits along the search axis, inclusive, full-image px: ``(lo, hi)`` for
+      every line or an (n_lines, 2) array (NaN: do not search that line); see
+      :func:`band_from_line`. None searches the whole line.
+    - ``threshold_fraction``: the beam is what lies above this fraction of each line's peak.
+    - ``max_beam_width_px``: a second piece whose peak is further than this from the kept
+      piece's makes the line ``ambiguous``; it also sizes the profile window.
+    - ``estimator``: a name in :data:`ESTIMATORS`.
+    - ``saturation_level``: grey level at which the laser-on image is saturated.
+    - ``min_peak``: grey levels above background a line's peak needs to count as stripe (and a
+      second piece to count as one); below it the line has no stripe.
+    - ``beam_sigma_px``: beam sd along the search axis, px, for the centroid window and the
+      Steger smoothing; None measures it on this image (median width at the threshold).
+    - ``running_mean_lines``: half-length, in lines, of the running mean that decides between
+      two pieces.
+
+    Vectorised over lines; only lines that hold a second candidate piece are looked at one by
+    one.
+    """
+    _check_orientation(orientation)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown stripe estimator {estimator!r}; choose from "
+                         f"{', '.join(ESTIMATORS)}")
+    if not 0.0 < threshold_fraction < 1.0:
+        raise ValueError(f"threshold_fraction must be in (0, 1), got {threshold_fraction}")
+    on = np.asarray(on)
+    if on.ndim != 2:
+        raise ValueError(f"expected a grey image, got shape {on.shape}")
+    if off is None:
+        off = estimate_background(on, orientation=orientation,
+                                  max_beam_width_px=max_beam_width_px)
+    diff = subtract_background(on, off)
+    lines_img = _lines_view(diff, orientation)
+    n_lines, n_search = lines_img.shape
+
+    limits = _band_limits(band, n_lines, n_search)
+    if limits is None:
+        limits = (np.zeros(n_lines, np.int64), np.full(n_lines, n_search - 1, np.int64))
+        s0, s1 = 0, n_search
+        masked = lines_img.copy()  # the second-piece search below writes into it
+    else:
+        lo, hi = limits
+        usable = lo <= hi
+        s0 = int(lo[usable].min()) if usable.any() else 0
+        s1 = int(hi[usable].max()) + 1 if usable.any() else 1
+        idx = np.arange(s0, s1)[None, :]
+        inband = (idx >= lo[:, None]) & (idx <= hi[:, None])
+        masked = lines_img[:, s0:s1] * inband.astype(lines_img.dtype)
+    # `masked`: (n_lines, s1 - s0), 0 outside the band; column j is search index s0 + j
+    arg = np.argmax(masked, axis=1)
+    rows = np.arange(n_lines)
+    peak = masked[rows, arg].astype(np.float32)
+    centre = arg.astype(np.int64) + s0
+    has = peak >= min_peak
+    radius = int(math.ceil(max_beam_width_px)) + 4
+    if beam_sigma_px is not None:
+        radius = max(radius, int(math.ceil(3.0 * beam_sigma_px)) + 2)
+
+    fn = ESTIMATORS[estimator]
+    position = np.full(n_lines, np.nan)
+    width = np.zeros(n_lines, np.float32)
+    saturated = np.zeros(n_lines, bool)
+    ambiguous = np.zeros(n_lines, bool)
+    out_peak = np.zeros(n_lines, np.float32)
+    sel = np.flatnonzero(has)
+    if sel.size == 0:
+        return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
+
+    p = _profiles(lines_img, on, orientation, sel, centre[sel], limits, radius,
+                  threshold_fraction, saturation_level, beam_sigma_px)
+    sigma = float(np.median(p.sigma_px))
+
+    def fill(p: Profiles, sel: np.ndarray) -> None:
+        position[sel] = p.centre + fn(p)
+        width[sel] = p.run.sum(axis=1)
+        saturated[sel] = (p.saturated & p.run).any(axis=1)
+        out_peak[sel] = p.values[:, p.radius]
+
+    fill(p, sel)
+
+    # second pieces: blank each kept piece's window and look for anything left that counts
+    cut = centre[sel, None] - s0 + p.offsets[None, :]
+    cut_ok = (cut >= 0) & (cut < masked.shape[1])
+    orig = masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)]
+    masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)] = np.where(cut_ok, 0, orig)
+    rest = masked[sel].max(axis=1).astype(np.float32)
+    masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)] = orig
+    cand = sel[(rest >= np.maximum(p.threshold, min_peak))]
+    if cand.size:
+        pieces: dict[int, list[tuple[int, int, int]]] = {}
+        for j in cand:
+            thr = float(threshold_fraction * peak[j])
+            ps = _pieces(masked[j], thr, min_peak)
+            main = arg[j]
+            far = [q for q in ps if abs(q[2] - main) > max_beam_width_px]
+            if far:
+                pieces[int(j)] = ps
+        if pieces:
+            amb = np.array(sorted(pieces), dtype=np.int64)
+            ambiguous[amb] = True
+            ref = _running_reference(position, np.isfinite(position) & ~ambiguous,
+                                     running_mean_lines)
+            new_centre = centre.copy()
+            for j in amb:
+                if not np.isfinite(ref[j]):
+                    continue  # nothing to compare with: keep the brightest piece
+                ks = np.array([q[2] for q in pieces[int(j)]]) + s0
+                new_centre[j] = ks[np.argmin(np.abs(ks - ref[j]))]
+            moved = amb[new_centre[amb] != centre[amb]]
+            if moved.size:
+                q = _profiles(lines_img, on, orientation, moved, new_centre[moved], limits,
+                              radius, threshold_fraction, saturation_level, sigma)
+                fill(q, moved)
+    return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
+
+
+# --------------------------------------------------------------------------------------------
+# Reference line and c'
+
+
+@dataclass(frozen=True)
+class ReferenceLine:
+    """The stripe's line on the bare floor in one image (A.6.3 step 5).
+
+    ``position = polyval(coef, (line - centre_px) / scale_px)``, px along the search axis, as a
+    function of the line index (u for ``"columns"``, v for ``"rows"``); degree 1 is the
+    thesis's straight line, degree 2 allows for lens distortion bending it.
+
+    ``rms_px`` is the RMS residual of the inliers, px; ``inliers`` is a bool per input point
+    (False for points not on the floor region as well).
+    """
+
+    coef: tuple[float, ...]
+    centre_px: float
+    scale_px: float
+    orientation: str
+    rms_px: float
+    inliers: np.ndarray
+    n_inliers: int
+
+    def position_at(self, line: np.ndarray | float) -> np.ndarray:
+        """Position along the search axis, px, of the reference line at line index ``line``."""
+        t = (np.asarray(line, dtype=np.float64) - self.centre_px) / self.scale_px
+        return np.polyval(self.coef, t)
+
+    @property
+    def slope(self) -> float:
+        """d position / d line at the centre of the fitted range, px/px."""
+        return float(self.coef[-2] / self.scale_px) if len(self.coef) > 1 else 0.0
+
+
+def _line_and_pos(points_uv: np.ndarray, orientation: str) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.asarray(points_uv, dtype=np.float64).reshape(-1, 2)
+    if orientation == "columns":
+        return pts[:, 0], pts[:, 1]
+    return pts[:, 1], pts[:, 0]
+
+
+def fit_reference_line(
+    points_uv: np.ndarray | Stripe,
+    floor: np.ndarray | tuple[float, float] | None = None,
+    *,
+    orientation: str | None = None,
+    degree: int = 1,
+    inlier_px: float = 1.0,
+    iterations: int = 300,
+    seed: int = 0,
+) -> ReferenceLine:
+    """Robust fit of the stripe on the known bare floor: RANSAC, then least squares.
+
+    - ``points_uv``: (N, 2) (u, v) px, or a :class:`Stripe` (its unambiguous valid points).
+    - ``floor``: which points lie on the known bare floor: a bool mask (over the points, or
+      over the lines for a :class:`Stripe`), a ``(lo, hi)`` tuple, the range of line index of
+      the stripe's "tail" (inclusive), or None (all points).
+      Stones may still cover part of it: they are outliers.
+    - ``orientation``: of the stripe (taken from a :class:`Stripe`; default ``"columns"``).
+    - ``degree``: 1, a straight line (the thesis); 2 for a line bent by lens distortion.
+    - ``inlier_px``: residual along the search axis, px, within which a point is on the line.
+
+    Deterministic for a given ``seed``. Raises ValueError if fewer than ``degree + 2`` floor
+    points remain.
+    """
+    if isinstance(points_uv, Stripe):
+        if orientation is not None and orientation != points_uv.orientation:
+            raise ValueError("orientation differs from the stripe's")
+        orientation = points_uv.orientation
+        keep = points_uv.valid & ~points_uv.ambiguous
+        lines = np.flatnonzero(keep).astype(np.float64)
+        pos = points_uv.position_px[keep].astype(np.float64)
+        per_line = len(points_uv)
+    else:
+        orientation = orientation or "columns"
+        _check_orientation(orientation)
+        lines, pos = _line_and_pos(points_uv, orientation)
+        keep = None
+        per_line = len(lines)
+    n = len(lines)
+    if floor is None:
+        on_floor = np.ones(n, bool)
+    elif isinstance(floor, tuple):
+        lo, hi = float(floor[0]), float(floor[1])
+        on_floor = (lines >= min(lo, hi)) & (lines <= max(lo, hi))
+    else:
+        on_floor = np.asarray(floor, dtype=bool)
+        if on_floor.shape != (per_line,):
+            raise ValueError(f"floor mask has shape {on_floor.shape}, expected ({per_line},)")
+        if keep is not None:
+            on_floor = on_floor[keep]
+        on_floor = on_floor.copy()
+    on_floor &= np.isfinite(lines) & np.isfinite(pos)
+    x_all, y_all = lines[on_floor], pos[on_floor]
+    m = len(x_all)
+    if m < degree + 2:
+        raise ValueError(f"{m} stripe points on the bare floor: too few for a reference line")
+    centre = float(0.5 * (x_all.min() + x_all.max()))
+    scale = float(max(0.5 * (x_all.max() - x_all.min()), 1.0))
+    t = (x_all - centre) / scale
+    vander = np.vander(t, degree + 1)
+
+    rng = np.random.default_rng(seed)
+    samples = np.stack([rng.choice(m, degree + 1, replace=False) for _ in range(iterations)])
+    a = vander[samples]  # (iterations, d+1, d+1)
+    b = y_all[samples]
+    det = np.linalg.det(a)
+    okh = np.abs(det) > 1e-12
+    best = np.ones(m, bool)
+    if okh.any():
+        coefs = np.linalg.solve(a[okh], b[okh][..., None])[..., 0]  # (h, d+1)
+        res = np.abs(vander @ coefs.T - y_all[:, None])  # (m, h)
+        inl = res <= inlier_px
+        count = inl.sum(axis=0)
+        score = count - np.where(inl, res, 0).sum(axis=0) / (inlier_px * m + 1e-9)
+        best = inl[:, int(np.argmax(score))]
+    if best.sum() < degree + 1:
+        best = np.ones(m, bool)
+    coef = np.polyfit(t[best], y_all[best], degree)
+    for _ in range(5):
+        res = np.abs(np.polyval(coef, t) - y_all)
+        new = res <= inlier_px
+        if new.sum() < degree + 1 or np.array_equal(new, best):
+            break
+        best = new
+        coef = np.polyfit(t[best], y_all[best], degree)
+    r = np.polyval(coef, t[best]) - y_all[best]
+    inliers = np.zeros(n, bool)
+    inliers[np.flatnonzero(on_floor)[best]] = True
+    return ReferenceLine(tuple(float(c) for c in coef), centre, scale, orientation,
+                         float(np.sqrt(np.mean(r * r))), inliers, int(best.sum()))
+
+
+def offsets(stripe: Stripe | np.ndarray, line: ReferenceLine) -> np.ndarray:
+    """c' of every stripe point: its position minus the reference line's, px (A.24-A.26).
+
+    Measured along the search axis (v for ``"columns"``), in the image as captured (not
+    undistorted): the raw height signal of the reference model. For a :class:`Stripe`, one
+    value per line (NaN where no stripe); for (N, 2) (u, v) points, one per point.
+    """
+    if isinstance(stripe, Stripe):
+        if stripe.orientation != line.orientation:
+            raise ValueError(f"stripe is per {stripe.orientation}, the reference line per "
+                             f"{line.orientation}")
+        lines = np.arange(len(stripe), dtype=np.float64)
+        return stripe.position_px - line.position_at(lines)
+    lines, pos = _line_and_pos(stripe, line.orientation)
+    return pos - line.position_at(lines)

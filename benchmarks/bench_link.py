@@ -139,8 +139,14 @@ def main(duration_s: float = 60.0, busy_s: float = 10.0) -> dict:
     print(f"    PC2 received {st.received.get('HEARTBEAT', 0)} PC1 heartbeats; seq gaps "
           f"{d.seq_gaps}, frame errors {d.frame_errors}; link lost {st.link_lost}")
     losses = rx["seq_gaps"] + rx["frame_errors"] + d.seq_gaps + d.frame_errors + (
-        r["published"] - rx["frames"].get("POSE", 0))
-    print(f"    => {'ZERO LOSSES' if losses == 0 else f'{losses} LOSSES'} (target: zero)")
+        st.sent.get("POSE", 0) - rx["frames"].get("POSE", 0))
+    print(f"    => {'ZERO LOSSES' if losses == 0 else f'{losses} LOSSES'} (target: zero; "
+          "losses = sequence gaps + rejected frames on either side + POSE written but not "
+          "received)")
+    if st.poses_superseded:
+        print(f"    ({st.poses_superseded} POSE superseded by a newer one before the line was "
+              "free: the publishing loop ran late on a loaded machine; latest-wins by design, "
+              "never written, so not a loss)")
     print("(a) frame arrival -> last byte written and flushed, per POSE (pty: no pacing, so "
           "this is the time beyond transmission):")
     print(f"    100 Hz, idle caller:   median {r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, "

@@ -28,7 +28,10 @@ One frame on the wire is::
 Integrity: every error confined to the CRC-protected body with at most three flipped bits, and
 every burst of at most 16 bits, is detected for certain (CRC-16 with this polynomial). A
 corrupted COBS code byte moves bytes around; such frames are rejected by the COBS structure or
-the fixed length in most cases and otherwise by the CRC with probability 1 - 2**-16.
+the fixed length in most cases and otherwise by the CRC with probability 1 - 2**-16. A
+validating :class:`Decoder` (``validate=True``, as the link uses it) also rejects frames whose
+field values no sender of this version produces (:func:`field_error`), which catches most of
+what passes the CRC by chance (``benchmarks/bench_protocol.py`` measures both by class).
 
 Units are in field names: ``_mm`` millimetres (world frame of the rig), ``_deg`` degrees,
 ``_mm_s`` millimetres per second, ``_us`` microseconds, ``_ms`` milliseconds, ``_usteps``

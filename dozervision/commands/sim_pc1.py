@@ -17,7 +17,8 @@ What it does:
   DUPLICATE without moving; a repeat of the step being executed is ignored (its STEP_DONE
   follows); a request for another frame while moving gets NACK BUSY; within a scan, a frame
   index other than the next one is answered OUT_OF_SEQ without moving (the first request of a
-  new scan id may have any index);
+  new scan id may have any index); with ``--max-step``, a step farther than that from the
+  current position gets NACK OUT_OF_RANGE;
 * injects faults: drop or corrupt (one flipped bit, always detected) a fraction of the frames
   received (``--drop-rx``, ``--corrupt-rx``) or sent (``--drop-tx``, ``--corrupt-tx``); delay
   acknowledgements; close the port for ``--close-for`` seconds ``--close-after`` seconds after
@@ -107,6 +108,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="stepper move time per STEP_REQ, s (default 0.02)")
     s.add_argument("--ack-delay", type=_seconds, default=0.0, metavar="S",
                    help="extra delay before each STEP_DONE, s")
+    s.add_argument("--max-step", type=int, default=None, metavar="USTEPS",
+                   help="refuse (NACK OUT_OF_RANGE) a STEP_REQ moving farther than this")
     for name, what in (("drop-rx", "drop"), ("drop-tx", "drop"), ("corrupt-rx", "corrupt"),
                        ("corrupt-tx", "corrupt")):
         way = "received" if name.endswith("rx") else "sent"
@@ -134,13 +137,16 @@ def run_sim_pc1(args: argparse.Namespace) -> int:
         raise UserError("--close-after and --close-for go together")
     if args.baud <= 0:
         raise UserError(f"--baud must be positive, got {args.baud}")
+    if args.max_step is not None and args.max_step < 0:
+        raise UserError(f"--max-step must be >= 0 usteps, got {args.max_step}")
     if args.pty == "" and args.close_for is not None:
         raise UserError("--close-for with --pty needs a LINK path (--pty /tmp/pc1) so that "
                         "the tracker finds the new pty")
     opts = SimOptions(
         baud=args.baud, heartbeat_hz=args.heartbeat_hz,
         peer_heartbeat_hz=args.peer_heartbeat_hz or args.heartbeat_hz,
-        move_time_s=args.move_time, ack_delay_s=args.ack_delay, drop_rx=args.drop_rx,
+        move_time_s=args.move_time, ack_delay_s=args.ack_delay, max_step=args.max_step,
+        drop_rx=args.drop_rx,
         drop_tx=args.drop_tx, corrupt_rx=args.corrupt_rx, corrupt_tx=args.corrupt_tx,
         close_after_s=args.close_after, close_for_s=args.close_for, duration_s=args.duration,
         seed=args.seed, print_rate_hz=args.print_rate, quiet=args.quiet,
@@ -320,6 +326,7 @@ class SimOptions:
     peer_heartbeat_hz: float = 5.0
     move_time_s: float = 0.02
     ack_delay_s: float = 0.0
+    max_step: int | None = None
     drop_rx: float = 0.0
     drop_tx: float = 0.0
     corrupt_rx: float = 0.0
@@ -592,6 +599,12 @@ class Pc1Sim:
             self.say(f"STEP_REQ scan {key[0]} frame {key[1]}: OUT_OF_SEQ (last done "
                      f"{self.last_done[1]}), not moved")
             return
+        if o.max_step is not None and abs(req.target_position_usteps - self.position) > o.max_step:
+            self.steps["out_of_range"] += 1
+            self._send(p.Nack(p.StepReq.MSG_ID, seq, p.NackReason.OUT_OF_RANGE))
+            self.say(f"STEP_REQ scan {key[0]} frame {key[1]} to {req.target_position_usteps}: "
+                     f"farther than --max-step {o.max_step}, refused")
+            return
         self.moving = _Move(key, req.target_position_usteps, now + o.move_time_s)
         if o.move_time_s == 0:
             self._finish_move(now)
@@ -732,7 +745,7 @@ class Pc1Sim:
             "profile": {"received": self.rx_frames.get("PROFILE", 0),
                         "with_known_values": self.profiles_known},
             "steps": {k: self.steps.get(k, 0) for k in
-                      ("requests", "ok", "duplicate", "out_of_seq", "busy",
+                      ("requests", "ok", "duplicate", "out_of_seq", "busy", "out_of_range",
                        "repeat_while_moving")},
             "stepper_position_usteps": self.position,
             "last_scan_frame": self.last_done[1] if self.last_done is not None else -1,

@@ -751,3 +751,12 @@ def test_arbitrary_bytes_never_crash(data, validate):
     assert s.frames_ok == len(got)
     assert all(validate is False or p.field_error(f.msg) is None for f in got)
     assert s.frames_ok + s.frame_errors <= data.count(0) + 1
+
+
+def test_readme_carries_the_generated_message_tables():
+    from pathlib import Path
+
+    from dozervision.protocol import message_table_markdown
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert message_table_markdown().strip() in readme

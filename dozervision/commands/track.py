@@ -47,8 +47,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="frame rate for an image sequence (t_s = index / fps) or the synthetic rig")
     p.add_argument("--timestamps", type=Path, default=None,
                    help="CSV sidecar (file,t_s) with the capture times of an image sequence")
-    p.add_argument("--no-realtime", action="store_true",
-                   help="synthetic rig: render as fast as possible instead of at --fps")
+    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=None,
+                   help="deliver frames at their timestamps (default: on for the synthetic rig, "
+                        "off for files: a recorded pass is reprocessed as fast as possible; "
+                        "--realtime replays it at its own pace, e.g. to try PC1)")
     p.add_argument("--serial", default=None, metavar="PORT",
                    help="publish every frame's POSE to PC1 on this port (device path or pyserial "
                         "URL, e.g. /dev/ttyUSB0, socket://host:port); baud from the rig config")
@@ -141,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
 
     source = open_source(
         args.source, fps=args.fps, default_fps=rig.tracking_camera.frame_rate_hz,
-        timestamps=args.timestamps, realtime=False if args.no_realtime else None,
+        timestamps=args.timestamps, realtime=args.realtime,
     )
     log = preview = link = None
     summary = Summary()
@@ -154,6 +156,10 @@ def run(args: argparse.Namespace) -> int:
         if args.serial is not None:
             from dozervision.link import Link
 
+            # the link's reader and writer threads wait for the GIL while this loop runs
+            # Python code; a 1 ms switch interval (default 5 ms) keeps the pose's way to the
+            # port short (benchmarks/bench_link.py: p99 26 ms -> 1.5 ms with a busy caller)
+            sys.setswitchinterval(0.001)
             # a port that is not there yet (PC1 off, adapter unplugged) is waited for in the
             # background: the tracker logs poses meanwhile
             link = Link.from_config(rig.serial, port=args.serial, log=args.serial_log,

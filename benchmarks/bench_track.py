@@ -133,6 +133,35 @@ def process_rate(cam: CameraModel, files: list[Path]) -> dict:
             "tracked": int(m2.group(2))}
 
 
+def serial_latency(cam: CameraModel, files: list[Path], frames: int = 160) -> dict:
+    """`track --realtime --serial` to sim-pc1 on a pty: frame arrival -> POSE written."""
+    import select
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cam_file = Path(tmp) / "camera.yaml"
+        save_camera(cam, cam_file)
+        link = Path(tmp) / "pc1"
+        sim = subprocess.Popen(
+            [sys.executable, "-m", "dozervision", "sim-pc1", "--pty", str(link), "--quiet",
+             "--summary", str(Path(tmp) / "pc1.json")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            select.select([sim.stdout], [], [], 20)
+            sim.stdout.readline()
+            out = subprocess.run(
+                [sys.executable, "-m", "dozervision", "track", "--source",
+                 str(files[0].parent / "frame_*.png"), "--camera", str(cam_file), "--realtime",
+                 "--max-frames", str(frames), "--serial", str(link)],
+                capture_output=True, text=True, check=True)
+        finally:
+            sim.terminate()
+            sim.wait(10)
+        pc1 = json.loads((Path(tmp) / "pc1.json").read_text())
+    m = re.search(r"pose latency median ([\d.]+) ms, p99 ([\d.]+) ms", out.stdout)
+    return {"median_ms": float(m.group(1)), "p99_ms": float(m.group(2)),
+            "received": pc1["pose"]["received"], "skipped": pc1["pose"]["frames_skipped"]}
+
+
 def main() -> dict:
     rig = default_rig()
     cv2.setNumThreads(1)
@@ -154,7 +183,12 @@ def main() -> dict:
     print(f"  `dozervision track` on {proc['frames']} PNG frames: {proc['track_fps']:.0f} frames/s"
           f" against {proc['decode_fps']:.0f} frames/s of bare cv2.imread: ratio "
           f"{proc['ratio']:.2f} (aim >= 0.75); tracked {proc['tracked']}")
-    return {"640": r640, "1280": r1280, "process": proc}
+    lat = serial_latency(cam640, all_files)
+    print(f"  `dozervision track --realtime --serial` (16 Hz) to sim-pc1 on a pty: frame arrival "
+          f"-> POSE written median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms "
+          f"(tracking included; beyond the 4.6 ms a POSE takes on a real 115200 line); PC1 "
+          f"received {lat['received']}, skipped {lat['skipped']}")
+    return {"640": r640, "1280": r1280, "process": proc, "serial": lat}
 
 
 if __name__ == "__main__":

@@ -28,10 +28,13 @@ covers ``[i - 0.5, i + 0.5]``. Grey levels are the image's own units (0-255 for 
 images). "Position" is the coordinate along the search axis (v for ``"columns"``, u for
 ``"rows"``); "line" is the index of the column (or row) the position belongs to.
 
-Measured on exact synthetic stripes (``python tests/test_stripe.py`` prints the table): the
-windowed centroid is the default, because it is unbiased, within 0.1 px RMS at realistic
-sensor noise and the only estimator that stays so on saturated stripes; ``"steger"`` is a
-little better on clean unsaturated stripes.
+Measured on exact synthetic stripes (``python tests/test_stripe.py`` prints the table) and on
+the synthetic rig's rendered scans, the windowed centroid is the default: unbiased, within
+0.1 px RMS at realistic sensor noise, saturated or not, with no special case; equal or best
+once speckle (the dominant error of a real laser) is added; and the cheapest of the sub-pixel
+estimators. ``"steger"`` is marginally better at low noise and costs about a third more;
+``"gauss3"`` is best on sharp unsaturated beams and worst with noise or speckle. The rig config
+chooses per rig.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ __all__ = [
 ORIENTATIONS: tuple[str, ...] = ("columns", "rows")
 DEFAULT_ESTIMATOR = "centroid"
 
-_GAP_CLOSE_PX = 2  # below-threshold gaps this short (speckle holes) do not split a beam piece
+_GAP_CLOSE_PX = 2  # this few below-threshold px (speckle holes) do not split a beam piece
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,12 +271,13 @@ where it cannot estimate)."""
 
 def _run_through_centre(mask: np.ndarray, r: int) -> np.ndarray:
     """(m, K) bool: the connected run of ``mask`` that contains index ``r`` of each row."""
-    fwd = np.cumprod(mask[:, r:], axis=1, dtype=np.uint8).astype(bool)
-    bwd = np.cumprod(mask[:, r::-1], axis=1, dtype=np.uint8).astype(bool)
-    out = np.zeros_like(mask)
-    out[:, r:] = fwd
-    out[:, : r + 1] |= bwd[:, ::-1]
-    return out
+    k = mask.shape[1]
+    fwd = ~mask[:, r:]
+    n_f = np.where(fwd.any(axis=1), fwd.argmax(axis=1), k - r)  # run covers r .. r + n_f - 1
+    bwd = ~mask[:, r::-1]
+    n_b = np.where(bwd.any(axis=1), bwd.argmax(axis=1), r + 1)  # ... and r - n_b + 1 .. r
+    j = np.arange(k)[None, :]
+    return (j >= (r + 1 - n_b)[:, None]) & (j < (r + n_f)[:, None])
 
 
 def est_mean(p: Profiles) -> np.ndarray:
@@ -298,12 +302,21 @@ def est_centroid(p: Profiles) -> np.ndarray:
     top is symmetric about the centre and still centres the estimate.
     """
     half = 3.0 * p.sigma_px + 0.5 * (p.core_hi - p.core_lo)
-    win = np.abs(p.offsets[None, :] - p.core_mid[:, None]) <= half[:, None]
-    w = np.where(win, p.values - p.threshold[:, None], 0.0)
+    cols = _needed(p, half)
+    k = p.offsets[None, cols].astype(np.float32)
+    win = np.abs(k - p.core_mid[:, None]) <= half[:, None]
+    w = np.where(win, p.values[:, cols] - p.threshold[:, None], np.float32(0.0))
     np.maximum(w, 0.0, out=w)
     sw = w.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(sw > 0, (w * p.offsets[None, :]).sum(axis=1) / sw, np.nan)
+        return np.where(sw > 0, (w * k).sum(axis=1) / sw, np.nan)
+
+
+def _needed(p: Profiles, half: np.ndarray) -> slice:
+    """Columns of the profiles within ``half`` px (per line) of some line's plateau middle."""
+    k_lo = max(int(np.floor(np.min(p.core_mid - half))), -p.radius)
+    k_hi = min(int(np.ceil(np.max(p.core_mid + half))), p.radius)
+    return slice(k_lo + p.radius, k_hi + p.radius + 1)
 
 
 def _gauss3_raw(p: Profiles) -> np.ndarray:
@@ -337,36 +350,41 @@ def est_gauss3(p: Profiles) -> np.ndarray:
     return d
 
 
-_SQRT2PI = math.sqrt(2.0 * math.pi)
+_STEGER_STEPS = 3  # Newton steps from the peak pixel: quadratic convergence, < 1e-3 px left
 
 
 def est_steger(p: Profiles) -> np.ndarray:
     """1-D Steger: zero of the first derivative of the Gaussian-smoothed profile.
 
     The profile is taken as a sum of pixel-centred samples and smoothed with a Gaussian of sd
-    matched to the beam (its own sd; on a saturated line at least ``plateau / (2 sqrt 3)``,
-    Steger's condition for a bar-shaped line). The zero of the derivative is found by two
-    Newton steps from the plateau middle with the analytic first and second derivatives, so
-    it is the zero of the continuous smoothed profile, not of a resampled one. Uses every
+    matched to the beam (its own sd; on a saturated line at least ``plateau / sqrt 3``, above
+    Steger's bound ``plateau / (2 sqrt 3)`` for a bar-shaped line, where the smoothed top is
+    still flat). The zero of the derivative is found by three Newton steps from the plateau
+    middle with the analytic first and second derivatives, so it is the zero of the
+    continuous smoothed profile, not of a resampled one. Uses every
     pixel of the window, below the threshold too, so it averages noise over more pixels than
     the centroid does; it is best at low noise.
     """
     plateau = (p.core_hi - p.core_lo + 1).astype(np.float64)
     s = np.maximum(p.sigma_px, np.where(plateau > 1, plateau / math.sqrt(3.0), 0.0))
-    win = np.abs(p.offsets[None, :] - p.core_mid[:, None]) <= (4.0 * s + 1.0)[:, None]
-    vals = np.where(win, p.values, 0.0).astype(np.float64)
-    k = p.offsets[None, :].astype(np.float64)
-    x = p.core_mid.astype(np.float64)
-    inv2 = 1.0 / (s * s)
-    for _ in range(4):
+    reach = 4.0 * s + 1.0
+    cols = _needed(p, reach)
+    k = p.offsets[None, cols].astype(np.float32)
+    win = np.abs(k - p.core_mid[:, None]) <= reach[:, None]
+    vals = np.where(win, p.values[:, cols], np.float32(0.0))
+    x = p.core_mid.astype(np.float32)
+    inv2 = (1.0 / (s * s)).astype(np.float32)[:, None]
+    for _ in range(_STEGER_STEPS):
         dx = x[:, None] - k
-        g = np.exp(-0.5 * dx * dx * inv2[:, None])
-        d1 = (vals * (-dx) * g).sum(axis=1)  # x sigma^2 x sqrt(2 pi) sigma: signs only matter
-        d2 = (vals * (dx * dx * inv2[:, None] - 1.0) * g).sum(axis=1)
+        dx2 = dx * dx * inv2
+        vg = vals * np.exp(-0.5 * dx2)
+        d1 = -(vg * dx).sum(axis=1)  # S'(x), times sigma^2 sqrt(2 pi) sigma: signs only matter
+        d2 = (vg * (dx2 - 1.0)).sum(axis=1)  # S''(x), times the same
         with np.errstate(invalid="ignore", divide="ignore"):
             # Newton where the smoothed profile is concave, else half a pixel uphill
             step = np.where(d2 < 0, -d1 / d2, 0.5 * np.sign(d1))
         x = x + np.clip(step, -1.0, 1.0)
+    x = x.astype(np.float64)
     ok = np.isfinite(x) & (np.abs(x - p.core_mid) <= 1.5 + 0.5 * plateau)
     return np.where(ok, x, np.nan)
 
@@ -470,26 +488,34 @@ def _profiles(
     rows: np.ndarray,
     centre: np.ndarray,
     limits: tuple[np.ndarray, np.ndarray],
+    origin: int,
     radius: int,
     threshold_fraction: float,
     saturation_level: float,
     sigma: float | None,
 ) -> Profiles:
-    """Gather the profiles of lines ``rows`` around their peak pixel ``centre``."""
+    """Gather the profiles of lines ``rows`` around their peak pixel ``centre``.
+
+    ``lines_img`` (n_lines, S) is the beam-only slab in line layout, whose index ``i`` is
+    full-image index ``origin + i`` along the search axis; ``on`` is the whole laser-on image
+    (C-contiguous). ``centre`` and ``limits`` are slab indices.
+    """
     n_search = lines_img.shape[1]
     offs = np.arange(-radius, radius + 1)
     idx = centre[:, None] + offs[None, :]
     lo, hi = limits
     inside = (idx >= lo[rows, None]) & (idx <= hi[rows, None])
     idxc = np.clip(idx, 0, n_search - 1)
-    vals = lines_img[rows[:, None], idxc].astype(np.float32)
+    # flat-index gathers (much faster than 2-D fancy indexing)
+    vals = np.take(lines_img.reshape(-1), rows[:, None] * n_search + idxc).astype(np.float32)
     vals[~inside] = 0.0
-    if orientation == "columns":
-        raw = on[idxc, rows[:, None]]
-    else:
-        raw = on[rows[:, None], idxc]
+    full = idxc + origin  # along the search axis of the whole image `on`
+    flat = full * on.shape[1] + rows[:, None] if orientation == "columns" else \
+        rows[:, None] * on.shape[1] + full
+    raw = np.take(on.reshape(-1), flat)
     sat = (raw >= saturation_level) & inside
-    if sat.any():
+    any_sat_px = bool(sat.any())
+    if any_sat_px:
         # a saturated pixel's value above background is unknown (>= saturation - background,
         # which varies with the background): give the whole plateau one level, so the flat
         # top is symmetric and does not lean towards the darker background
@@ -497,53 +523,34 @@ def _profiles(
         vals = np.where(sat, top[:, None], vals)
     peak = vals[:, radius]
     thr = (threshold_fraction * peak).astype(np.float32)
+    run = _run_through_centre(vals > thr[:, None], radius)
     # the saturated plateau: the saturated pixels of the beam piece around the peak (the peak
     # pixel itself may be an unsaturated one beside the plateau, on a darker background)
-    run = _run_through_centre(vals > thr[:, None], radius)
-    sat_run = sat & run
-    any_sat = sat_run.any(axis=1)
-    core_lo = np.where(any_sat, np.argmax(sat_run, axis=1) - radius, 0).astype(np.int64)
-    core_hi = np.where(any_sat, radius - np.argmax(sat_run[:, ::-1], axis=1), 0).astype(np.int64)
+    core_lo = np.zeros(len(rows), np.int64)
+    core_hi = np.zeros(len(rows), np.int64)
+    any_sat = np.zeros(len(rows), bool)
+    if any_sat_px:
+        sat_run = sat & run
+        any_sat = sat_run.any(axis=1)
+        core_lo[any_sat] = np.argmax(sat_run[any_sat], axis=1) - radius
+        core_hi[any_sat] = radius - np.argmax(sat_run[any_sat, ::-1], axis=1)
     if sigma is None:
-        sig = np.full(len(rows), np.nan)
-    else:
-        sig = np.full(len(rows), float(sigma))
-    p = Profiles(vals, offs, centre, thr, sat, core_lo, core_hi, sig)
-    p._cache["run"] = run
-    if sigma is None:
-        # sd from this line's width at the threshold (sampled widths are whole pixels, so
-        # take the frame's median over unsaturated lines, kept within sensible bounds)
-        width = p.run.sum(axis=1).astype(np.float64)
-        ok = ~any_sat & (width > 0)
-        if ok.any():
-            med = float(np.median(width[ok]))
-            w = float(np.mean(width[ok][np.abs(width[ok] - med) <= 2.0]))
+        # sd from the width at the threshold; sampled widths are whole pixels, so take a
+        # trimmed mean over the unsaturated lines of the frame, kept within sensible bounds
+        counts = np.bincount(run[~any_sat].sum(axis=1), minlength=len(offs) + 1)
+        counts[0] = 0  # no beam
+        if counts.sum():
+            med = int(np.searchsorted(np.cumsum(counts), 0.5 * counts.sum()))
+            near = np.arange(len(counts))
+            near = (np.abs(near - med) <= 2) * counts
+            w = float((near * np.arange(len(counts))).sum() / near.sum())
         else:
             w = 5.0
-        s = beam_sigma_from_width(w, threshold_fraction)
-        p.sigma_px[:] = min(max(s, 0.6), radius / 3.0)
+        sigma = min(max(beam_sigma_from_width(w, threshold_fraction), 0.6), radius / 3.0)
+    sig = np.full(len(rows), float(sigma))
+    p = Profiles(vals, offs, centre + origin, thr, sat, core_lo, core_hi, sig)
+    p._cache["run"] = run
     return p
-
-
-def _pieces(profile: np.ndarray, thr: float, min_peak: float) -> list[tuple[int, int, int]]:
-    """Beam pieces of one line's band-masked profile: (start, stop, peak index) each.
-
-    Runs above ``thr`` separated by gaps of up to ``_GAP_CLOSE_PX`` px are one piece; a piece
-    counts only if its peak reaches ``min_peak``.
-    """
-    above = np.flatnonzero(profile > thr)
-    if above.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(above) > _GAP_CLOSE_PX + 1)
-    starts = np.concatenate([[0], breaks + 1])
-    stops = np.concatenate([breaks, [above.size - 1]])
-    out = []
-    for a, b in zip(starts, stops, strict=True):
-        s, e = int(above[a]), int(above[b]) + 1
-        k = s + int(np.argmax(profile[s:e]))
-        if profile[k] >= min_peak:
-            out.append((s, e, k))
-    return out
 
 
 def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarray:
@@ -607,8 +614,9 @@ def extract_stripe(
     - ``running_mean_lines``: half-length, in lines, of the running mean that decides between
       two pieces.
 
-    Vectorised over lines; only lines that hold a second candidate piece are looked at one by
-    one.
+    Vectorised over lines, the two-piece rule included: of the pieces of a line, the brightest
+    and the brightest one apart from it are the candidates (pieces dimmer than the threshold
+    or ``min_peak`` do not count).
     """
     _check_orientation(orientation)
     if estimator not in ESTIMATORS:
@@ -616,34 +624,41 @@ def extract_stripe(
                          f"{', '.join(ESTIMATORS)}")
     if not 0.0 < threshold_fraction < 1.0:
         raise ValueError(f"threshold_fraction must be in (0, 1), got {threshold_fraction}")
-    on = np.asarray(on)
+    on = np.ascontiguousarray(on)
     if on.ndim != 2:
         raise ValueError(f"expected a grey image, got shape {on.shape}")
-    if off is None:
-        off = estimate_background(on, orientation=orientation,
-                                  max_beam_width_px=max_beam_width_px)
-    diff = subtract_background(on, off)
-    lines_img = _lines_view(diff, orientation)
-    n_lines, n_search = lines_img.shape
-
+    if off is not None and np.shape(off) != on.shape:
+        raise ValueError(f"laser-on image is {on.shape}, laser-off image is {np.shape(off)}")
+    n_lines, n_search = (on.shape[1], on.shape[0]) if orientation == "columns" else on.shape
     limits = _band_limits(band, n_lines, n_search)
     if limits is None:
-        limits = (np.zeros(n_lines, np.int64), np.full(n_lines, n_search - 1, np.int64))
-        s0, s1 = 0, n_search
-        masked = lines_img.copy()  # the second-piece search below writes into it
+        lo = np.zeros(n_lines, np.int64)
+        hi = np.full(n_lines, n_search - 1, np.int64)
     else:
         lo, hi = limits
-        usable = lo <= hi
-        s0 = int(lo[usable].min()) if usable.any() else 0
-        s1 = int(hi[usable].max()) + 1 if usable.any() else 1
-        idx = np.arange(s0, s1)[None, :]
-        inband = (idx >= lo[:, None]) & (idx <= hi[:, None])
-        masked = lines_img[:, s0:s1] * inband.astype(lines_img.dtype)
-    # `masked`: (n_lines, s1 - s0), 0 outside the band; column j is search index s0 + j
+    usable = lo <= hi
+    # work on the slab of the image that holds every line's band: s0 <= index < s1
+    s0 = int(lo[usable].min()) if usable.any() else 0
+    s1 = int(hi[usable].max()) + 1 if usable.any() else 1
+    cut = np.s_[s0:s1] if orientation == "columns" else np.s_[:, s0:s1]
+    on_s = on[cut]
+    if off is None:
+        off_s = estimate_background(on_s, orientation=orientation,
+                                    max_beam_width_px=max_beam_width_px)
+    else:
+        off_s = np.asarray(off)[cut]
+    lines_img = _lines_view(subtract_background(on_s, off_s), orientation)  # (n_lines, S)
+    limits = (lo - s0, hi - s0)
+    if band is None:
+        masked = lines_img.copy()  # the second-piece search below writes into it
+    else:
+        idx = np.arange(s1 - s0, dtype=np.int16)[None, :]
+        inband = (idx >= limits[0].astype(np.int16)[:, None])
+        inband &= idx <= limits[1].astype(np.int16)[:, None]
+        masked = np.where(inband, lines_img, lines_img.dtype.type(0))
+    # masked: the slab with 0 outside the band; its index i is full-image index s0 + i
     arg = np.argmax(masked, axis=1)
-    rows = np.arange(n_lines)
-    peak = masked[rows, arg].astype(np.float32)
-    centre = arg.astype(np.int64) + s0
+    peak = masked[np.arange(n_lines), arg].astype(np.float32)
     has = peak >= min_peak
     radius = int(math.ceil(max_beam_width_px)) + 4
     if beam_sigma_px is not None:
@@ -659,51 +674,50 @@ def extract_stripe(
     if sel.size == 0:
         return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
 
-    p = _profiles(lines_img, on, orientation, sel, centre[sel], limits, radius,
-                  threshold_fraction, saturation_level, beam_sigma_px)
-    sigma = float(np.median(p.sigma_px))
+    def profiles(lines: np.ndarray, centre: np.ndarray, sigma: float | None) -> Profiles:
+        return _profiles(lines_img, on, orientation, lines, centre, limits, s0, radius,
+                         threshold_fraction, saturation_level, sigma)
 
-    def fill(p: Profiles, sel: np.ndarray) -> None:
-        position[sel] = p.centre + fn(p)
-        width[sel] = p.run.sum(axis=1)
-        saturated[sel] = (p.saturated & p.run).any(axis=1)
-        out_peak[sel] = p.values[:, p.radius]
+    def fill(p: Profiles, lines: np.ndarray) -> None:
+        position[lines] = p.centre + fn(p)
+        width[lines] = p.run.sum(axis=1)
+        saturated[lines] = (p.saturated & p.run).any(axis=1)
+        out_peak[lines] = p.values[:, p.radius]
 
+    p = profiles(sel, arg[sel], beam_sigma_px)
     fill(p, sel)
 
-    # second pieces: blank each kept piece's window and look for anything left that counts
-    cut = centre[sel, None] - s0 + p.offsets[None, :]
-    cut_ok = (cut >= 0) & (cut < masked.shape[1])
-    orig = masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)]
-    masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)] = np.where(cut_ok, 0, orig)
-    rest = masked[sel].max(axis=1).astype(np.float32)
-    masked[sel[:, None], np.clip(cut, 0, masked.shape[1] - 1)] = orig
-    cand = sel[(rest >= np.maximum(p.threshold, min_peak))]
-    if cand.size:
-        pieces: dict[int, list[tuple[int, int, int]]] = {}
-        for j in cand:
-            thr = float(threshold_fraction * peak[j])
-            ps = _pieces(masked[j], thr, min_peak)
-            main = arg[j]
-            far = [q for q in ps if abs(q[2] - main) > max_beam_width_px]
-            if far:
-                pieces[int(j)] = ps
-        if pieces:
-            amb = np.array(sorted(pieces), dtype=np.int64)
+    # second pieces: blank each line's peak +- max_beam_width_px; the brightest pixel left is
+    # a second piece if it counts (>= threshold and min_peak) and a gap below the threshold
+    # separates it from the first (else it is the wide skirt or plateau of the same beam)
+    half = int(math.floor(max_beam_width_px))
+    n_cut = masked.shape[1]
+    near = np.clip(arg[sel, None] + np.arange(-half, half + 1)[None, :], 0, n_cut - 1)
+    kept = masked[sel[:, None], near]
+    masked[sel[:, None], near] = 0
+    arg2 = np.argmax(masked[sel], axis=1)
+    rest = masked[sel, arg2].astype(np.float32)
+    masked[sel[:, None], near] = kept
+    is_cand = rest >= np.maximum(threshold_fraction * peak[sel], min_peak)
+    if is_cand.any():
+        cand, arg2 = sel[is_cand], arg2[is_cand]
+        below = masked[cand] <= (threshold_fraction * peak[cand])[:, None]
+        prefix = np.zeros((len(cand), n_cut + 1), np.int32)
+        np.cumsum(below, axis=1, out=prefix[:, 1:])
+        a = np.minimum(arg[cand], arg2) + 1
+        b = np.maximum(arg[cand], arg2)
+        r = np.arange(len(cand))
+        distinct = prefix[r, b] - prefix[r, a] > _GAP_CLOSE_PX
+        amb, second = cand[distinct], arg2[distinct].astype(np.int64)
+        if amb.size:
             ambiguous[amb] = True
             ref = _running_reference(position, np.isfinite(position) & ~ambiguous,
-                                     running_mean_lines)
-            new_centre = centre.copy()
-            for j in amb:
-                if not np.isfinite(ref[j]):
-                    continue  # nothing to compare with: keep the brightest piece
-                ks = np.array([q[2] for q in pieces[int(j)]]) + s0
-                new_centre[j] = ks[np.argmin(np.abs(ks - ref[j]))]
-            moved = amb[new_centre[amb] != centre[amb]]
+                                     running_mean_lines)[amb]
+            # no reference to compare with (NaN): keep the brightest piece
+            swap = np.abs(second + s0 - ref) < np.abs(arg[amb] + s0 - ref)
+            moved = amb[swap]
             if moved.size:
-                q = _profiles(lines_img, on, orientation, moved, new_centre[moved], limits,
-                              radius, threshold_fraction, saturation_level, sigma)
-                fill(q, moved)
+                fill(profiles(moved, second[swap], float(p.sigma_px[0])), moved)
     return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
 
 

@@ -135,12 +135,18 @@ CONDITIONS: dict[str, Scene] = {
     "noise + speckle 0.3": Scene(speckle=0.3),
     "saturated (peak 400)": Scene(amplitude=400.0),
     "saturated + speckle 0.3": Scene(amplitude=400.0, speckle=0.3),
+    "heavily saturated (1000)": Scene(amplitude=1000.0),
+    "wide beam sd 2.5": Scene(sigma=2.5),
 }
 
 
 def measure(scene: Scene, estimator: str, frames: int = 6, raw_gauss3: bool = False,
-            **kw) -> tuple[float, float, float]:
-    """(bias, sd, RMS) px of one estimator over ``frames`` renders of a scene."""
+            **kw) -> tuple[float, float, float, float]:
+    """(bias, sd, RMS px, fraction missed) of one estimator over ``frames`` renders.
+
+    Bias, sd and RMS are over the points found; a column with a true stripe and no estimate
+    is missed.
+    """
     errs = []
     for seed in range(frames):
         on, off, truth = render(scene, seed)
@@ -151,8 +157,9 @@ def measure(scene: Scene, estimator: str, frames: int = 6, raw_gauss3: bool = Fa
         else:
             errs.append(errors(extract_stripe(on, off, estimator=estimator, **kw), truth))
     e = np.concatenate(errs)
-    e = np.where(np.isfinite(e), e, 5.0)  # a missed point counts as a 5 px error
-    return float(e.mean()), float(e.std()), float(np.sqrt(np.mean(e * e)))
+    found = np.isfinite(e)
+    e = e[found]
+    return float(e.mean()), float(e.std()), float(np.sqrt(np.mean(e * e))), 1 - found.mean()
 
 
 def _raw_gauss3_positions(on: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -168,15 +175,16 @@ def _raw_gauss3_positions(on: np.ndarray, off: np.ndarray) -> np.ndarray:
 
 
 def table(frames: int = 6) -> str:
-    names = [*ESTIMATORS, "gauss3 (no sat. fallback)"]
-    head = f"{'condition':28s}" + "".join(f"{n[:14]:>18s}" for n in names)
-    lines = [head, f"{'':28s}" + "".join(f"{'bias / RMS px':>18s}" for _ in names)]
+    """The measurement table: bias / RMS px per estimator and condition (missed points %)."""
+    names = [*ESTIMATORS, "gauss3, no sat. fallback"]
+    head = f"{'condition':28s}" + "".join(f"{n[:20]:>21s}" for n in names)
+    lines = [head, f"{'':28s}" + "".join(f"{'bias / RMS px':>21s}" for _ in names)]
     for cname, scene in CONDITIONS.items():
         row = f"{cname:28s}"
         for n in names:
-            raw = n.startswith("gauss3 (")
-            b, _sd, r = measure(scene, "gauss3" if raw else n, frames, raw_gauss3=raw)
-            row += f"{b:+9.3f} /{r:6.3f} "
+            raw = n.startswith("gauss3,")
+            b, _sd, r, miss = measure(scene, "gauss3" if raw else n, frames, raw_gauss3=raw)
+            row += f"{b:+7.3f} /{r:6.3f}" + (f" {miss:4.0%}" if miss else "     ")
         lines.append(row)
     return "\n".join(lines)
 
@@ -220,32 +228,32 @@ def test_estimate_background_recovers_the_stripe():
 
 @pytest.mark.parametrize("name", ["centroid", "gauss3", "steger"])
 def test_clean_stripe_is_unbiased(name):
-    b, _sd, r = measure(CONDITIONS["clean (no noise)"], name, frames=2)
-    assert abs(b) < 0.01 and r < 0.03, (b, r)
+    b, _sd, r, miss = measure(CONDITIONS["clean (no noise)"], name, frames=2)
+    assert abs(b) < 0.01 and r < 0.03 and miss == 0, (b, r)
 
 
 def test_reference_mean_is_worse_but_unbiased_on_clean_stripes():
-    b, _sd, r = measure(CONDITIONS["clean (no noise)"], "mean", frames=2)
+    b, _sd, r, _miss = measure(CONDITIONS["clean (no noise)"], "mean", frames=2)
     assert abs(b) < 0.02 and 0.05 < r < 0.35, (b, r)
 
 
 def test_default_estimator_within_a_tenth_of_a_pixel_at_realistic_noise():
     for cname in ("realistic noise", "noise, sharp beam sd 0.8", "saturated (peak 400)",
                   "noise + speckle 0.1"):
-        b, _sd, r = measure(CONDITIONS[cname], DEFAULT_ESTIMATOR, frames=3)
-        assert abs(b) < 0.02 and r <= 0.1, (cname, b, r)
+        b, _sd, r, miss = measure(CONDITIONS[cname], DEFAULT_ESTIMATOR, frames=3)
+        assert abs(b) < 0.02 and r <= 0.1 and miss == 0, (cname, b, r)
 
 
 def test_gauss3_needs_its_saturation_fallback():
     scene = CONDITIONS["saturated (peak 400)"]
-    _b, _sd, raw = measure(scene, "gauss3", frames=2, raw_gauss3=True)
-    _b, _sd, handled = measure(scene, "gauss3", frames=2)
-    assert raw > 0.2 and handled < 0.1, (raw, handled)
+    _b, _sd, raw, raw_miss = measure(scene, "gauss3", frames=2, raw_gauss3=True)
+    _b, _sd, handled, miss = measure(scene, "gauss3", frames=2)
+    assert (raw > 0.2 or raw_miss > 0.2) and handled < 0.1 and miss == 0, (raw, handled)
 
 
 def test_speckle_sets_a_floor_for_every_estimator():
     for name in ESTIMATORS:
-        _b, _sd, r = measure(CONDITIONS["noise + speckle 0.3"], name, frames=2)
+        _b, _sd, r, _miss = measure(CONDITIONS["noise + speckle 0.3"], name, frames=2)
         assert 0.1 < r < 0.5, (name, r)
 
 
@@ -423,10 +431,53 @@ def test_band_from_reference_line():
 # the synthetic scan renderer's truth, when it exists
 
 
-@pytest.mark.skipif(importlib.util.find_spec("dozervision.synth.scan") is None,
-                    reason="dozervision.synth.scan not present yet")
-def test_against_synthetic_scan_truth():  # pragma: no cover - filled in once the renderer lands
-    pytest.skip("synthetic scan renderer present: its truth format is not wired in here yet")
+def _scan_renderer():
+    if importlib.util.find_spec("dozervision.synth.scan") is None:
+        pytest.skip("dozervision.synth.scan not present")
+    try:
+        from dozervision.synth.scan import scan_renderer
+    except ImportError as exc:  # pragma: no cover - the renderer changed its interface
+        pytest.skip(f"synthetic scan renderer not usable: {exc}")
+    return scan_renderer
+
+
+def _smooth_truth(pos: np.ndarray, n_lit: np.ndarray) -> np.ndarray:
+    """Lines with one lit crossing whose truth changes by < 1 px to both neighbour lines.
+
+    At a depth edge along the stripe (a beam's side), a line's pixels mix the stripe of the
+    lines beside it through the blur: no per-line estimator can be right there.
+    """
+    ok = np.isfinite(pos) & (n_lit == 1)
+    d = np.abs(np.diff(pos))
+    step_ok = np.concatenate([[False], d < 1.0]) & np.concatenate([d < 1.0, [False]])
+    return ok & step_ok
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["floor", "beams"])
+def test_against_synthetic_scan_truth(scene):
+    """The default estimator on the synthetic rig's rendered scans (speckle 0.2, noise 1.5)."""
+    renderer = _scan_renderer()(scene)
+    ms = list(renderer.scene.microsteps[::60])
+    truth = renderer.truth(ms)
+    off = renderer.laser_off()
+    errs, found, n_smooth = [], 0, 0
+    for k, m in enumerate(ms):
+        s = extract_stripe(renderer.frame(m, k), off, orientation=truth.orientation)
+        assert s.orientation == truth.orientation
+        keep = _smooth_truth(truth.pos_px[k], truth.n_lit[k])
+        e = s.position_px[keep] - truth.pos_px[k][keep]
+        n_smooth += keep.sum()
+        found += np.isfinite(e).sum()
+        errs.append(e[np.isfinite(e)])
+        # no stripe where the truth has none, except a line at a depth edge lit by the blur
+        # of its neighbours' stripe
+        assert (s.valid & (truth.n_lit[k] == 0) & (truth.n_shadowed[k] == 0)).sum() <= 2
+    e = np.concatenate(errs)
+    big = np.abs(e) > 1.0
+    assert found >= 0.995 * n_smooth
+    assert big.mean() < 0.002, big.sum()
+    assert abs(e.mean()) < 0.02 and np.sqrt(np.mean(e[~big] ** 2)) <= 0.1
 
 
 if __name__ == "__main__":

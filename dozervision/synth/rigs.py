@@ -41,3 +41,24 @@ def tracking_camera(with_floor_pose: bool = True) -> CameraModel:
     # above the middle of the task space; world origin at the floor board's first corner
     rot, t = floor_pose((530.0, -330.0, 2373.0), (0.7, -3.9), 0.8)
     return CameraModel((640, 480), k, dist, rot, t)
+
+
+def scan_camera(with_floor_pose: bool = True) -> CameraModel:
+    """The synthetic rig's true laser-scan camera (1024x768, ~1.3 mm/px at the floor).
+
+    The thesis's Dragonfly2 with its 8.5 mm lens (A.6.5): 4.65 um pixels give f ~ 1828 px. It
+    hangs 2.35 m above the floor (at X 556, Y -210 mm, tilted ~1 deg so that it looks at the
+    middle of the task space, X 600, Y -250), its long image side along world X, so its view
+    (X -57..1275 mm, Y -763..254 mm on the floor) holds the 1200 x 500 mm task space with a
+    margin (the task space's corners image at u 44..972, v 187..582). Image u runs along world
+    +X and v along -Y: the laser stripe, a line across the task space along Y, runs down the
+    image rows (one stripe position per row). Barrel distortion of a short lens (~11 px at the
+    image corners), decentring terms, a principal point off the centre and fx != fy, like
+    :func:`tracking_camera`.
+    """
+    k = np.array([[1831.7, 0.0, 515.2], [0.0, 1829.3, 381.6], [0.0, 0.0, 1.0]])
+    dist = np.array([-0.162, 0.21, 0.0006, -0.0004, -0.09])
+    if not with_floor_pose:
+        return CameraModel((1024, 768), k, dist)
+    rot, t = floor_pose((556.0, -210.0, 2350.0), (0.9, -1.2), -0.6)
+    return CameraModel((1024, 768), k, dist, rot, t)

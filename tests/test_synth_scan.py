@@ -116,7 +116,13 @@ def test_laser_off_image_has_no_stripe(beams, beams_truth) -> None:
     assert np.median(on) > 60  # the stripe is there with the laser on ...
     # ... and nowhere without it: the laser-off image along the stripe is just the background
     assert np.all(off[rows, cols] < 60)
-    far = np.abs(np.arange(1024)[None, :] - uv[:, :1]) > 10
+    # far (> 10 px) from every crossing of this line and of the three lines on either side
+    far = np.ones((768, 1024), bool)
+    u_all = np.arange(1024)
+    mine = beams_truth.all_frame == k
+    for line, pos in zip(beams_truth.all_line[mine], beams_truth.all_pos_px[mine], strict=True):
+        lo, hi = max(line - 3, 0), line + 4
+        far[lo:hi] &= np.abs(u_all - pos) > 10
     far &= good[:, None]
     assert np.all(frame[far] == off[far])  # no noise here: identical away from the stripe
     # the noisy laser-off image is the same background plus noise
@@ -236,3 +242,57 @@ def test_scan_set_round_trips_through_read_scan() -> None:
     good = np.flatnonzero((truth.stripes.n_lit[2] == 1) & (truth.stripes.n_shadowed[2] == 0))
     cols = np.rint(uv[good, 0]).astype(int)
     assert np.median(diff[good, cols]) > 40
+
+
+def test_pile_truth_and_stripe() -> None:
+    r = scan_renderer("pile", seed=0, supersample=1)
+    fld, laser, cam = r.scene.field, r.scene.laser, r.scene.camera
+    ms = [60, 150, 240]  # stripe over the pile (X ~ 180, 420, 660 mm)
+    tr = r.truth(ms)
+    ok = np.isfinite(tr.pos_px)
+    k, v = np.nonzero(ok)
+    xyz = tr.xyz_mm[k, v]
+    np.testing.assert_allclose(laser.signed_distance(xyz, tr.microsteps[k]), 0.0, atol=1e-5)
+    np.testing.assert_allclose(xyz[:, 2], fld.height(xyz[:, 0], xyz[:, 1]), atol=1e-6)
+    np.testing.assert_allclose(cam.world_to_pixel(xyz)[:, 0], tr.pos_px[k, v], atol=1e-5)
+    on_pile = (xyz[:, 1] > -400) & (xyz[:, 1] < -100)
+    assert 15.0 < np.median(xyz[on_pile, 2]) < 25.0
+    # stones shadow each other and hide parts of the stripe from the camera: some lines have
+    # no lit crossing, but most lines over the pile do, and many are clean
+    pile_rows = np.unique(v[on_pile])
+    for kk in range(len(ms)):
+        lit_rows = np.isfinite(tr.pos_px[kk, pile_rows])
+        assert lit_rows.mean() > 0.8
+        assert tr.clean[kk, pile_rows].mean() > 0.3
+    assert np.any(tr.n_shadowed[:, pile_rows] > 0)
+    clean = SensorModel(blur_sigma_px=0.6, vignetting=0.2, noise_sd=0.0)
+    off = r.laser_off(sensor=clean).astype(np.int16)
+    for kk, m in enumerate(ms):
+        diff = r.frame(m, kk, sensor=clean).astype(np.int16) - off
+        rows = np.flatnonzero(tr.clean[kk])
+        pos = tr.pos_px[kk, rows]
+        u0 = np.rint(pos).astype(int) - 5
+        best = u0 + np.argmax(diff[rows[:, None], u0[:, None] + np.arange(11)], axis=1)
+        assert np.mean(np.abs(best - pos) <= 1.0) > 0.98
+
+
+def test_truth_per_column_when_the_camera_is_turned() -> None:
+    from dozervision.synth.rigs import floor_pose
+    from dozervision.synth.scan import ScanRenderer, make_scan_scene
+
+    cam = scan_camera()
+    rot, t = floor_pose((600.0, -250.0, 1900.0), (0.5, -0.7), 90.0)
+    turned = cam.with_floor_pose(rot, t)
+    r = ScanRenderer(make_scan_scene("floor", supersample=1, camera=turned))
+    tr = r.truth([100])
+    assert tr.orientation == "columns" and tr.pos_px.shape == (1, 1024)
+    ok = np.isfinite(tr.pos_px[0])
+    assert ok.sum() > 600
+    uv = tr.image_points(0)[ok]
+    np.testing.assert_array_equal(uv[:, 0], np.flatnonzero(ok))
+    floor = turned.pixel_to_world(uv, 0.0)
+    np.testing.assert_allclose(r.scene.laser.signed_distance(floor, 100), 0.0, atol=1e-6)
+    img = r.frame(100, 0).astype(int) - r.laser_off()
+    cols = np.flatnonzero(tr.clean[0])
+    rows = np.rint(tr.pos_px[0, cols]).astype(int)
+    assert np.median(img[rows, cols]) > 40

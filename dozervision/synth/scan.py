@@ -86,7 +86,7 @@ __all__ = [
     "true_laser_geometry",
 ]
 
-SCAN_SET_VERSION = 2  # bump when the scenes or the renderer change what they draw
+SCAN_SET_VERSION = 3  # bump when the scenes or the renderer change what they draw
 SCENES = ("floor", "pile", "beams")
 BEAM_HEIGHTS_MM = (6.35, 12.7, 19.05, 25.4)
 TRUTH_CELL_MM = 0.5  # node spacing of the truth height grid
@@ -732,7 +732,7 @@ class StripeLook:
     """
 
     beam_sigma_mm: float = 0.7
-    peak_grey: float = 250.0
+    peak_grey: float = 330.0
     ambient_grey: float = 55.0
     speckle_contrast: float = 0.2
     speckle_frame_contrast: float = 0.05
@@ -837,9 +837,9 @@ class StripeTruth:
     surface). ``n_lit`` / ``n_shadowed`` (F, L): how many plane-surface crossings the line has
     that the laser lights / that lie in a laser shadow; where ``n_lit > 1`` ``pos_px`` holds the
     first along the line and the line is ambiguous. ``clean`` (F, L): the lines where the
-    stripe is a single, well-defined profile: this line and the two on either side have exactly
-    one crossing each, all lit, their positions change by at most 1.5 px per line, and the point
-    is not on a steep face (surface normal's Z >= 0.5). Elsewhere (near depth and height edges,
+    stripe is a single, well-defined profile: this line and the one on either side have exactly
+    one crossing each, all lit, their positions differ by at most 1.5 px, and the point is not
+    on a steep face (surface normal's Z >= 0.5). Elsewhere (near depth and height edges,
     on walls, at shadow borders) image pixels mix the stripe with what is beside it and a
     per-line position is ill-defined; measure extraction accuracy on clean lines. ``all_*``:
     every crossing (lit or not) as flat arrays: frame index, line, position px, world point,
@@ -909,11 +909,12 @@ class ScanRenderer:
         self.ambient = amb.reshape(h, s, w, s).mean(axis=(1, 3))
         del amb
 
-        # laser terms of the samples the sweep can reach
+        # laser terms of every sample in front of the laser (any microstep can be rendered, not
+        # only the schedule's)
         r, phi = laser.polar(p)
         theta = np.radians(laser.angle_deg(np.array(scene.microsteps)))
         self.delta = 5.0 * look.beam_sigma_mm / max(float(r.min()), 1.0)
-        keep = np.flatnonzero((phi >= theta.min() - self.delta) & (phi <= theta.max() + self.delta))
+        keep = np.flatnonzero(np.abs(phi) < math.pi / 2)
         pk = p[keep]
         apex = laser.point
         to_apex = apex - pk
@@ -1088,14 +1089,12 @@ class ScanRenderer:
         steep[kf[sel], ln[sel]] = fld.normal(pts[sel])[:, 2] < 0.5
         single = (n_lit == 1) & (n_dark == 0) & ~steep
         clean = single.copy()
-        for j in (1, 2):
-            for sgn in (-1, 1):
-                other = np.roll(single, -sgn * j, axis=1)
-                jump = np.abs(np.roll(pos_px, -sgn * j, axis=1) - pos_px)
-                with np.errstate(invalid="ignore"):
-                    clean &= other & (jump <= 1.5 * j)
-        clean[:, :2] = False
-        clean[:, -2:] = False
+        for sgn in (-1, 1):
+            other = np.roll(single, -sgn, axis=1)
+            jump = np.abs(np.roll(pos_px, -sgn, axis=1) - pos_px)
+            with np.errstate(invalid="ignore"):
+                clean &= other & (jump <= 1.5)
+        clean[:, [0, -1]] = False
         return StripeTruth(orient, ms, pos_px, xyz, n_lit, n_dark, clean, kf.astype(np.int32),
                            ln.astype(np.int32), xs, pts, lit)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,6 +223,8 @@ def test_scan_set_round_trips_through_read_scan() -> None:
     off = scan.load_laser_off()
     assert img.shape == (768, 1024) and off.shape == (768, 1024)
     assert scan.rig["laser"]["microsteps_per_rev"] == 6400
+    assert Path(scan.rig["path"]).is_absolute() and Path(scan.rig["path"]).is_file()
+    assert scan.camera_path is None  # synthetic: the true camera is in truth/ only
     truth = read_scan_truth(d)
     assert truth.orientation == "rows" and truth.scene == "beams"
     np.testing.assert_array_equal(truth.stripes.microsteps, scan.microsteps)

@@ -86,7 +86,7 @@ __all__ = [
     "true_laser_geometry",
 ]
 
-SCAN_SET_VERSION = 3  # bump when the scenes or the renderer change what they draw
+SCAN_SET_VERSION = 4  # bump when the scenes or the renderer change what they draw
 SCENES = ("floor", "pile", "beams")
 BEAM_HEIGHTS_MM = (6.35, 12.7, 19.05, 25.4)
 TRUTH_CELL_MM = 0.5  # node spacing of the truth height grid
@@ -1183,7 +1183,7 @@ def scan_set(
         rig = default_rig()
         write_manifest(
             out, rows, scan_id=f"synth-{name}-s{seed}-{len(chosen)}f", start_time=SYNTH_START_TIME,
-            complete=True, camera=None, rig=rig_metadata(rig, "dozervision/data/rig.toml"),
+            complete=True, camera=None, rig=rig_metadata(rig),
             image_size=scene.camera.image_size, extra={"source": "synthetic (dozervision.synth"
                                                                  ".scan)"},
         )

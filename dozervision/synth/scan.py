@@ -69,6 +69,7 @@ from dozervision.synth.tracking import Lighting
 __all__ = [
     "BEAM_HEIGHTS_MM",
     "SCENES",
+    "Box",
     "BoxesField",
     "FlatField",
     "FloorTexture",
@@ -79,6 +80,10 @@ __all__ = [
     "ScanTruth",
     "StripeLook",
     "StripeTruth",
+    "first_hits",
+    "laser_visible",
+    "make_beams",
+    "make_pile",
     "make_scan_scene",
     "read_scan_truth",
     "scan_renderer",

@@ -84,7 +84,8 @@ def test_diff_errors_are_one_line(scans, tmp_path):
     assert_one_line_error(run_cli("diff", pre, coarse), pre, coarse, "different grids",
                           "cell 2 mm vs 3 mm")
     bad = run_cli("diff", pre, post, "--threshold", "-1")  # argparse: usage, then the error
-    assert bad.returncode == 2 and "threshold must be >= 0 mm" in bad.stderr.splitlines()[-1]
+    assert bad.returncode == 2
+    assert "--threshold: expected a height in mm >= 0" in bad.stderr.splitlines()[-1]
 
 
 def test_diff_with_no_cell_known_in_both(tmp_path):

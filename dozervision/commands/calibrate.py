@@ -13,6 +13,7 @@ import numpy as np
 from dozervision.calibration import CalibrationOptions, CalibrationResult, calibrate_intrinsics
 from dozervision.camera_io import load_camera, save_camera, save_ros_camera_info
 from dozervision.chessboard import DETECTORS, Detection, detect_chessboard
+from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
 from dozervision.floor import calibrate_floor
 from dozervision.images import check_same_size, expand_images, read_grey
@@ -33,14 +34,7 @@ def parse_pattern(text: str) -> tuple[int, int]:
     return cols, rows
 
 
-def positive_mm(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a length in mm, got '{text}'") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"square size must be positive, got '{text}'")
-    return v
+positive_mm = number("a length in mm", low=0, low_open=True)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
 from dozervision.heightmap import GridMismatchError, volume_change
 
@@ -32,14 +33,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _non_negative_mm(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a height in mm, got '{text}'") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"threshold must be >= 0 mm, got '{text}'")
-    return v
+_non_negative_mm = number("a height in mm", low=0)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from dozervision import protocol as p
+from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
 from dozervision.link import FrameLog, message_fields, open_port
 
@@ -57,34 +58,9 @@ from dozervision.link import FrameLog, message_fields, open_port
 # --------------------------------------------------------------------------------------------
 
 
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a fraction 0..1, got '{text}'") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a fraction 0..1, got '{text}'")
-    return v
-
-
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a time in s, got '{text}'") from None
-    if not (v >= 0.0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a time >= 0 s, got '{text}'")
-    return v
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got '{text}'") from None
-    if not (v > 0.0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got '{text}'")
-    return v
+_fraction = number("a fraction 0..1", low=0, high=1)
+_seconds = number("a time in s", low=0)
+_positive = number("a positive number", low=0, low_open=True)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:

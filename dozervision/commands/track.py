@@ -13,6 +13,7 @@ import numpy as np
 
 from dozervision.camera import CameraModel
 from dozervision.camera_io import load_camera
+from dozervision.commands.argtypes import number
 from dozervision.config import load_rig
 from dozervision.errors import UserError
 from dozervision.tracker import (
@@ -60,14 +61,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1, got '{text}'")
-    return v
+_positive_int = number("a whole number", integer=True, low=1)
 
 
 @dataclass

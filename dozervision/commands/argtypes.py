@@ -1,0 +1,37 @@
+"""argparse value types for the commands: a number within bounds, one clear message if not."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+
+def number(
+    what: str, *, integer: bool = False, low: float | None = None, high: float | None = None,
+    low_open: bool = False,
+) -> Callable[[str], float]:
+    """A type that parses ``what`` (e.g. "a time in s") in [low, high] (low excluded if open).
+
+    Non-finite values are refused. The message says what was expected and what was given.
+    """
+
+    def parse(text: str) -> float:
+        try:
+            v = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got '{text}'") from None
+        bad = not math.isfinite(v)
+        bad |= low is not None and (v <= low if low_open else v < low)
+        bad |= high is not None and v > high
+        if bad:
+            bounds = []
+            if low is not None:
+                bounds.append(f"{'>' if low_open else '>='} {low:g}")
+            if high is not None:
+                bounds.append(f"<= {high:g}")
+            raise argparse.ArgumentTypeError(
+                f"expected {what} {' and '.join(bounds)}, got '{text}'".replace("  ", " "))
+        return v
+
+    return parse

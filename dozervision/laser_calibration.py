@@ -20,7 +20,17 @@ points are assigned to the nearest of the known heights (the floor, 0 mm, counts
 they are within ``assign_tol_mm`` of it and locally flat (the neighbouring lines of the same
 frame within ``flat_tol_mm``), and their residual is Z minus that height. Residuals of the
 known-height points are reported per height, so a floor-only calibration can be validated on
-a scene it was not fitted to (``fit_known=False``).
+a scene it was not fitted to (``fit_known=False``). Known-height scans alone also suffice: a
+first fit takes all their points as floor with a Cauchy loss (the floor is most of the scene and
+the objects' points count little), then the heights are assigned and fitted.
+
+Measured on the synthetic rig (60-frame floor scan, 40-frame four-beam scan, true camera,
+starting from the nominal geometry ~14 mm and 0.3 deg off; ``python tests/test_triangulation.py``):
+the floor scan alone recovers the planes to 0.006 mm along the floor and 0.0002 deg, and the
+beam tops are then measured with 0.057 mm mean absolute error (bias -0.004 mm), the same as with
+the true geometry. Freeing the angle per microstep is poorly conditioned on the floor alone (it
+trades against the axis height and the start angle: 0.5 % off, heights 0.5 % low); with the
+known heights in the fit it is found to 0.04 %.
 
 The camera (intrinsics and floor pose) is taken as calibrated and is not changed. World frame of
 SPEC.md, mm; angles in deg.
@@ -338,12 +348,13 @@ def calibrate_laser(
             return np.empty(0)
         return np.concatenate([_plane_z(g, *r) for r in rays])
 
-    def solve(q0: np.ndarray, fun) -> tuple[np.ndarray, object]:
+    def solve(q0: np.ndarray, fun, loss: str = "soft_l1", f_scale: float = loss_scale_mm
+              ) -> tuple[np.ndarray, object]:
         def wrapped(q: np.ndarray) -> np.ndarray:
             r = fun(geom(q))
             return np.where(np.isfinite(r), r, 100.0)  # a ray missing its plane: a big residual
 
-        sol = least_squares(wrapped, q0, x_scale=x_scale, loss="soft_l1", f_scale=loss_scale_mm,
+        sol = least_squares(wrapped, q0, x_scale=x_scale, loss=loss, f_scale=f_scale,
                             method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
         return sol.x, sol
 
@@ -360,8 +371,18 @@ def calibrate_laser(
                      margin_px=known_band_margin_px, **extract_kw)
         for s in known_scans)
     assign_kw = {"assign_tol_mm": assign_tol_mm, "flat_tol_mm": flat_tol_mm}
+    if known_st and fit_known and not rays:
+        # no floor scan: first fit the known scans' floor, most of their points, with a loss
+        # that all but ignores the objects (Cauchy), so that the heights can then be assigned
+        boot = [_rays(st, camera, point_step) for st in known_st]
+
+        def boot_res(gg: LaserGeometry) -> np.ndarray:
+            return np.concatenate([_plane_z(gg, *r) for r in boot])
+
+        q, sol = solve(q, boot_res, loss="cauchy", f_scale=1.0)
+        g = geom(q)
     if known_st and fit_known:
-        for _ in range(2):  # assign with the current geometry, fit, reassign, refit
+        for _ in range(2 if rays else 3):  # assign with the current geometry, fit, reassign
             fits = [_known_fit(st, camera, g, heights, **assign_kw) for st in known_st]
             krays, klev = [], []
             for f in fits:

@@ -235,10 +235,24 @@ def test_calibration_with_known_heights(floor_dir, beams_dir, camera, truth_lase
     assert dx < 0.05 and ang < 0.003, (dx, ang)
     assert fit.known_overall().mae_mm < 0.1
     assert any(line.startswith("fitted") for line in fit.report())
+    only = calibrate_laser([], camera, known_scans=[beams_dir], known_heights_mm=BEAM_HEIGHTS_MM)
+    dx, ang = _plane_misfit(only.geometry, truth_laser, ms)
+    assert dx < 0.05 and ang < 0.003, (dx, ang)
+    assert only.floor_residual_mm.size == 0 and only.known_overall().mae_mm < 0.1
     with pytest.raises(UserError, match="known-height"):
         calibrate_laser([floor_dir], camera, known_scans=[beams_dir])
     with pytest.raises(UserError, match="bare floor"):
         calibrate_laser([], camera)
+
+
+def test_angle_per_microstep_from_known_heights(floor_dir, beams_dir, camera, truth_laser):
+    fit = calibrate_laser([floor_dir], camera, known_scans=[beams_dir],
+                          known_heights_mm=BEAM_HEIGHTS_MM, fit_deg_per_microstep=True)
+    assert "deg_per_microstep" in fit.fitted
+    assert fit.geometry.deg_per_microstep == pytest.approx(truth_laser.deg_per_microstep,
+                                                           rel=2e-3)
+    for s in fit.known_stats():
+        assert s.mae_mm < 0.1 and abs(s.mean_mm) < 0.03, s
 
 
 def test_extract_scan_full_band_matches(floor_dir, camera, truth_laser):

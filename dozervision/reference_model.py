@@ -54,6 +54,13 @@ Calibrated at one height h0, the relative error at h is (h - h0) / (Z_camera - h
 Prefer ``f_degree=2``; use ``line_degree`` only with objects of several heights at several
 positions along the stripe (with the four bars, height and position go together).
 
+Calibrating
+-----------
+:func:`fit_reference_model` takes points already assigned to known heights;
+:func:`fit_from_known_heights` takes whole stripes (c', p per image) and only the list of known
+heights, assigns the points itself (first by the uncalibrated A.27 height, then by the fitted
+model) and on the synthetic four-bar scan reaches the same error as a truth-selected fit.
+
 Calibration file (JSON, :meth:`ReferenceModel.to_json`; see :data:`JSON_KEYS`)
 ----------------------------------------------------------------------------
 ``{"format": "dozervision-reference-model", "version": 1, "h_l_mm": ..., "m_mm_per_px": ...,
@@ -80,10 +87,13 @@ __all__ = [
     "Observation",
     "Poly1D",
     "ReferenceModel",
+    "assign_known_heights",
+    "fit_from_known_heights",
     "fit_reference_model",
     "floor_distance_mm",
     "height_mm",
     "load_reference_model",
+    "provisional_model",
     "save_reference_model",
 ]
 
@@ -509,3 +519,111 @@ def fit_reference_model(
     return ReferenceModel(h_l_mm=float(h_l_mm), m_mm_per_px=m_mm_per_px, d_bref=d_bref,
                           f=f_poly, c_sign=c_sign, f_line=f_line, orientation=orientation,
                           fit=stats)
+
+
+def provisional_model(
+    d_bref: Poly1D | tuple[np.ndarray, np.ndarray],
+    *,
+    c_sign: int,
+    h_l_mm: float | None = None,
+    m_mm_per_px: float | None = None,
+    d_bref_degree: int = 1,
+    orientation: str | None = None,
+) -> ReferenceModel:
+    """The model before the ratio's calibration: cos a / sin b = 1, i.e. A.27's h_uncal.
+
+    ``M`` defaults to ``|d d_B,ref / dp|`` at the middle of the d_B,ref samples (or of the
+    polynomial's normalisation range).
+    """
+    if h_l_mm is None:
+        from dozervision.config import default_rig
+
+        h_l_mm = default_rig().laser.height_above_floor_mm
+    if not isinstance(d_bref, Poly1D):
+        d_bref = Poly1D.fit(d_bref[0], d_bref[1], d_bref_degree)
+    if m_mm_per_px is None:
+        m_mm_per_px = float(abs(d_bref.derivative(d_bref.centre_px)))
+    return ReferenceModel(h_l_mm=float(h_l_mm), m_mm_per_px=m_mm_per_px, d_bref=d_bref,
+                          f=Poly1D((0.0,)), c_sign=c_sign, orientation=orientation)
+
+
+def assign_known_heights(
+    c_prime_px: np.ndarray,
+    ref_position_px: np.ndarray,
+    known_heights_mm: Sequence[float],
+    model: ReferenceModel,
+    *,
+    rel_tol: float | None = None,
+    line_px: np.ndarray | None = None,
+) -> np.ndarray:
+    """The known height (mm) each stripe point is on, NaN for the floor and the unassigned.
+
+    Each point's height by ``model`` goes to the nearest known height (in ratio) if within
+    ``rel_tol`` of it (relative); ``rel_tol=None`` accepts up to halfway (geometrically) to the
+    neighbouring known heights, for a provisional model whose scale may be off by ~15 %.
+    Points below half the smallest known height (the floor) are never assigned.
+    """
+    known = np.sort(np.asarray(known_heights_mm, dtype=np.float64).ravel())
+    if known.size == 0 or np.any(~(known > 0)):
+        raise ValueError("known heights must be > 0 mm")
+    h = height_mm(c_prime_px, ref_position_px, model, line_px)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lr = np.log(h[..., None] / known)  # NaN for h <= 0
+    k = np.argmin(np.where(np.isfinite(lr), np.abs(lr), np.inf), axis=-1)
+    dist = np.take_along_axis(np.abs(lr), k[..., None], axis=-1)[..., 0]
+    if rel_tol is None:
+        gaps = np.diff(np.log(known))  # beyond the ends: up to a factor of 2
+        lo = np.concatenate([[math.log(2.0)], gaps / 2])
+        hi = np.concatenate([gaps / 2, [math.log(2.0)]])
+        half = np.minimum(lo, hi)
+        ok = dist < half[k]
+    else:
+        ok = dist < math.log1p(rel_tol)
+    ok &= h > 0.5 * known[0]
+    return np.where(ok, known[k], np.nan)
+
+
+def fit_from_known_heights(
+    stripes: Sequence[tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]],
+    known_heights_mm: Sequence[float],
+    *,
+    d_bref: Poly1D | tuple[np.ndarray, np.ndarray],
+    c_sign: int,
+    h_l_mm: float | None = None,
+    m_mm_per_px: float | None = None,
+    rounds: int = 3,
+    rel_tol: float = 0.03,
+    **fit_kw: Any,
+) -> ReferenceModel:
+    """Calibrate from whole stripes with objects of known heights, no segmentation given.
+
+    ``stripes``: per image, ``(c', p)`` or ``(c', p, line)`` for every stripe point (NaN
+    allowed). The points are assigned to the known heights by the provisional model (A.27,
+    ratio 1), the model is fitted (:func:`fit_reference_model`, ``fit_kw``), and the points
+    are assigned again by the fitted model within ``rel_tol``, ``rounds`` times. ``c_sign``:
+    the side a raised surface moves the stripe to (-1 when it moves to smaller positions).
+    Points at object edges whose c' falls between two known heights are dropped by the
+    tolerance; what remains near a known height by chance (a stone on the floor of the right
+    height) is an outlier for the fit's trimming.
+    """
+    model = provisional_model(d_bref, c_sign=c_sign, h_l_mm=h_l_mm, m_mm_per_px=m_mm_per_px,
+                              orientation=fit_kw.get("orientation"))
+    use_line = int(fit_kw.get("line_degree", 0)) > 0
+    for r in range(max(int(rounds), 1)):
+        obs = []
+        for s in stripes:
+            c, p = np.asarray(s[0], np.float64), np.asarray(s[1], np.float64)
+            line = np.asarray(s[2], np.float64) if len(s) > 2 else None
+            lp = line if (model.f_line is not None) else None
+            known = assign_known_heights(c, p, known_heights_mm, model,
+                                         rel_tol=None if r == 0 else rel_tol, line_px=lp)
+            sel = np.isfinite(known)
+            if use_line:
+                if line is None:
+                    raise ValueError("line_degree > 0 needs (c', p, line) stripes")
+                obs.append((c[sel], p[sel], known[sel], line[sel]))
+            else:
+                obs.append((c[sel], p[sel], known[sel]))
+        model = fit_reference_model(obs, d_bref=model.d_bref, h_l_mm=model.h_l_mm,
+                                    m_mm_per_px=model.m_mm_per_px, **fit_kw)
+    return model

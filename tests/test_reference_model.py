@@ -24,6 +24,8 @@ from dozervision.reference_model import (
     JSON_KEYS,
     Poly1D,
     ReferenceModel,
+    assign_known_heights,
+    fit_from_known_heights,
     fit_reference_model,
     floor_distance_mm,
     height_mm,
@@ -128,6 +130,20 @@ def test_fit_trims_outliers_and_refuses_no_heights():
     assert np.max(np.abs(loose.f(dp) - truth.f(dp))) > 5 * np.max(np.abs(m.f(dp) - truth.f(dp)))
     with pytest.raises(ValueError, match="known height"):
         fit_reference_model([(c, p, 0.0)], **kw)
+
+
+def test_assign_known_heights():
+    m = _model()
+    known = [6.35, 12.7, 25.4]
+    h_true = np.array([0.0, 0.3, 6.35, 6.9, 9.5, 12.7, 17.0, 25.4, 27.0, 60.0])
+    p = np.full(h_true.size, 400.0)
+    c = h_true / m.gain_mm_per_px(p)
+    got = assign_known_heights(c, p, known, m, rel_tol=0.1)
+    np.testing.assert_array_equal(
+        got, [np.nan, np.nan, 6.35, 6.35, np.nan, 12.7, np.nan, 25.4, 25.4, np.nan])
+    loose = assign_known_heights(c, p, known, m)  # halfway (in ratio) to the neighbours
+    np.testing.assert_array_equal(
+        loose, [np.nan, np.nan, 6.35, 6.35, 12.7, 12.7, 12.7, 25.4, 25.4, np.nan])
 
 
 # --------------------------------------------------------------------------------------------
@@ -307,6 +323,41 @@ def test_beams_scene_reference_vs_exact():
     # together, extrapolates no better (0.13 mm)
     assert r["thesis"]["planes"][25.4] > 1.5 * r["thesis"]["mae"]
     assert r["f2"]["planes"][25.4] < 0.11
+
+
+def whole_stripes(directory):
+    """Per frame of a scan: (c', p, line) of every image line, no truth used."""
+    from dozervision.scandir import read_scan
+    from dozervision.stripe import extract_stripe, fit_reference_line, offsets
+
+    scan = read_scan(directory)
+    off = scan.load_laser_off()
+    out = []
+    for fr in scan.frames:
+        s = extract_stripe(scan.load_frame(fr), off, orientation="rows")
+        line = fit_reference_line(s, degree=2)
+        lines = np.arange(len(s), dtype=np.float64)
+        out.append((offsets(s, line), line.position_at(lines), lines))
+    return out
+
+
+@pytest.mark.slow
+def test_calibration_without_segmentation_matches_the_truth_selected_one():
+    """Only the bar heights given: points assigned by the model itself, same error."""
+    from dozervision.synth.scan import scan_set
+
+    cal_dir = scan_set("beams", frames=40, seed=0)
+    cal, _, ds = beam_observations(cal_dir)
+    val, _, _ = beam_observations(scan_set("beams", frames=40, seed=1))
+    c, p, h, _ = (np.concatenate(a) for a in zip(*val, strict=True))
+    auto = fit_from_known_heights(whole_stripes(cal_dir), BEAMS, d_bref=ds, c_sign=-1,
+                                  f_degree=2)
+    sel = fit_reference_model(cal, d_bref=ds, f_degree=2)
+    e_auto = np.mean(np.abs(height_mm(c, p, auto) - h))
+    e_sel = np.mean(np.abs(height_mm(c, p, sel) - h))
+    # measured: 0.075 mm both
+    assert e_auto < 0.09 and abs(e_auto - e_sel) < 0.01
+    assert auto.fit["n_used"] > 0.9 * sel.fit["n_points"]
 
 
 def _print_report() -> None:

@@ -38,10 +38,12 @@ SPEC.md, mm; angles in deg.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -61,8 +63,13 @@ __all__ = [
     "axis_angles_deg",
     "calibrate_laser",
     "geometry_from_params",
+    "load_laser_geometry",
     "params_from_geometry",
+    "save_laser_calibration",
 ]
+
+CALIBRATION_FORMAT = "dozervision-laser-exact"
+CALIBRATION_VERSION = 1
 
 PARAM_NAMES = ("axis_x_mm", "axis_z_mm", "yaw_deg", "tilt_deg", "angle0_deg",
                "deg_per_microstep")
@@ -197,6 +204,31 @@ class LaserCalibration:
             return None
         r = np.concatenate([k.residual_mm[k.level > 0] for k in self.known])
         return LevelStats.of(math.nan, r)
+
+    def to_json(self) -> dict:
+        """The calibration file's document: the fitted geometry and the residual summary.
+
+        ``{"format": "dozervision-laser-exact", "version": 1, "model": "exact",
+        "geometry": LaserGeometry.to_json(), "fit": {"fitted", "fit_known", "success",
+        "message", "start", "floor", "known": [LevelStats...]}}`` (mm, deg).
+        """
+        def stats(s: LevelStats) -> dict:
+            return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                    for k, v in asdict(s).items()}
+
+        return {
+            "format": CALIBRATION_FORMAT,
+            "version": CALIBRATION_VERSION,
+            "model": "exact",
+            "geometry": self.geometry.to_json(),
+            "fit": {
+                "fitted": list(self.fitted), "fit_known": self.fit_known,
+                "success": self.success, "message": self.message,
+                "start": self.start.to_json(),
+                "floor": stats(self.floor_stats) if self.floor_residual_mm.size else None,
+                "known": [stats(s) for s in self.known_stats()],
+            },
+        }
 
     def report(self) -> list[str]:
         """Human-readable lines: the geometry, its change from the start, the residuals (mm)."""
@@ -407,3 +439,43 @@ def calibrate_laser(
         success=bool(sol.success) if sol is not None else True,
         message=str(sol.message) if sol is not None else "no fit", floor_stripes=floor,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Files
+
+
+def save_laser_calibration(cal: LaserCalibration, path: str | os.PathLike) -> Path:
+    """Write ``cal`` (:meth:`LaserCalibration.to_json`) as JSON, which is also YAML; returns
+    the path."""
+    p = Path(path)
+    p.write_text(json.dumps(cal.to_json(), indent=1) + "\n")
+    return p
+
+
+def load_laser_geometry(path: str | os.PathLike) -> LaserGeometry:
+    """The laser geometry of a file from :func:`save_laser_calibration`, or a bare
+    :meth:`LaserGeometry.to_json` document (a synthetic scan's ``truth/laser.json``).
+
+    A missing, unreadable or malformed file is a one-line :class:`UserError` naming it.
+    """
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{p}: laser calibration file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{p}: cannot read laser calibration ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{p}: not a laser calibration (bad JSON: {exc.msg}, line "
+                        f"{exc.lineno})") from None
+    if isinstance(doc, dict) and "format" in doc:
+        if doc.get("format") != CALIBRATION_FORMAT:
+            raise UserError(f"{p}: not an exact-model laser calibration (format "
+                            f"{doc.get('format')!r})")
+        version = doc.get("version")
+        if not isinstance(version, int) or not 1 <= version <= CALIBRATION_VERSION:
+            raise UserError(f"{p}: laser calibration version {version!r} not supported (this "
+                            f"reads {CALIBRATION_VERSION})")
+        doc = doc.get("geometry")
+    return LaserGeometry.from_json(doc, str(p))

@@ -13,6 +13,8 @@ calibrated from the floor scan (starting from the nominal one).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -23,7 +25,9 @@ from dozervision.laser_calibration import (
     axis_angles_deg,
     calibrate_laser,
     geometry_from_params,
+    load_laser_geometry,
     params_from_geometry,
+    save_laser_calibration,
 )
 from dozervision.laserplane import LaserGeometry
 from dozervision.stripe import Stripe
@@ -208,6 +212,23 @@ def test_floor_calibration_recovers_the_planes(floor_calibration, truth_laser, f
     assert cal.fitted == ("axis_x_mm", "axis_z_mm", "yaw_deg", "tilt_deg", "angle0_deg")
     text = "\n".join(cal.report())
     assert "floor scan residuals" in text
+
+
+def test_calibration_file(floor_calibration, floor_dir, tmp_path):
+    p = save_laser_calibration(floor_calibration, tmp_path / "laser.yaml")
+    assert load_laser_geometry(p) == floor_calibration.geometry
+    doc = json.loads(p.read_text())
+    assert doc["model"] == "exact" and doc["fit"]["floor"]["n"] == floor_calibration.floor_stats.n
+    assert load_laser_geometry(floor_dir / "truth" / "laser.json") == \
+        read_scan_truth(floor_dir).laser
+    bad = tmp_path / "bad.yaml"
+    for text, needle in (("{", "bad JSON"), ('{"format": "other"}', "not an exact-model"),
+                         ('{"axis_dir": [0, 1, 0]}', "lacks")):
+        bad.write_text(text)
+        with pytest.raises(UserError, match=needle):
+            load_laser_geometry(bad)
+    with pytest.raises(UserError, match="not found"):
+        load_laser_geometry(tmp_path / "none.yaml")
 
 
 def test_floor_calibration_measures_the_beams(floor_calibration, beams_dir, camera):

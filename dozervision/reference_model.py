@@ -432,6 +432,7 @@ def fit_reference_model(
     orientation: str | None = None,
     trim: float | None = 4.0,
     iterations: int = 3,
+    weighting: str = "height",
 ) -> ReferenceModel:
     """Calibrate the reference model (A.27-A.30) from points on objects of known height.
 
@@ -453,9 +454,10 @@ def fit_reference_model(
     f is fitted by least squares on height, not on relative error as in A.28: with
     ``h = h_uncal / (1 - f)``, ``h_known f = h_known - h_uncal`` is linear in f's coefficients
     and its residual is ``(1 - f)`` times the height residual, so tall objects weigh as much as
-    their height errors do. ``c_sign`` comes from the data (the sign of the median
-    ``c' / h``). The model's ``fit`` holds n_points, n_used, rms_mm, mean_abs_mm of the used
-    points and the distinct known heights.
+    their height errors do. ``weighting="relative"`` fits f to the relative errors as A.28
+    does (each point's row divided by its known height). ``c_sign`` comes from the data (the
+    sign of the median ``c' / h``). The model's ``fit`` holds n_points, n_used, rms_mm,
+    mean_abs_mm of the used points and the distinct known heights.
     """
     c, p, h, line = _stack(observations)
     ok = np.isfinite(c) & np.isfinite(p) & np.isfinite(h) & (h > 0)
@@ -492,15 +494,18 @@ def fit_reference_model(
     if line_degree > 0:
         lc, ls = _norm(line)
         cols.append(np.vander((line - lc) / ls, line_degree + 1)[:, :-1])  # no constant
-    design = np.concatenate(cols, axis=1) * h[:, None]
-    target = h - h_uncal
+    if weighting not in ("height", "relative"):
+        raise ValueError(f"weighting must be 'height' or 'relative', got {weighting!r}")
+    w = h if weighting == "height" else np.ones_like(h)
+    design = np.concatenate(cols, axis=1) * w[:, None]
+    target = (h - h_uncal) * (w / h)
     use = np.ones(h.size, bool)
     coef = np.zeros(design.shape[1])
     for _ in range((max(int(iterations), 0) if trim is not None else 0) + 1):
         if use.sum() < n_coef + 1:
             raise ValueError("too few points left after trimming outliers")
         coef = np.linalg.lstsq(design[use], target[use], rcond=None)[0]
-        f_all = design @ coef / h
+        f_all = design @ coef / w
         resid = h_uncal / (1.0 - f_all) - h
         med = np.median(resid[use])
         sd = max(1.4826 * float(np.median(np.abs(resid[use] - med))), 0.05)

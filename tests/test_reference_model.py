@@ -112,6 +112,9 @@ def test_fit_recovers_a_generated_model():
     m2 = fit_reference_model(obs, d_bref=(dp, truth.d_bref(dp)), h_l_mm=truth.h_l_mm)
     assert m2.m_mm_per_px == pytest.approx(1.0)
     np.testing.assert_allclose(height_mm(c, p, m2), h, atol=1e-8)
+    m3 = fit_reference_model(obs, d_bref=(dp, truth.d_bref(dp)), h_l_mm=truth.h_l_mm,
+                             m_mm_per_px=truth.m_mm_per_px, weighting="relative")  # A.28
+    np.testing.assert_allclose(m3.f(dp), truth.f(dp), atol=1e-10)
 
 
 def test_fit_trims_outliers_and_refuses_no_heights():
@@ -284,7 +287,8 @@ def beams_report(frames: int = 40) -> dict:
     c, p, h, line = (np.concatenate(a) for a in zip(*val, strict=True))
     out = {"n_val": int(h.size), "exact_mae": float(np.mean(np.abs(exact - h))),
            "exact_sd": float(np.std(np.abs(exact - h)))}
-    variants = {"thesis": {}, "f2": {"f_degree": 2}, "f2_line2": {"f_degree": 2, "line_degree": 2}}
+    variants = {"thesis": {}, "thesis_relative": {"weighting": "relative"}, "f2": {"f_degree": 2},
+                "f2_line2": {"f_degree": 2, "line_degree": 2}}
     for name, kw in variants.items():
         m = fit_reference_model(cal, d_bref=ds, orientation="rows", **kw)
         e = height_mm(c, p, m, line) - h
@@ -377,7 +381,7 @@ def _print_report() -> None:
           f"{r['n_val']} beam-top points:")
     print(f"  exact ray-plane model, true geometry: mean abs {r['exact_mae']:.3f} "
           f"(sd {r['exact_sd']:.3f}) mm")
-    for name in ("thesis", "f2", "f2_line2"):
+    for name in ("thesis", "thesis_relative", "f2", "f2_line2"):
         v = r[name]
         print(f"  reference model {name}: mean abs {v['mae']:.3f} (sd {v['sd']:.3f}) mm, "
               f"calibration rms {v['fit_rms']:.3f} mm")

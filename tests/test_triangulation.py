@@ -13,6 +13,7 @@ calibrated from the floor scan (starting from the nominal one).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -283,6 +284,9 @@ def test_extract_scan_full_band_matches(floor_dir, camera, truth_laser):
     assert np.allclose(a.uv, b.uv, atol=1e-9)
     with pytest.raises(ValueError, match="band"):
         extract_scan(floor_dir, camera, truth_laser, band="wide")
+    other = dataclasses.replace(camera, image_size=(640, 480))
+    with pytest.raises(UserError, match="manifest.json: image is 1024x768"):
+        extract_scan(floor_dir, other, truth_laser)
 
 
 def table() -> str:

@@ -1,0 +1,190 @@
+"""``dozervision calibrate-laser`` as a user runs it: real subprocesses on reduced synthetic scans.
+
+The exact model from a bare-floor scan must recover the true laser planes; the reference model
+from the four-beam scan must reach ~0.1 mm on the known heights; every failure is one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_cli
+
+from dozervision.laser_calibration import load_laser_geometry
+from dozervision.laserplane import LaserGeometry
+from dozervision.reference_model import load_reference_model
+
+BEAMS = ("6.35", "12.7", "19.05", "25.4")
+
+
+def _heights(*hs: str) -> list[str]:
+    return [a for h in hs for a in ("--known-height", h)]
+
+
+@pytest.fixture(scope="module")
+def floor_scan():
+    from dozervision.synth.scan import scan_set
+
+    return scan_set("floor", frames=60)
+
+
+@pytest.fixture(scope="module")
+def beams_scan():
+    from dozervision.synth.scan import scan_set
+
+    return scan_set("beams", frames=40)
+
+
+def _plane_errors(fitted: LaserGeometry, truth: LaserGeometry, microsteps) -> tuple[float, float]:
+    """Largest plane-normal angle (deg) and floor-line offset along X (mm) over the sweep."""
+    ms = np.asarray(microsteps, dtype=np.float64)
+    n1, _ = fitted.plane(ms)
+    n0, _ = truth.plane(ms)
+    ang = np.degrees(np.arccos(np.clip(np.sum(n1 * n0, axis=-1), -1.0, 1.0)))
+    y = np.linspace(-500.0, 0.0, 11)
+    dx = fitted.floor_x(ms[:, None], y[None, :]) - truth.floor_x(ms[:, None], y[None, :])
+    return float(ang.max()), float(np.abs(dx).max())
+
+
+def _truth(scan) -> LaserGeometry:
+    return LaserGeometry.from_json(json.loads((scan / "truth" / "laser.json").read_text()))
+
+
+def _microsteps(scan) -> list[int]:
+    return [f["microstep"] for f in json.loads((scan / "manifest.json").read_text())["frames"]]
+
+
+def test_exact_model_from_the_floor_recovers_the_true_planes(floor_scan, tmp_path):
+    out = tmp_path / "calib" / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(floor_scan), "--camera",
+                   str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "floor scan residuals" in proc.stdout and f"wrote {out}" in proc.stdout
+    mae = float(re.search(r"floor scan residuals .* abs ([0-9.]+),", proc.stdout).group(1))
+    assert mae < 0.1  # measured 0.057 mm
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "dozervision-laser-exact" and doc["model"] == "exact"
+    assert doc["fit"]["success"] and doc["fit"]["floor"]["n"] > 10000
+    ang, dx = _plane_errors(load_laser_geometry(out), _truth(floor_scan), _microsteps(floor_scan))
+    assert ang < 0.01 and dx < 0.05, (ang, dx)  # measured 0.0002 deg, 0.006 mm
+
+
+def test_exact_model_from_known_heights_alone(beams_scan, tmp_path):
+    out = tmp_path / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(beams_scan), *_heights(*BEAMS), "--camera",
+                   str(beams_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    for h in ("0.00", "6.35", "12.70", "19.05", "25.40"):
+        assert re.search(rf"fitted +{h} mm: +\d+ points", proc.stdout), proc.stdout
+    mae = float(re.search(r"known heights above the floor: \d+ points, mean abs ([0-9.]+)",
+                          proc.stdout).group(1))
+    assert mae < 0.1  # measured 0.056 mm
+    ang, dx = _plane_errors(load_laser_geometry(out), _truth(beams_scan), _microsteps(beams_scan))
+    assert ang < 0.01 and dx < 0.05, (ang, dx)
+
+
+def test_reference_model_from_the_beams(beams_scan, tmp_path):
+    out = tmp_path / "laser_reference.json"
+    proc = run_cli("calibrate-laser", str(beams_scan), "--known-height", *BEAMS, "--model",
+                   "reference", "--camera", str(beams_scan / "truth" / "scan_camera.yaml"),
+                   "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    model = load_reference_model(out)
+    assert model.c_sign == -1 and model.f.degree == 2
+    assert sorted(model.fit["heights_mm"]) == [float(h) for h in BEAMS]
+    mae = float(re.search(r"known heights: \d+ points, mean abs ([0-9.]+) mm",
+                          proc.stdout).group(1))
+    assert 0.03 < mae < 0.13, proc.stdout  # measured 0.078 mm
+    assert proc.stdout.count("fitted ") == 4
+
+
+def test_errors_are_one_line(floor_scan, beams_scan, tmp_path):
+    cam = str(floor_scan / "truth" / "scan_camera.yaml")
+    out = tmp_path / "laser.yaml"
+    missing = tmp_path / "nope"
+    assert_one_line_error(run_cli("calibrate-laser", str(missing), "--camera", cam,
+                                  "-o", str(out)), str(missing), "no such scan directory")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_one_line_error(run_cli("calibrate-laser", str(empty), "--camera", cam,
+                                  "-o", str(out)), str(empty / "manifest.json"), "no manifest")
+    # no camera: neither --camera, nor one named by the manifest, nor the rig's default file
+    assert_one_line_error(run_cli("calibrate-laser", str(floor_scan), "-o", str(out),
+                                  cwd=tmp_path), "calib/scan_camera.yaml", "not found")
+    assert_one_line_error(run_cli("calibrate-laser", str(floor_scan), "--camera",
+                                  str(tmp_path / "cam.yaml"), "-o", str(out)),
+                          str(tmp_path / "cam.yaml"), "not found")
+    assert_one_line_error(run_cli("calibrate-laser", str(beams_scan), "--model", "reference",
+                                  "--camera", cam, "-o", str(out)),
+                          str(beams_scan), "--known-height")
+    assert_one_line_error(run_cli("calibrate-laser", str(beams_scan), *_heights(*BEAMS),
+                                  "--model", "reference", "--floor", str(floor_scan),
+                                  "--camera", cam, "-o", str(out)),
+                          str(floor_scan), "exact model only")
+    assert_one_line_error(run_cli("calibrate-laser", str(beams_scan), *_heights(*BEAMS),
+                                  "--no-fit-known", "--camera", cam, "-o", str(out)),
+                          str(beams_scan), "--floor")
+    assert not out.exists()
+
+
+def test_a_camera_without_floor_pose_is_refused(floor_scan, tmp_path):
+    from dozervision.camera_io import load_camera, save_camera
+
+    cam = load_camera(floor_scan / "truth" / "scan_camera.yaml")
+    bare = tmp_path / "intrinsics_only.yaml"
+    save_camera(dataclasses.replace(cam, rotation=None, translation_mm=None), bare)
+    assert_one_line_error(run_cli("calibrate-laser", str(floor_scan), "--camera", str(bare),
+                                  "-o", str(tmp_path / "laser.yaml")), str(bare), "floor pose")
+
+
+def test_a_fit_far_above_the_noise_fails_but_prints_the_residuals(beams_scan, tmp_path):
+    cam = str(beams_scan / "truth" / "scan_camera.yaml")
+    out = tmp_path / "laser.yaml"
+    # the beams scan taken for a bare floor: the beams are 6-25 mm residuals
+    proc = run_cli("calibrate-laser", str(beams_scan), "--camera", cam, "-o", str(out))
+    assert_one_line_error(proc, str(out), "not written", "mean abs residual")
+    assert "floor scan residuals" in proc.stdout
+    # a known height that is not in the scene
+    proc = run_cli("calibrate-laser", str(beams_scan), *_heights("6.35", "30"), "--camera", cam,
+                   "-o", str(out))
+    assert_one_line_error(proc, str(out), "no points found at 30 mm")
+    assert "fitted    6.35 mm" in proc.stdout
+    assert not out.exists()
+    # --force writes it anyway, with a warning
+    proc = run_cli("calibrate-laser", str(beams_scan), *_heights("6.35", "30"), "--camera", cam,
+                   "-o", str(out), "--force")
+    assert proc.returncode == 0 and "warning:" in proc.stdout and out.exists()
+
+
+def test_camera_from_the_manifest(floor_scan, tmp_path):
+    """A scan whose manifest names its camera file needs no --camera."""
+    scan = tmp_path / "scan"
+    shutil.copytree(floor_scan, scan)
+    shutil.copy(floor_scan / "truth" / "scan_camera.yaml", scan / "scan_camera.yaml")
+    m = json.loads((scan / "manifest.json").read_text())
+    m["camera"] = "scan_camera.yaml"
+    (scan / "manifest.json").write_text(json.dumps(m))
+    out = tmp_path / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(scan), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert f"camera {scan / 'scan_camera.yaml'}" in proc.stdout and out.exists()
+
+
+def test_floor_fit_checked_on_the_beams(floor_scan, beams_scan, tmp_path):
+    """--floor fits, the known-height scan only validates (--no-fit-known); --start is used."""
+    out = tmp_path / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(beams_scan), "--known-height", *BEAMS,
+                   "--floor", str(floor_scan), "--no-fit-known",
+                   "--start", str(floor_scan / "truth" / "laser.json"),
+                   "--camera", str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "1 floor scan(s) and 1 known-height scan(s)" in proc.stdout
+    assert re.search(r"check +25.40 mm: +\d+ points", proc.stdout), proc.stdout
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["fit_known"] is False and len(doc["fit"]["known"]) == 5
+    assert doc["fit"]["start"] == json.loads((floor_scan / "truth" / "laser.json").read_text())

@@ -10,7 +10,7 @@ from dozervision import __version__
 from dozervision.errors import UserError
 
 # modules of dozervision.commands; each registers its subcommands with add_parsers(sub)
-COMMANDS = ("calibrate", "demo", "track", "sim_pc1", "diff", "calibrate_laser")
+COMMANDS = ("calibrate", "demo", "track", "sim_pc1", "diff", "calibrate_laser", "reprocess")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,188 @@
+"""``dozervision reprocess`` as a user runs it: real subprocesses on synthetic scans.
+
+The four-beam scene at 40 stepper positions (true camera and laser geometry) is reprocessed and
+its height map compared with the true height field; damaged copies of a 10-frame part of it
+(symlinks to the cached images, with the damaged file replaced) exercise the bad-input rules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_cli
+
+from dozervision.heightmap_io import load_npz
+from dozervision.scandir import read_scan, write_manifest
+from dozervision.synth.scan import read_scan_truth, scan_set
+
+BEAM_FRAMES = 40
+
+
+@pytest.fixture(scope="module")
+def beams() -> Path:
+    return scan_set("beams", frames=BEAM_FRAMES)
+
+
+def truth_args(scan: Path) -> list[str]:
+    return ["--camera", str(scan / "truth" / "scan_camera.yaml"),
+            "--laser", str(scan / "truth" / "laser.json")]
+
+
+@pytest.fixture(scope="module")
+def done(beams, tmp_path_factory):
+    out = tmp_path_factory.mktemp("reprocessed")
+    proc = run_cli("reprocess", str(beams), "-o", str(out), *truth_args(beams), "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr
+    return proc, out / beams.name
+
+
+def link_scan(src: Path, dst: Path, n_frames: int = 10, camera: str | None = None) -> Path:
+    """A scan directory of the first ``n_frames`` frames of ``src``, images symlinked."""
+    scan = read_scan(src)
+    dst.mkdir(parents=True)
+    frames = scan.frames[:n_frames]
+    for name in ["laser_off.png"] + [f.file for f in frames]:
+        (dst / name).symlink_to(src / name)
+    (dst / "truth").symlink_to(src / "truth")
+    write_manifest(dst, frames, scan_id=f"part-{n_frames}", start_time=scan.start_time,
+                   camera=camera, rig=scan.rig, image_size=scan.image_size)
+    return dst
+
+
+def replace_file(path: Path, data: bytes | np.ndarray) -> None:
+    path.unlink()
+    if isinstance(data, bytes):
+        path.write_bytes(data)
+    else:
+        assert cv2.imwrite(str(path), data)
+
+
+def test_outputs_written_and_readable(done, beams):
+    proc, out = done
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f"{BEAM_FRAMES} frames" in lines[0] and "% coverage" in lines[0]
+    rep = json.loads((out / "reprocess.json").read_text())
+    assert rep["frames_processed"] == BEAM_FRAMES and rep["frames_listed"] == BEAM_FRAMES
+    assert rep["frames_missing"] == [] and rep["frames_extra"] == []
+    assert rep["frames_without_stripe"] == []
+    assert sum(rep["points_per_frame"].values()) == rep["points"] > 0.9 * BEAM_FRAMES * 768
+    hm = load_npz(out / "heightmap.npz")
+    assert hm.shape == (250, 600) and hm.cell_mm == 2.0
+    assert hm.n_points == rep["points_gridded"] and abs(hm.coverage - rep["coverage"]) < 1e-12
+    for name in ("heightmap.png", "profile.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape[0] > 200 and img.shape[1] > 500
+    head = (out / "cloud.ply").read_bytes()[:400].decode("ascii", "replace")
+    assert head.startswith("ply\n") and f"element vertex {rep['cloud_points']}\n" in head
+    assert rep["cloud_points"] == rep["points"]
+
+
+def test_height_map_against_truth(done, beams):
+    """Beam tops and bare floor, cells well inside flat true surfaces: <= 0.1 mm mean abs."""
+    hm = load_npz(done[1] / "heightmap.npz")
+    truth = read_scan_truth(beams)
+    xs, ys = hm.centres()
+    h0 = truth.height_at(xs, ys)
+    flat = np.isfinite(h0)
+    for dx, dy in ((-2, -2), (-2, 2), (2, -2), (2, 2)):  # true height constant over the cell
+        flat &= truth.height_at(xs + dx, ys + dy) == h0
+    measured = hm.measured & flat
+    err = hm.height_mm - h0
+    tops = measured & (h0 > 5)
+    floor = measured & (h0 == 0)
+    assert tops.sum() > 1000 and floor.sum() > 3000
+    assert np.mean(np.abs(err[tops])) < 0.1, np.mean(np.abs(err[tops]))
+    assert np.mean(np.abs(err[floor])) < 0.1, np.mean(np.abs(err[floor]))
+    for h in np.unique(h0[tops]):  # every beam is seen
+        assert (tops & (h0 == h)).sum() > 200, h
+
+
+def test_skip_if_done_and_force(beams, tmp_path):
+    """Camera from the manifest, laser from calib/laser.yaml, outputs into the scan dir."""
+    scan = link_scan(beams, tmp_path / "scan", camera="truth/scan_camera.yaml")
+    (tmp_path / "calib").mkdir()
+    shutil.copy(beams / "truth" / "laser.json", tmp_path / "calib" / "laser.yaml")
+    npz = scan / "heightmap.npz"
+
+    def run(*extra):
+        proc = run_cli("reprocess", "scan", "--no-ply", *extra, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+
+    assert "10 frames" in run()
+    first = npz.stat().st_mtime_ns
+    assert "up to date" in run() and npz.stat().st_mtime_ns == first
+    assert "10 frames" in run("--force") and npz.stat().st_mtime_ns > first
+    second = npz.stat().st_mtime_ns
+    assert "10 frames" in run("--estimator", "steger")  # other inputs: not skipped
+    rep = json.loads((scan / "reprocess.json").read_text())
+    assert rep["inputs"]["estimator"] == "steger" and npz.stat().st_mtime_ns > second
+    assert not (scan / "cloud.ply").exists()
+
+
+def test_no_laser_off(beams, tmp_path):
+    scan = link_scan(beams, tmp_path / "scan")
+    (scan / "laser_off.png").unlink()
+    base = ["reprocess", str(scan), "-o", str(tmp_path / "out"), *truth_args(beams), "--no-ply"]
+    assert_one_line_error(run_cli(*base), "laser_off.png", "--no-laser-off")
+    proc = run_cli(*base, "--no-laser-off")
+    assert proc.returncode == 0, proc.stderr
+    assert "background" in proc.stdout and "estimated" in proc.stdout
+    rep = json.loads((tmp_path / "out" / "scan" / "reprocess.json").read_text())
+    assert rep["background"].startswith("estimated") and rep["coverage"] > 0.01
+
+
+def test_missing_extra_and_stripeless_frames_are_listed(beams, tmp_path):
+    scan = link_scan(beams, tmp_path / "scan")
+    (scan / "frame_0003.png").unlink()
+    (scan / "frame_0099.png").symlink_to(beams / "frame_0020.png")
+    replace_file(scan / "frame_0005.png", cv2.imread(str(beams / "laser_off.png"), 0))
+    proc = run_cli("reprocess", str(scan), "-o", str(tmp_path / "out"), *truth_args(beams),
+                   "--no-ply", "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr
+    assert "frame_0003.png" in proc.stderr and "frame_0099.png" in proc.stderr
+    assert "1 frame(s) without stripe" in proc.stdout and "9 frames" in proc.stdout
+    rep = json.loads((tmp_path / "out" / "scan" / "reprocess.json").read_text())
+    assert rep["frames_missing"] == ["frame_0003.png"]
+    assert rep["frames_extra"] == ["frame_0099.png"]
+    assert rep["frames_without_stripe"] == ["frame_0005.png"]
+    assert rep["points_per_frame"]["frame_0005.png"] == 0 and rep["points"] > 7 * 700
+
+
+@pytest.mark.parametrize("case", ["corrupt", "size"])
+def test_bad_image_is_one_line_naming_it(beams, tmp_path, case):
+    scan = link_scan(beams, tmp_path / "scan")
+    bad = scan / "frame_0004.png"
+    replace_file(bad, b"not a png at all" if case == "corrupt"
+                 else np.zeros((384, 512), np.uint8))
+    proc = run_cli("reprocess", str(scan), "-o", str(tmp_path / "out"), *truth_args(beams),
+                   "--no-ply", "--jobs", "2")
+    assert_one_line_error(proc, str(bad))
+    assert not (tmp_path / "out" / "scan" / "heightmap.npz").exists()
+
+
+def test_camera_of_another_size(beams, tmp_path):
+    from dozervision.camera_io import load_camera, save_camera
+
+    cam = load_camera(beams / "truth" / "scan_camera.yaml")
+    other = tmp_path / "small_camera.yaml"
+    save_camera(dataclasses.replace(cam, image_size=(640, 480)), other)
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path / "out"), "--camera", str(other),
+                   "--laser", str(beams / "truth" / "laser.json"))
+    assert_one_line_error(proc, str(other), "640x480", "1024x768")
+
+
+def test_missing_camera_and_laser(beams, tmp_path):
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path),
+                   "--laser", str(beams / "truth" / "laser.json"), cwd=tmp_path)
+    assert_one_line_error(proc, "manifest.json", "--camera")
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path),
+                   "--camera", str(beams / "truth" / "scan_camera.yaml"), cwd=tmp_path)
+    assert_one_line_error(proc, "--laser", os.path.join("calib", "laser.yaml"))

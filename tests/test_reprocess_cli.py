@@ -186,3 +186,27 @@ def test_missing_camera_and_laser(beams, tmp_path):
     proc = run_cli("reprocess", str(beams), "-o", str(tmp_path),
                    "--camera", str(beams / "truth" / "scan_camera.yaml"), cwd=tmp_path)
     assert_one_line_error(proc, "--laser", os.path.join("calib", "laser.yaml"))
+
+
+def test_several_scans_in_one_run(beams, tmp_path):
+    a = link_scan(beams, tmp_path / "a" / "pre")
+    b = link_scan(beams, tmp_path / "b" / "post", n_frames=12)
+    out = tmp_path / "out"
+    proc = run_cli("reprocess", str(a), str(b), "-o", str(out), *truth_args(beams), "--no-ply",
+                   "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 2 and "10 frames" in lines[0] and "12 frames" in lines[1]
+    for name in ("pre", "post"):
+        assert load_npz(out / name / "heightmap.npz").n_points > 0
+    same = link_scan(beams, tmp_path / "c" / "pre")
+    assert_one_line_error(run_cli("reprocess", str(a), str(same), "-o", str(out),
+                                  *truth_args(beams)), "distinct names")
+
+
+def test_estimator_names_are_the_stripe_modules():
+    from dozervision.commands.reprocess import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES
+    from dozervision.stripe import DEFAULT_ESTIMATOR as STRIPE_DEFAULT
+    from dozervision.stripe import ESTIMATORS
+
+    assert set(ESTIMATOR_NAMES) == set(ESTIMATORS) and DEFAULT_ESTIMATOR == STRIPE_DEFAULT

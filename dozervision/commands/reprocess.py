@@ -34,20 +34,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
-import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
+
+if TYPE_CHECKING:  # imported when the command runs, not for every command's start-up
+    from concurrent.futures import Future
 
 DEFAULT_LASER = Path("calib/laser.yaml")
 REPORT_NAME = "reprocess.json"
@@ -144,10 +144,12 @@ def process_chunk(scan, frames: list[int], camera, laser, grid, orientation: str
     return ChunkResult(list(frames), partial, stripes.counts, cloud)
 
 
-class _Inline(Executor):
+class _Inline:
     """Runs each task at once in this process (``--jobs 1``: no worker start-up)."""
 
-    def submit(self, fn, /, *args, **kwargs):
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        from concurrent.futures import Future
+
         fut: Future = Future()
         try:
             fut.set_result(fn(*args, **kwargs))
@@ -155,14 +157,28 @@ class _Inline(Executor):
             fut.set_exception(exc)
         return fut
 
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        pass
 
-def _executor(jobs: int) -> Executor:
+
+def _single_thread() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # the workers are the parallelism
+
+
+def _executor(jobs: int, workers: int | None = None):
+    """``workers`` (default ``jobs``) processes, or this process alone when ``jobs`` is 1."""
     if jobs <= 1:
         return _Inline()
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     methods = multiprocessing.get_all_start_methods()
     # fork: the workers start with numpy, OpenCV and dozervision already imported
     ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+    return ProcessPoolExecutor(max_workers=workers or jobs, mp_context=ctx,
+                               initializer=_single_thread)
 
 
 def split_frames(n: int, jobs: int) -> list[list[int]]:
@@ -178,6 +194,8 @@ def split_frames(n: int, jobs: int) -> list[list[int]]:
 
 
 def _digest(path: Path) -> str:
+    import hashlib
+
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     except OSError:
@@ -314,6 +332,7 @@ def run(args: argparse.Namespace) -> int:
 
     total = sum(len(j.scan.frames) for j in todo)
     bar = None
+    phases = {"setup_s": time.perf_counter() - t_start}
     pool = _executor(args.jobs)
     try:
         for job in todo:
@@ -322,7 +341,9 @@ def run(args: argparse.Namespace) -> int:
                                        job.orientation, args.estimator, extract_kw,
                                        not args.no_ply) for c in job.chunks]
         # the pictures' matplotlib import (~0.5 s) overlaps the workers' extraction
+        t_warm = time.perf_counter()
         _warm_pyplot()
+        phases["matplotlib_import_s"] = time.perf_counter() - t_warm
         if (not args.quiet and total >= PROGRESS_MIN_FRAMES  # after the fork of the workers
                 and sys.stderr.isatty()):
             from tqdm import tqdm
@@ -340,21 +361,39 @@ def run(args: argparse.Namespace) -> int:
                     bar.update(len(r.frames))
             if bar is not None:
                 bar.clear()
-            line = finish(job, results, args, t_prev, time.perf_counter() - t_wait)
+            phases["waiting_for_workers_s"] = time.perf_counter() - t_wait
+            line = finish(job, results, args, t_prev, phases)
             t_prev = time.perf_counter()
+            phases = {}
             if bar is not None:
                 bar.write(line, file=sys.stdout)
             else:
                 print(line)
     except BaseException:
-        if isinstance(pool, ProcessPoolExecutor):
-            pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(wait=False, cancel_futures=True)
         raise
     finally:
         if bar is not None:
             bar.close()
     pool.shutdown()
     return 0
+
+
+def write_side_files(hm, pts: np.ndarray | None, out: Path, npz: Path, title: str) -> int | None:
+    """heightmap.npz (to ``npz``), profile.png and cloud.ply; the number of cloud points."""
+    from dozervision.heightmap_io import plot_mean_height_along_x, save_npz
+
+    save_npz(hm, npz)
+    plot_mean_height_along_x(hm, out / "profile.png",
+                             title=f"{title}: mean height of the known cells across Y, per X")
+    if pts is None:
+        return None
+    from dozervision.heightmap_io import height_colours, write_ply_numpy
+
+    pts = pts.astype(np.float64)
+    # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
+    write_ply_numpy(pts, height_colours(pts[:, 2]), out / "cloud.ply")
+    return int(len(pts))
 
 
 def _warm_pyplot() -> None:
@@ -365,10 +404,10 @@ def _warm_pyplot() -> None:
 
 
 def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: float,
-           wait_s: float) -> str:
+           phases: dict) -> str:
     """Merge one scan's chunks, write its files, return its summary line."""
     from dozervision.heightmap import merge
-    from dozervision.heightmap_io import plot_mean_height_along_x, save_npz, save_png
+    from dozervision.heightmap_io import save_png
 
     t_written = time.perf_counter()
     scan = job.scan
@@ -384,21 +423,19 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
         raise UserError(f"{out}: cannot create output directory ({exc.strerror or exc})") \
             from None
     npz = out / "heightmap.npz"
-    # written last-but-one so that an interrupted run is never taken for a finished one
+    # renamed into place last, so that an interrupted run is never taken for a finished one
     tmp_npz = out / ".heightmap.npz.part"
-    save_npz(hm, tmp_npz)
     title = f"{scan.directory.name} ({scan.scan_id})"
-    save_png(hm, out / "heightmap.png", title=title)
-    plot_mean_height_along_x(hm, out / "profile.png",
-                             title=f"{title}: mean height of the known cells across Y, per X")
-    n_cloud = None
-    if not args.no_ply:
-        from dozervision.heightmap_io import height_colours, write_ply_numpy
-
-        pts = np.concatenate([r.points for r in results]).astype(np.float64)
-        # the numpy writer: the same binary PLY as open3d writes, without its ~1 s import
-        write_ply_numpy(pts, height_colours(pts[:, 2]), out / "cloud.ply")
-        n_cloud = int(len(pts))
+    pts = None if args.no_ply else np.concatenate([r.points for r in results])
+    # the other files are written by a process forked now (matplotlib already imported)
+    # while this one draws heightmap.png
+    side = _executor(args.jobs, workers=1)
+    try:
+        fut = side.submit(write_side_files, hm, pts, out, tmp_npz, title)
+        save_png(hm, out / "heightmap.png", title=title)
+        n_cloud = fut.result()
+    finally:
+        side.shutdown()
     gaps = [scan.frames[i].file for i in np.flatnonzero(counts == 0)]
     t_end = time.perf_counter()
     elapsed = t_end - t0
@@ -424,8 +461,9 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
         "background": ("estimated from each frame (--no-laser-off)" if scan.laser_off is None
                        else scan.laser_off.name),
         "time_s": round(elapsed, 3), "jobs": args.jobs,
-        "time_waiting_for_workers_s": round(wait_s, 3),
-        "time_writing_s": round(t_end - t_written, 3),
+        # wall time of the main process's phases (setup and import: the first scan only)
+        "time_phases_s": {**{k: round(v, 3) for k, v in phases.items()},
+                          "writing_s": round(t_end - t_written, 3)},
         "outputs": ["heightmap.npz", "heightmap.png", "profile.png"]
         + ([] if args.no_ply else ["cloud.ply"]),
     }

@@ -54,6 +54,7 @@ REPORT_NAME = "reprocess.json"
 REPORT_VERSION = 1
 PROGRESS_MIN_FRAMES = 10
 MIN_CHUNK_FRAMES = 8  # a chunk reloads the laser-off image and computes its bands: not fewer
+CHUNK_FRAMES = 40
 
 
 def _default_jobs() -> int:
@@ -144,18 +145,23 @@ def process_chunk(scan, frames: list[int], camera, laser, grid, orientation: str
     return ChunkResult(list(frames), partial, stripes.counts, cloud)
 
 
+class _Deferred:
+    """A task of :class:`_Inline`, run in this process when its result is asked for."""
+
+    def __init__(self, fn, args, kwargs) -> None:
+        self._call = (fn, args, kwargs)
+
+    def result(self):
+        fn, args, kwargs = self._call
+        return fn(*args, **kwargs)
+
+
 class _Inline:
-    """Runs each task at once in this process (``--jobs 1``: no worker start-up)."""
+    """Runs each task in this process (``--jobs 1``: no worker start-up), when its result is
+    asked for, so that a progress bar moves as the work is done."""
 
-    def submit(self, fn, /, *args, **kwargs) -> Future:
-        from concurrent.futures import Future
-
-        fut: Future = Future()
-        try:
-            fut.set_result(fn(*args, **kwargs))
-        except BaseException as exc:  # delivered by fut.result(), as from a process pool
-            fut.set_exception(exc)
-        return fut
+    def submit(self, fn, /, *args, **kwargs) -> _Deferred:
+        return _Deferred(fn, args, kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         pass
@@ -182,10 +188,13 @@ def _executor(jobs: int, workers: int | None = None):
 
 
 def split_frames(n: int, jobs: int) -> list[list[int]]:
-    """Contiguous chunks of ``range(n)``: about 2 per worker, at least MIN_CHUNK_FRAMES each."""
+    """Contiguous chunks of ``range(n)``: at least 2 per worker and at most CHUNK_FRAMES frames
+    each (the progress bar moves by chunks), but not under MIN_CHUNK_FRAMES frames."""
     if n == 0:
         return []
-    k = max(1, min(2 * jobs if jobs > 1 else 1, n // MIN_CHUNK_FRAMES))
+    want = max(2 * jobs, -(-n // CHUNK_FRAMES))
+    want = -(-want // jobs) * jobs  # a whole number of chunks per worker
+    k = max(1, min(want, n // MIN_CHUNK_FRAMES))
     return [list(map(int, c)) for c in np.array_split(np.arange(n), k) if len(c)]
 
 

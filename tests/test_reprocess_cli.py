@@ -210,3 +210,25 @@ def test_estimator_names_are_the_stripe_modules():
     from dozervision.stripe import ESTIMATORS
 
     assert set(ESTIMATOR_NAMES) == set(ESTIMATORS) and DEFAULT_ESTIMATOR == STRIPE_DEFAULT
+
+
+def test_laser_files_read_as_laser_calibration_reads_them(beams, tmp_path):
+    from dozervision.commands.reprocess import EXACT_FORMAT, EXACT_VERSION, _load_laser
+    from dozervision.laser_calibration import (
+        CALIBRATION_FORMAT,
+        CALIBRATION_VERSION,
+        load_laser_geometry,
+    )
+
+    assert (EXACT_FORMAT, EXACT_VERSION) == (CALIBRATION_FORMAT, CALIBRATION_VERSION)
+    bare = beams / "truth" / "laser.json"
+    wrapped = tmp_path / "laser.yaml"
+    wrapped.write_text(json.dumps({"format": EXACT_FORMAT, "version": EXACT_VERSION,
+                                   "geometry": json.loads(bare.read_text())}))
+    for p in (bare, wrapped):
+        assert _load_laser(p).to_json() == load_laser_geometry(p).to_json()
+    other = tmp_path / "reference.yaml"
+    other.write_text(json.dumps({"format": "dozervision-reference-model", "version": 1}))
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path / "out"), "--camera",
+                   str(beams / "truth" / "scan_camera.yaml"), "--laser", str(other))
+    assert_one_line_error(proc, str(other))

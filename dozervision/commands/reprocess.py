@@ -211,8 +211,15 @@ def _digest(path: Path) -> str:
         return "unreadable"
 
 
+#: the exact-model calibration file read here directly (laser_calibration.CALIBRATION_FORMAT)
+EXACT_FORMAT, EXACT_VERSION = "dozervision-laser-exact", 1
+
+
 def _load_laser(path: Path):
-    """The laser geometry of ``path``; a bare geometry document is read without scipy."""
+    """The laser geometry of ``path``, as :func:`~dozervision.laser_calibration.load_laser_geometry`
+    reads it. A bare geometry or a version-1 exact-model file is read here, without importing
+    that module (its scipy import costs about 0.5 s); anything else, errors included, is left
+    to it."""
     from dozervision.laserplane import LaserGeometry
 
     try:
@@ -221,6 +228,9 @@ def _load_laser(path: Path):
         doc = None  # load_laser_geometry reports it
     if isinstance(doc, dict) and "format" not in doc:
         return LaserGeometry.from_json(doc, str(path))
+    if (isinstance(doc, dict) and doc.get("format") == EXACT_FORMAT
+            and doc.get("version") == EXACT_VERSION and isinstance(doc.get("geometry"), dict)):
+        return LaserGeometry.from_json(doc["geometry"], str(path))
     from dozervision.laser_calibration import load_laser_geometry
 
     return load_laser_geometry(path)

@@ -486,9 +486,14 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
         "outputs": ["heightmap.npz", "heightmap.png", "profile.png"]
         + ([] if args.no_ply else ["cloud.ply"]),
     }
-    (out / REPORT_NAME).write_text(json.dumps(report, indent=1) + "\n")
-    os.replace(tmp_npz, npz)
+    try:
+        (out / REPORT_NAME).write_text(json.dumps(report, indent=1) + "\n")
+        os.replace(tmp_npz, npz)
+    except OSError as exc:
+        raise UserError(f"{out / REPORT_NAME}: cannot write ({exc.strerror or exc})") from None
     notes = []
+    if not scan.complete:
+        notes.append("scan incomplete (manifest complete: false)")
     if gaps:
         notes.append(f"{len(gaps)} frame(s) without stripe (gaps)")
     if scan.missing:

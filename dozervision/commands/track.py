@@ -84,15 +84,14 @@ class Summary:
 
     def add_truth(self, result: FrameResult, truth: object) -> None:
         """Compare with the synthetic rig's true state (a ``RobotState``)."""
-        p = result.pose
-        if p is None:
+        if result.pose is None:
             return
-        e_c = math.hypot(p.x_c_mm - truth.x_c_mm, p.y_c_mm - truth.y_c_mm)
-        e_b = math.hypot(p.x_b_mm - truth.x_b_mm, p.y_b_mm - truth.y_b_mm)
-        self.world_err_mm += [e_c, e_b]
-        self.centre_err_px += [math.dist(p.large.centre_px, truth.large_px),
-                               math.dist(p.small.centre_px, truth.small_px)]
-        if max(e_c, e_b) > FALSE_POSE_MM:
+        from dozervision.synth.evaluate import FALSE_POSE_MM, pose_errors
+
+        e_px, e_mm, _ = pose_errors(result.pose, truth)
+        self.world_err_mm += e_mm
+        self.centre_err_px += e_px
+        if max(e_mm) > FALSE_POSE_MM:
             self.false_poses += 1
 
     def lines(self) -> list[str]:
@@ -112,9 +111,6 @@ class Summary:
                 f"95th percentile {np.percentile(px, 95):.3f} px; world error median "
                 f"{np.median(mm):.3f} mm; false poses {self.false_poses}")
         return out
-
-
-FALSE_POSE_MM = 3.0  # a reported target this far from the truth counts as a false pose
 
 
 def load_tracking_camera(path: Path) -> CameraModel:
@@ -158,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
             # background: the tracker logs poses meanwhile
             link = Link.from_config(rig.serial, port=args.serial, log=args.serial_log,
                                     wait_for_port=True).start()
-        from_camera = type(source).__name__ == "CameraSource"  # t_s is time.monotonic()
+        from_camera = source.live  # a camera's t_s is time.monotonic()
         state = TrackerState()
         start = time.perf_counter()
         checked = False

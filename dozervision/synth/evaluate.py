@@ -60,18 +60,27 @@ class TrackingErrors:
         }
 
 
+def pose_errors(pose, truth) -> tuple[list[float], list[float], float]:
+    """One pose against the true ``RobotState``: centre errors (large, small) px, world errors
+    (large, small) mm, and the absolute heading error in deg."""
+    px = [math.dist(pose.large.centre_px, truth.large_px),
+          math.dist(pose.small.centre_px, truth.small_px)]
+    mm = [math.hypot(pose.x_c_mm - truth.x_c_mm, pose.y_c_mm - truth.y_c_mm),
+          math.hypot(pose.x_b_mm - truth.x_b_mm, pose.y_b_mm - truth.y_b_mm)]
+    heading = abs((pose.heading_deg - truth.heading_deg + 180.0) % 360.0 - 180.0)
+    return px, mm, heading
+
+
 def tracking_errors(results: list[FrameResult], truth: list) -> TrackingErrors:
     px, mm, hd, false = [], [], [], 0
     for r, t in zip(results, truth, strict=True):
-        p = r.pose
-        if p is None:
+        if r.pose is None:
             continue
-        px += [math.dist(p.large.centre_px, t.large_px), math.dist(p.small.centre_px, t.small_px)]
-        e = [math.hypot(p.x_c_mm - t.x_c_mm, p.y_c_mm - t.y_c_mm),
-             math.hypot(p.x_b_mm - t.x_b_mm, p.y_b_mm - t.y_b_mm)]
-        mm += e
-        false += max(e) > FALSE_POSE_MM
-        hd.append(abs((p.heading_deg - t.heading_deg + 180.0) % 360.0 - 180.0))
+        e_px, e_mm, e_hd = pose_errors(r.pose, t)
+        px += e_px
+        mm += e_mm
+        false += max(e_mm) > FALSE_POSE_MM
+        hd.append(e_hd)
     return TrackingErrors(np.array(px), np.array(mm), np.array(hd), false)
 
 

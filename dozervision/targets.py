@@ -5,7 +5,7 @@ The pipeline, per image region:
 1. **Segment** bright blobs: a grey level between target and local background. In the tracking
    ROI the level is the mid-level measured on the previous frame's targets (as WhyCon does); in
    a full-frame search it comes from a coarse map of local peak and local mean
-   (:func:`local_threshold`); a fixed level from the rig config overrides both.
+   (:func:`local_level`); a fixed level from the rig config overrides both.
 2. **Contours** with their holes (``RETR_CCOMP``): a blob with a hole (a ring, a roll of tape)
    is rejected, never reported as a filled disc.
 3. **Ellipse fit** (``fitEllipseDirect``) on contours with enough points, then rejection of what
@@ -44,7 +44,6 @@ __all__ = [
     "find_blobs",
     "halve",
     "local_level",
-    "local_threshold",
     "refine_targets",
 ]
 
@@ -158,8 +157,7 @@ class PlaneMapper:
         tv = np.arange(-s, h + 2 * s, s, dtype=np.float64)
         uu, vv = np.meshgrid(tu, tv)
         table = self._exact(np.stack([uu.ravel(), vv.ravel()], axis=-1), self.z_mm)
-        self._table = table.reshape(len(tv), len(tu), 2)
-        self._table_c = (self._table[..., 0] + 1j * self._table[..., 1]).ravel()
+        self._table_c = table[:, 0] + 1j * table[:, 1]  # X + i Y, row-major over (v, u)
         self._table_shape = (len(tv), len(tu))
         self.grid_step_px = grid_step_px
         gu = np.arange(0, w + grid_step_px, grid_step_px, dtype=np.float64)
@@ -263,11 +261,6 @@ def local_level(
     level = np.where(contrast >= floor, 0.5 * (peak + mean), 255.0).astype(np.float32)
     full = cv2.resize(level, (tw * tile_px, th * tile_px), interpolation=cv2.INTER_NEAREST)
     return full[:h, :w]
-
-
-def local_threshold(grey: np.ndarray, tile_px: int, min_contrast: float = 40.0) -> np.ndarray:
-    """Binary mask (0/255) of the pixels brighter than :func:`local_level`."""
-    return cv2.compare(grey, local_level(grey, tile_px, min_contrast), cv2.CMP_GT)
 
 
 _K3 = np.ones((3, 3), np.uint8)

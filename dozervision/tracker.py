@@ -92,7 +92,6 @@ class TrackerState:
 
     roi: tuple[int, int, int, int] | None = None
     last_pose: Pose | None = None  # the previous frame's pose, None if it was lost
-    lost_frames: int = 0
     # image motion (du, dv) px of the large and small target over the last frame, if known
     motion_px: tuple[tuple[float, float], tuple[float, float]] | None = None
 
@@ -172,7 +171,7 @@ def track_frame(
         fits = [f for f in refine_targets(region, (u0, v0), blobs, model.finder) if f]
         pair = _best_pair(model, fits, state.last_pose)
     if pair is None:
-        nxt = TrackerState(_grow(model, state.roi), None, state.lost_frames + 1)
+        nxt = TrackerState(_grow(model, state.roi), None)
         return FrameResult(t_s, frame, LOST, None, roi, tuple(blobs), tuple(fits)), nxt
     large, small = pair
     pose = _pose(model, large, small, t_s, frame, state.last_pose)
@@ -181,7 +180,7 @@ def track_frame(
     motion = None
     if state.last_pose is not None:
         motion = (_shift(state.last_pose.large, large), _shift(state.last_pose.small, small))
-    nxt = TrackerState(_window(model, large, small), pose, 0, motion)
+    nxt = TrackerState(_window(model, large, small), pose, motion)
     return FrameResult(t_s, frame, status, pose, roi, tuple(blobs), tuple(fits)), nxt
 
 

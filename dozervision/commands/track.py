@@ -174,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
             if frame.error is not None:
                 summary.read_errors += 1
                 result = FrameResult(frame.t_s, frame.index, LOST, None, model.full_frame)
-                state = TrackerState(None, None, state.lost_frames + 1)
+                state = TrackerState()
             else:
                 result, state = track_frame(model, state, grey, frame.t_s, frame.index)
             if link is not None:

@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
                 h, w = grey.shape[:2]
                 camera.check_image_size(w, h, f"frame {frame.name}")
                 if args.preview is not None:
-                    from dozervision.preview import PreviewWriter
+                    from dozervision.preview import PreviewWriter, draw
 
                     fps = args.fps or rig.tracking_camera.frame_rate_hz
                     preview = PreviewWriter(args.preview, fps, (w, h))
@@ -186,8 +186,6 @@ def run(args: argparse.Namespace) -> int:
             if frame.truth is not None:
                 summary.add_truth(result, frame.truth)
             if preview is not None:
-                from dozervision.preview import draw
-
                 preview.write(draw(grey, result), frame.index)
             if args.max_frames is not None and summary.frames >= args.max_frames:
                 break

@@ -171,6 +171,7 @@ class LaserConfig:
     threshold_fraction: float
     max_beam_width_px: float
     stripe_orientation: str
+    stripe_estimator: str
     wavelength_mm: float
     start_angle_deg: float
     triangulation: str
@@ -203,9 +204,12 @@ class LaserConfig:
 
 @dataclass(frozen=True)
 class HeightmapConfig:
-    """The height-map grid. Cell size in mm."""
+    """The height-map grid. Cell size in mm; ``bridge_gaps``: how many local stripe spacings
+    (plus a cell) a gap along the sweep may span to be interpolated and flagged filled (0: off;
+    :func:`dozervision.heightmap.bridge_sweep_gaps`)."""
 
     cell_size_mm: float
+    bridge_gaps: float
 
 
 @dataclass(frozen=True)
@@ -427,6 +431,12 @@ SCHEMA: dict[str, Section] = {
             "One stripe position per image column ('columns') or row ('rows'), or 'auto'.",
             choices=("columns", "rows", "auto"),
         ),
+        "stripe_estimator": Key(
+            "stripe_estimator", "str",
+            "Sub-pixel stripe centre: 'centroid' (windowed, the default by measurement), "
+            "'steger', 'gauss3' or 'mean' (the reference rig's).",
+            choices=("centroid", "steger", "gauss3", "mean"),
+        ),
         "wavelength": Key("wavelength_mm", "length", "Laser wavelength.", **_POS),
         "start_angle": Key(
             "start_angle_deg", "angle",
@@ -441,6 +451,11 @@ SCHEMA: dict[str, Section] = {
     }),
     "heightmap": Section(HeightmapConfig, "The height-map grid.", {
         "cell_size": Key("cell_size_mm", "length", "Side of one grid cell.", **_POS),
+        "bridge_gaps": Key(
+            "bridge_gaps", "float",
+            "Interpolate (flagged filled) across gaps along the sweep of up to this many local "
+            "stripe spacings plus a cell; 0 keeps only measured cells.", ge=0.0, le=10.0,
+        ),
     }),
     "serial": Section(SerialConfig, "Serial line to PC1.", {
         "port": Key("port", "str", "Serial device."),

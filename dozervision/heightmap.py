@@ -14,8 +14,11 @@ a matter of :meth:`HeightMap.locate` on sample points or of a mask from :meth:`H
 
 Points are binned by their *world* X, Y, never by image row and frame number: a raised point
 moves sideways in the scan camera's image. A cell's height is the mean Z of its points; a cell
-with no point stays unknown (NaN) and is never invented. The optional
-:func:`fill_small_holes` fills only small holes enclosed by measured cells and flags them.
+with no point stays unknown (NaN) and is never invented. Two fills are offered, and both flag
+the cells they fill (``filled``, ``count == 0``): :func:`bridge_sweep_gaps` interpolates
+along the sweep between the stripes of neighbouring frames (frames are 3-7 mm apart on the
+reference rig, so with 2 mm cells about half the cells lie between two stripes), and
+:func:`fill_small_holes` fills small holes enclosed by measured cells.
 
 Gridding is vectorised (``np.bincount``) and splits into :func:`accumulate` (per-cell sums and
 counts, a :class:`PartialGrid`) and :func:`merge`, so a caller can grid frame by frame or in
@@ -35,12 +38,16 @@ from dozervision.errors import UserError
 
 if TYPE_CHECKING:
     from dozervision.config import RigConfig
+    from dozervision.laserplane import LaserGeometry
 
 #: two grids are the same if their origins and cell sizes agree within this (mm)
 GRID_TOLERANCE_MM = 1e-6
 
 #: default largest hole (4-connected unknown cells) that :func:`fill_small_holes` fills
 DEFAULT_MAX_HOLE_CELLS = 4
+
+#: :func:`sweep_gap_limits_mm`: a gap may be this many local stripe spacings (plus a cell)
+DEFAULT_BRIDGE_FACTOR = 1.5
 
 
 class GridMismatchError(UserError):
@@ -471,6 +478,96 @@ def fill_small_holes(hm: HeightMap, max_hole_cells: int = DEFAULT_MAX_HOLE_CELLS
     filled = hm.filled.copy()
     filled[iy, ix] = True
     return HeightMap(height, hm.x_mm, hm.y_mm, hm.count, filled, hm.cell_mm, hm.points_outside)
+
+
+def bridge_sweep_gaps(
+    hm: HeightMap, max_gap_mm: float | np.ndarray, axis: str = "x",
+) -> HeightMap:
+    """Interpolate across the gaps the sweep leaves between neighbouring stripes; a new map.
+
+    A swept laser measures the floor along one stripe per frame: with frames 3-7 mm apart
+    along the sweep and 2 mm cells, every other line of cells across the sweep has no point.
+    Along the sweep ``axis`` (``"x"``: each grid row, along X; ``"y"``: each column), a run of
+    unknown cells with a *measured* cell on both sides whose centres are at most the allowed
+    gap apart is filled by linear interpolation between those two cells. Longer runs (laser
+    shadows, occlusions, the unscanned border) and runs open at either end stay NaN.
+
+    ``max_gap_mm``: the largest distance (mm) between the two bounding cells' centres, one
+    number or one per cell along the sweep axis (the local frame spacing plus a cell: see
+    :func:`sweep_gap_limits_mm`), taken at the middle of the gap. Filled cells are flagged in
+    ``filled`` and keep ``count == 0``; measured cells are never changed, and cells filled
+    before (e.g. by :func:`fill_small_holes`) neither bound nor receive a bridge.
+    """
+    if axis not in ("x", "y"):
+        raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
+    measured = hm.measured
+    h = hm.height_mm
+    if axis == "y":
+        measured, h = measured.T, h.T
+    n_lines, n = measured.shape
+    limit = np.broadcast_to(np.asarray(max_gap_mm, dtype=np.float64), (n,))
+    idx = np.arange(n)
+    # index of the nearest measured cell at or before / at or after each cell (-1 / n if none)
+    left = np.maximum.accumulate(np.where(measured, idx, -1), axis=1)
+    right = np.flip(np.minimum.accumulate(np.flip(np.where(measured, idx, n), axis=1), axis=1),
+                    axis=1)
+    cand = ~measured & ~np.isfinite(h) & (left >= 0) & (right < n)
+    li, ri = np.where(cand, left, 0), np.where(cand, right, 0)
+    mid = (li + ri) // 2
+    cand &= (ri - li) * hm.cell_mm <= limit[mid] + 1e-9
+    if not cand.any():
+        return hm
+    rows = np.nonzero(cand)
+    lo, hi = li[rows], ri[rows]
+    t = (rows[1] - lo) / (hi - lo)
+    values = h[rows[0], lo] + t * (h[rows[0], hi] - h[rows[0], lo])
+    height = h.copy()
+    height[rows] = values
+    filled = (hm.filled.T if axis == "y" else hm.filled).copy()
+    filled[rows] = True
+    if axis == "y":
+        height, filled = height.T, filled.T
+    return HeightMap(height, hm.x_mm, hm.y_mm, hm.count, filled, hm.cell_mm, hm.points_outside)
+
+
+def sweep_gap_limits_mm(
+    stripe_positions_mm: np.ndarray, cell_positions_mm: np.ndarray, cell_mm: float,
+    factor: float = DEFAULT_BRIDGE_FACTOR,
+) -> np.ndarray:
+    """The largest gap :func:`bridge_sweep_gaps` may bridge at each cell along the sweep, mm.
+
+    ``stripe_positions_mm``: where each frame's stripe lies on the floor along the sweep axis
+    (e.g. :meth:`~dozervision.laserplane.LaserGeometry.floor_x` of the scan's microsteps, mm);
+    ``cell_positions_mm``: the grid's cell centres along that axis. The limit is ``factor``
+    times the local spacing of neighbouring stripes (interpolated at each cell; the end
+    spacings beyond the first and last stripe) plus one cell, since binning can put two points
+    a spacing apart into cells a spacing plus a cell apart.
+    """
+    x = np.sort(np.asarray(stripe_positions_mm, dtype=np.float64).ravel())
+    x = x[np.isfinite(x)]
+    cells = np.asarray(cell_positions_mm, dtype=np.float64)
+    if x.size < 2:
+        return np.full(cells.shape, float(cell_mm))
+    spacing = np.diff(x)
+    local = np.interp(cells, 0.5 * (x[1:] + x[:-1]), spacing)
+    return factor * local + cell_mm
+
+
+def bridge_scan_gaps(
+    hm: HeightMap, laser: LaserGeometry, microsteps: np.ndarray,
+    factor: float = DEFAULT_BRIDGE_FACTOR,
+) -> HeightMap:
+    """:func:`bridge_sweep_gaps` of a scan's map, with limits from its laser geometry.
+
+    The stripes of a scan lie on the floor at ``laser.floor_x(microsteps)`` (world X, mm, at the
+    grid's middle Y) and sweep along X; a gap may span ``factor`` local spacings plus a cell
+    (:func:`sweep_gap_limits_mm`). ``factor`` 0 returns ``hm`` unchanged.
+    """
+    if factor <= 0 or len(microsteps) < 2:
+        return hm
+    y_mid = float(np.mean(hm.y_mm))
+    xs = laser.floor_x(np.asarray(microsteps, dtype=np.float64), y_mid)
+    return bridge_sweep_gaps(hm, sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm, factor), "x")
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,10 +19,12 @@ from dozervision.heightmap import (
     HeightMap,
     PartialGrid,
     accumulate,
+    bridge_sweep_gaps,
     fill_small_holes,
     grid_points,
     mean_height_along_x,
     merge,
+    sweep_gap_limits_mm,
     task_space_grid,
     volume_change,
 )
@@ -251,6 +253,73 @@ def test_small_holes_are_filled_and_flagged_large_ones_stay_unknown():
     assert fill_small_holes(hm, max_hole_cells=0) is hm
     bigger = fill_small_holes(hm, max_hole_cells=6)
     assert bigger.filled[15:17, 20:23].all() and not bigger.filled[25:35, 40:50].any()
+
+
+def _striped(spacing_mm: float, cell: float = 2.0, nx: int = 200, ny: int = 30):
+    """Points of a ramp Z = 4 + 0.02 X + 0.01 Y measured only on stripes ``spacing_mm`` apart
+    along X (one every 0.5 mm along Y), as a sweep leaves them; and the ramp."""
+    def ramp(x, y):
+        return 4.0 + 0.02 * x + 0.01 * y
+    xs = np.arange(1.3, nx * cell, spacing_mm)
+    ys = np.arange(-500.0 + 0.25, -500.0 + ny * cell, 0.5)
+    x, y = (a.ravel() for a in np.meshgrid(xs, ys))
+    pts = np.column_stack([x, y, ramp(x, y)])
+    return accumulate(pts, GridSpec(0.0, -500.0, nx, ny, cell)).to_heightmap(), xs, ramp
+
+
+def test_sweep_gaps_are_bridged_between_stripes_and_flagged():
+    hm, xs, ramp = _striped(4.4)
+    assert 0.4 < hm.coverage < 0.6  # every other column of cells has no stripe
+    out = bridge_sweep_gaps(hm, sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm))
+    cx, cy = hm.centres()
+    inner = (cx > xs[0]) & (cx < xs[-1])
+    assert out.known[inner].all()
+    assert not out.known[cx < xs[0] - hm.cell_mm].any()  # open ends stay unknown
+    new = out.filled
+    assert new.any() and not (new & hm.measured).any() and np.all(out.count == hm.count)
+    # a linear ramp is reproduced exactly up to the offset of each stripe inside its cell
+    np.testing.assert_allclose(out.height_mm[new], ramp(cx, cy)[new], atol=0.02 * 1.0 + 1e-9)
+    np.testing.assert_array_equal(out.height_mm[hm.measured], hm.height_mm[hm.measured])
+    assert out.coverage == hm.coverage and out.known_fraction > 0.95
+    # too tight a limit bridges nothing; zero-length work returns the map itself
+    assert bridge_sweep_gaps(hm, 1.0) is hm
+
+
+def test_sweep_gaps_beyond_the_limit_stay_unknown():
+    hm, xs, _ = _striped(4.4)
+    h = hm.height_mm.copy()
+    count = hm.count.copy()
+    h[:, 60:75] = np.nan  # a 30 mm laser shadow across the map
+    count[:, 60:75] = 0
+    hm = HeightMap(h, hm.x_mm, hm.y_mm, count, hm.filled, hm.cell_mm)
+    limit = sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm, factor=1.5)
+    assert np.allclose(limit[10:-10], 1.5 * 4.4 + 2.0)
+    out = bridge_sweep_gaps(hm, limit)
+    assert not out.known[:, 60:75].any()
+    assert out.known[:, 10:55].all()
+    # along Y instead: the same map transposed gives the transposed answer
+    t = HeightMap(h.T, hm.y_mm + 500.0, hm.x_mm - 500.0, count.T, hm.filled.T, hm.cell_mm)
+    out_t = bridge_sweep_gaps(t, limit, axis="y")
+    np.testing.assert_array_equal(out_t.filled, out.filled.T)
+    with pytest.raises(ValueError, match="axis"):
+        bridge_sweep_gaps(hm, limit, axis="z")
+
+
+def test_bridges_do_not_start_from_filled_cells():
+    h = np.full((3, 12), np.nan)
+    h[:, 0] = 1.0
+    h[:, 8] = 5.0
+    hm = known_map(h)
+    filled = np.zeros(h.shape, bool)
+    h2 = h.copy()
+    h2[:, 4] = 9.0  # pretend an earlier fill put a value here
+    filled[:, 4] = True
+    hm2 = HeightMap(h2, hm.x_mm, hm.y_mm, hm.count, filled, hm.cell_mm)
+    out = bridge_sweep_gaps(hm2, 16.0)
+    # cells 1-3 and 5-7 lie between measured cells 0 and 8; cell 4 keeps its earlier value
+    np.testing.assert_allclose(out.height_mm[0, 1:4], [1.5, 2.0, 2.5])
+    assert out.height_mm[0, 4] == 9.0
+    assert np.isnan(out.height_mm[0, 9:]).all()
 
 
 # -- profiles and volumes --------------------------------------------------------------------

@@ -1,4 +1,8 @@
-"""The tracker against the synthetic rig's ground truth: shared by the tests and `make bench`."""
+"""Measurements against the synthetic rig's ground truth, shared by the tests and `make bench`.
+
+* the tracker: :func:`track_sequence`, :func:`tracking_errors`, :func:`displacement_errors_pct`;
+* a scan's height map: :func:`heightmap_errors`.
+"""
 
 from __future__ import annotations
 
@@ -105,3 +109,110 @@ def displacement_errors_pct(results: list[FrameResult], truth: list) -> dict[str
         true = math.hypot(t1[0].x_c_mm - t0[0].x_c_mm, t1[0].y_c_mm - t0[0].y_c_mm)
         out[name] = (meas - true) / true * 100.0
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Height maps
+
+
+#: smooth cells (issue figure): the true height varies by less than this ...
+SMOOTH_RANGE_MM = 0.5
+#: ... within this distance of the cell's centre
+SMOOTH_RADIUS_MM = 3.0
+
+
+@dataclass(frozen=True)
+class HeightMapErrors:
+    """A height map against the true height field (mm; fractions 0..1 of the scanned cells).
+
+    ``scanned``: cells of the map inside the swept area (the stretch between the first and
+    last frame's floor stripe, within the camera's view); ``measured``/``known``: fraction of
+    them with points / with a height (filled included). ``mae_*``: mean |map - true cell
+    mean| over measured cells (``all``), measured smooth cells (``smooth``) and filled cells
+    (``filled``, NaN if none); ``bias_mm``: mean signed error of the measured cells;
+    ``p99_mm``: 99th percentile of |error| over measured cells.
+    """
+
+    scanned_cells: int
+    measured: float
+    known: float
+    mae_all_mm: float
+    mae_smooth_mm: float
+    mae_filled_mm: float
+    bias_mm: float
+    p99_mm: float
+    smooth_cells: int
+
+    def as_dict(self) -> dict:
+        return {k: (round(v, 5) if isinstance(v, float) else v)
+                for k, v in self.__dict__.items()}
+
+
+def true_cell_means(truth, hm, samples: int = 4) -> np.ndarray:
+    """Mean true height (mm) of each cell of ``hm``: ``samples`` x ``samples`` points a cell."""
+    off = ((np.arange(samples) + 0.5) / samples - 0.5) * hm.cell_mm
+    xx = hm.x_mm[None, :, None, None] + off[None, None, None, :]
+    yy = hm.y_mm[:, None, None, None] + off[None, None, :, None]
+    xx, yy = np.broadcast_arrays(xx, yy)
+    return truth.height_at(xx, yy).mean(axis=(2, 3))
+
+
+def smooth_cells(truth, hm, range_mm: float = SMOOTH_RANGE_MM,
+                 radius_mm: float = SMOOTH_RADIUS_MM) -> np.ndarray:
+    """(ny, nx) bool: cells whose true height varies by < ``range_mm`` within ``radius_mm``."""
+    from scipy import ndimage
+
+    node = float(truth.x_mm[1] - truth.x_mm[0])
+    r = int(round(radius_mm / node))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disc = xx**2 + yy**2 <= r * r
+    h = np.asarray(truth.height_mm, dtype=np.float64)
+    spread = ndimage.maximum_filter(h, footprint=disc) - ndimage.minimum_filter(h, footprint=disc)
+    ix = np.rint((hm.x_mm - truth.x_mm[0]) / node).astype(np.intp)
+    iy = np.rint((hm.y_mm - truth.y_mm[0]) / node).astype(np.intp)
+    inside_x = (ix >= 0) & (ix < h.shape[1])
+    inside_y = (iy >= 0) & (iy < h.shape[0])
+    out = np.zeros(hm.shape, bool)
+    sub = spread[np.ix_(iy[inside_y], ix[inside_x])] < range_mm
+    out[np.ix_(inside_y, inside_x)] = sub
+    return out
+
+
+def scanned_cells(hm, camera: CameraModel, laser, microsteps: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: cells between the first and last frame's floor stripe that the camera
+    sees (cell centre at Z = 0 inside the image)."""
+    xs = laser.floor_x(np.asarray(microsteps, dtype=np.float64)[:, None], hm.y_mm[None, :])
+    lo, hi = np.nanmin(xs, axis=0), np.nanmax(xs, axis=0)  # per grid row
+    cx, cy = hm.centres()
+    swept = (cx >= lo[:, None]) & (cx <= hi[:, None])
+    uv = camera.world_to_pixel(np.stack([cx, cy, np.zeros_like(cx)], axis=-1))
+    w, h = camera.image_size
+    seen = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    return swept & seen
+
+
+def heightmap_errors(hm, truth, microsteps: np.ndarray | None = None) -> HeightMapErrors:
+    """``hm`` (a :class:`~dozervision.heightmap.HeightMap`) against a scan's truth
+    (:func:`~dozervision.synth.scan.read_scan_truth`); ``microsteps`` default to the truth's."""
+    ms = truth.stripes.microsteps if microsteps is None else microsteps
+    area = scanned_cells(hm, truth.camera, truth.laser, ms)
+    true = true_cell_means(truth, hm)
+    err = hm.height_mm - true
+    meas = hm.measured & area & np.isfinite(true)
+    smooth = meas & smooth_cells(truth, hm)
+    fill = hm.filled & area & np.isfinite(true)
+    e = err[meas]
+
+    def mae(mask: np.ndarray) -> float:
+        return float(np.abs(err[mask]).mean()) if mask.any() else math.nan
+
+    n = int(area.sum())
+    return HeightMapErrors(
+        scanned_cells=n,
+        measured=float((hm.measured & area).sum() / n) if n else 0.0,
+        known=float((hm.known & area).sum() / n) if n else 0.0,
+        mae_all_mm=mae(meas), mae_smooth_mm=mae(smooth), mae_filled_mm=mae(fill),
+        bias_mm=float(e.mean()) if e.size else math.nan,
+        p99_mm=float(np.percentile(np.abs(e), 99)) if e.size else math.nan,
+        smooth_cells=int(smooth.sum()),
+    )

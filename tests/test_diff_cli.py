@@ -98,3 +98,26 @@ def test_diff_with_no_cell_known_in_both(tmp_path):
     save_npz(b, tmp_path / "b.npz")
     assert_one_line_error(run_cli("diff", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")),
                           "no cell is known in both")
+
+
+def test_filled_cells_are_compared_unless_measured_only(scans, tmp_path):
+    """Bridged cells (flagged filled) count by default; --measured-only leaves them out."""
+    grid = GridSpec(0.0, -500.0, 600, 250, 2.0)
+    pre = box_map(grid, 20.0, (200, 500, -300, -200))
+    filled = np.zeros(pre.shape, bool)
+    filled[:, 1::2] = True  # every other column of cells lies between two stripes
+    pre = HeightMap(pre.height_mm, grid.x_mm, grid.y_mm, np.where(filled, 0, pre.count), filled,
+                    2.0)
+    save_npz(pre, tmp_path / "pre.npz")
+    post = str(scans / "post.npz")
+    both = run_cli("diff", str(tmp_path / "pre.npz"), post, "--json", "--no-picture")
+    assert both.returncode == 0, both.stderr
+    s = json.loads(both.stdout)
+    assert s["cells_compared"] == 137500 and s["removed_cm3"] == pytest.approx(150.0)
+    assert s["compared_filled_fraction"] == pytest.approx(0.5) and not s["measured_only"]
+    only = run_cli("diff", str(tmp_path / "pre.npz"), post, "--json", "--no-picture",
+                   "--measured-only")
+    s = json.loads(only.stdout)
+    assert s["cells_compared"] == 137500 // 2 and s["removed_cm3"] == pytest.approx(75.0)
+    text = run_cli("diff", str(tmp_path / "pre.npz"), post, "--no-picture").stdout
+    assert "cells known in both" in text and "50 % of them filled in either map" in text

@@ -1,7 +1,8 @@
 """Height-map files: ``.npz`` arrays, PNG pictures, PLY point clouds, the mean-height plot.
 
-matplotlib and open3d are imported inside the functions that need them, so importing this
-module (and the tracker) stays fast. Every bad file is a one-line :class:`UserError` naming it.
+OpenCV (the pictures, :mod:`dozervision.cvplot`) and open3d are imported inside the functions
+that need them, so importing this module (and the tracker) stays fast. Every bad file is a
+one-line :class:`UserError` naming it.
 
 The ``.npz`` format (numpy ``savez_compressed``, read without pickle):
 
@@ -22,6 +23,7 @@ key                   shape        dtype    meaning
 
 from __future__ import annotations
 
+import math
 import os
 import zipfile
 import zlib
@@ -117,28 +119,18 @@ def _first_line(exc: BaseException) -> str:
 # Pictures
 # --------------------------------------------------------------------------------------------
 
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _figure_size(hm: HeightMap) -> tuple[float, float]:
-    x0, x1, y0, y1 = hm.extent
-    aspect = (y1 - y0) / (x1 - x0)
-    width = 11.0
-    return width, min(12.0, max(3.0, width * aspect * 0.85 + 1.4))
+#: width of a map picture's plot area, pixels (the map is scaled to it, cells kept square)
+MAP_WIDTH_PX = 1200
+MAP_MAX_HEIGHT_PX = 800
+_MAP_MARGINS = (80, 62, 150, 58)  # left, top, right (colour bar), bottom, pixels
 
 
 def _robust_range(values: np.ndarray, symmetric: bool) -> tuple[float, float, str]:
-    """Colour limits from the 0.5/99.5 percentiles, and matplotlib's colour-bar 'extend'."""
+    """Colour limits from the 0.5/99.5 percentiles, and which ends have values beyond them
+    ('neither', 'min', 'max' or 'both')."""
     if values.size == 0:
         return (-1.0, 1.0, "neither") if symmetric else (0.0, 1.0, "neither")
-    lo, hi = np.percentile(values, [0.5, 99.5])
+    lo, hi = _percentiles(values, (0.5, 99.5))
     if symmetric:
         m = max(abs(lo), abs(hi), 1e-3)
         lo, hi = -m, m
@@ -150,37 +142,96 @@ def _robust_range(values: np.ndarray, symmetric: bool) -> tuple[float, float, st
     return float(lo), float(hi), extend
 
 
-def _draw_map(fig, ax, hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool,
-              label: str):
-    import matplotlib as mpl
+def _percentiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """``np.percentile(values, qs)`` (linear interpolation) from a partial sort: a fraction of
+    its time, and without the numpy.ma import it costs on the first call (about 60 ms)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    pos = [q / 100.0 * (v.size - 1) for q in qs]
+    ks = sorted({min(v.size - 1, k) for p in pos for k in (math.floor(p), math.floor(p) + 1)})
+    part = np.partition(v, ks)
+    out = []
+    for p in pos:
+        k = math.floor(p)
+        a, b = part[k], part[min(v.size - 1, k + 1)]
+        out.append(float(a + (b - a) * (p - k)))
+    return out
 
-    cmap = mpl.colormaps[cmap_name].with_extremes(bad=UNKNOWN_COLOUR)
-    finite = values[np.isfinite(values)]
-    lo, hi, extend = _robust_range(finite, symmetric)
-    im = ax.imshow(np.ma.masked_invalid(values), origin="lower", extent=hm.extent, cmap=cmap,
-                   vmin=lo, vmax=hi, interpolation="nearest", aspect="equal")
-    ax.set_xlabel("X (mm)")
-    ax.set_ylabel("Y (mm)")
-    bar = fig.colorbar(im, ax=ax, extend=extend, fraction=0.046, pad=0.02)
-    bar.set_label(label)
-    return im
+
+def _map_size(hm: HeightMap) -> tuple[int, int]:
+    """Plot area (width, height) in pixels: square cells, a whole number of pixels per cell
+    where the grid is smaller than the area."""
+    ny, nx = hm.shape
+    scale = min(MAP_WIDTH_PX / nx, MAP_MAX_HEIGHT_PX / ny)
+    if scale >= 1:
+        scale = math.floor(scale)
+    return max(1, round(nx * scale)), max(1, round(ny * scale))
+
+
+def _draw_map(hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool,
+              label: str, title: str | None, sub: str):
+    """The picture (BGR) of ``values`` on ``hm``'s grid: top view (X right, Y up), unknown
+    cells grey, mm axes, a colour bar; the colour range from :func:`_robust_range`."""
+    import cv2
+
+    from dozervision import cvplot
+
+    lut = cvplot.colour_lut(cmap_name)
+    finite = np.isfinite(values)
+    lo, hi, extend = _robust_range(values[finite], symmetric)
+    cells = lut[:, ::-1][cvplot.lut_index(values, lo, hi)]  # BGR
+    cells[~finite] = [round(255 * c) for c in UNKNOWN_COLOUR[::-1]]
+    pw, ph = _map_size(hm)
+    cells = cv2.resize(cells[::-1], (pw, ph), interpolation=cv2.INTER_NEAREST)  # row 0: max Y
+    left, top, right, bottom = _MAP_MARGINS
+    if title:
+        top += 22
+    img = np.full((top + ph + bottom, left + pw + right, 3), 255, np.uint8)
+    img[top:top + ph, left:left + pw] = cells
+    x0, x1, y0, y1 = hm.extent
+    ax = cvplot.Axes(img, left, top, pw, ph, (x0, x1), (y0, y1))
+    ax.frame()
+    ax.x_ticks(max_ticks=max(3, pw // 90))
+    ax.y_ticks(max_ticks=max(3, ph // 50))
+    ax.x_label("X (mm)")
+    ax.y_label("Y (mm)")
+    cvplot.colour_bar(img, left + pw + 18, top, 22, ph, lut, lo, hi, label,
+                      below=extend in ("min", "both"), above=extend in ("max", "both"))
+    y = 26
+    if title:
+        cvplot.put_text(img, title, left + pw / 2, y, cvplot.LARGE, ha="centre")
+        y += 24
+    cvplot.put_text(img, sub, left + pw / 2, y, ha="centre")
+    return img
+
+
+def _write(img: np.ndarray, path: Path) -> Path:
+    from dozervision import cvplot
+
+    try:
+        if path.parent != Path():
+            path.parent.mkdir(parents=True, exist_ok=True)
+        ok = cvplot.write_png(img, path)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write picture ({exc.strerror or exc})") from None
+    except Exception as exc:  # cv2.error: not a writable image path
+        raise UserError(f"{path}: cannot write picture ({_first_line(exc)})") from None
+    if not ok:
+        raise UserError(f"{path}: cannot write picture")
+    return path
 
 
 def save_png(hm: HeightMap, path: str | os.PathLike[str], title: str | None = None) -> Path:
     """Picture of a height map: colour map of height (mm) with a colour scale bar, mm axes.
 
-    Top view of the world frame (X right, Y up). Unknown cells are grey. The colour range is
-    the 0.5..99.5 percentile of the known heights; the bar's arrows show heights beyond it.
+    Top view of the world frame (X right, Y up), viridis, unknown cells grey. The colour range
+    is the 0.5..99.5 percentile of the known heights; a triangle at an end of the bar shows
+    that there are heights beyond it.
     """
-    plt = _pyplot()
-    path = Path(path)
-    fig, ax = plt.subplots(figsize=_figure_size(hm))
-    _draw_map(fig, ax, hm, hm.height_mm, HEIGHT_CMAP, False, "height Z (mm)")
     filled = int(np.count_nonzero(hm.filled))
     sub = (f"{100 * hm.coverage:.1f} % of cells measured"
            + (f", {filled} filled" if filled else "") + ", grey: unknown")
-    ax.set_title(f"{title}\n{sub}" if title else sub, fontsize=10)
-    return _save(fig, path, plt)
+    img = _draw_map(hm, hm.height_mm, HEIGHT_CMAP, False, "height Z (mm)", title, sub)
+    return _write(img, Path(path))
 
 
 def save_difference_png(
@@ -192,14 +243,13 @@ def save_difference_png(
     Red: the surface went down (material removed); blue: it went up (added). The colour range is
     symmetric, from the 0.5..99.5 percentile of the absolute change.
     """
-    plt = _pyplot()
-    path = Path(path)
     d = height_difference(pre, post, use_filled)
-    fig, ax = plt.subplots(figsize=_figure_size(pre))
-    _draw_map(fig, ax, pre, d, DIFF_CMAP, True, "height change post - pre (mm)")
     sub = "red: lowered (removed), blue: raised (added), grey: not known in both"
-    ax.set_title(f"{title}\n{sub}" if title else sub, fontsize=10)
-    return _save(fig, path, plt)
+    img = _draw_map(pre, d, DIFF_CMAP, True, "height change post - pre (mm)", title, sub)
+    return _write(img, Path(path))
+
+
+PROFILE_SIZE_PX = (1100, 605)  # width, height
 
 
 def plot_mean_height_along_x(
@@ -212,40 +262,49 @@ def plot_mean_height_along_x(
     panel: mean height of the known cells of each X column (gaps where none is known); lower
     panel: the percentage of each column's cells that are known.
     """
+    from dozervision import cvplot
+
     if isinstance(maps, HeightMap):
         maps = [maps]
     labels = list(labels) if labels is not None else [None] * len(maps)
-    plt = _pyplot()
-    path = Path(path)
-    fig, (ax1, ax2) = plt.subplots(
-        2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
-    for hm, label in zip(maps, labels, strict=True):
-        x, mean, frac = mean_height_along_x(hm)
-        ax1.plot(x, mean, lw=1.0, label=label)
-        ax2.plot(x, 100 * frac, lw=1.0, label=label)
-    ax1.set_ylabel("mean height across Y (mm)")
-    ax1.grid(alpha=0.3)
-    if any(lb is not None for lb in labels):
-        ax1.legend(fontsize=8)
-    ax1.set_title(title or "mean height of the known cells across Y, per X", fontsize=10)
-    ax2.set_ylabel("known (%)")
-    ax2.set_ylim(0, 105)
-    ax2.set_xlabel("X (mm)")
-    ax2.grid(alpha=0.3)
-    return _save(fig, path, plt)
-
-
-def _save(fig, path: Path, plt) -> Path:
-    try:
-        if path.parent != Path():
-            path.parent.mkdir(parents=True, exist_ok=True)
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write picture ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
-    return path
+    curves = [mean_height_along_x(hm) for hm in maps]
+    w, h = PROFILE_SIZE_PX
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, gap, bottom = 90, 25, 42, 16, 58
+    lower_h = 110
+    upper_h = h - top - gap - lower_h - bottom
+    x0 = min(hm.extent[0] for hm in maps)
+    x1 = max(hm.extent[1] for hm in maps)
+    means = np.concatenate([m for _, m, _ in curves])
+    means = means[np.isfinite(means)]
+    if means.size:
+        lo, hi = float(means.min()), float(means.max())
+        pad = max(0.05 * (hi - lo), 0.5)
+        lo, hi = lo - pad, hi + pad
+    else:
+        lo, hi = 0.0, 1.0
+    upper = cvplot.Axes(img, left, top, w - left - right, upper_h, (x0, x1), (lo, hi))
+    lower = cvplot.Axes(img, left, top + upper_h + gap, w - left - right, lower_h, (x0, x1),
+                        (0.0, 105.0))
+    for ax in (upper, lower):
+        ax.y_ticks(grid=True, ticks=[0, 25, 50, 75, 100] if ax is lower else None)
+        ax.x_ticks(labels=ax is lower, grid=True)
+    colours = [cvplot.LINE_COLOURS[k % len(cvplot.LINE_COLOURS)] for k in range(len(maps))]
+    for (x, mean, frac), c in zip(curves, colours, strict=True):
+        upper.line(x, mean, c)
+        lower.line(x, 100 * frac, c)
+    for ax in (upper, lower):
+        ax.frame()
+    upper.y_label("mean height across Y (mm)")
+    lower.y_label("known (%)")
+    lower.x_label("X (mm)")
+    named = [(lb, c) for lb, c in zip(labels, colours, strict=True) if lb is not None]
+    if named:
+        cvplot.legend(img, upper.right - 8, upper.top + 8, [lb for lb, _ in named],
+                      [c for _, c in named])
+    cvplot.put_text(img, title or "mean height of the known cells across Y, per X",
+                    left + upper.width / 2, 26, cvplot.LARGE, ha="centre")
+    return _write(img, Path(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,19 +328,20 @@ def cloud_points(points_or_hm: np.ndarray | HeightMap) -> np.ndarray:
 
 def height_colours(z_mm: np.ndarray, vmin: float | None = None, vmax: float | None = None,
                    cmap: str = HEIGHT_CMAP) -> np.ndarray:
-    """(N, 3) float64 RGB in 0..1 of heights through a matplotlib colour map.
+    """(N, 3) float64 RGB in 0..1 of heights through a colour map (the pictures' look-up table:
+    :data:`HEIGHT_CMAP` unless ``cmap``, a name of :data:`dozervision.cvplot.COLOUR_MAPS`).
 
     The default range is the 0.5..99.5 percentile of ``z_mm``; values beyond it saturate.
     """
-    import matplotlib as mpl
+    from dozervision import cvplot
 
     if z_mm.size == 0:
         return np.zeros((0, 3))
     lo, hi, _ = _robust_range(z_mm, False)
     lo = lo if vmin is None else vmin
     hi = hi if vmax is None else vmax
-    t = np.clip((z_mm - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
-    return mpl.colormaps[cmap](t)[:, :3].astype(np.float64)
+    lut = cvplot.colour_lut(cmap).astype(np.float64) / 255.0
+    return lut[cvplot.lut_index(z_mm, lo, hi)]
 
 
 def save_ply(

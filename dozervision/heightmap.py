@@ -47,7 +47,7 @@ GRID_TOLERANCE_MM = 1e-6
 DEFAULT_MAX_HOLE_CELLS = 4
 
 #: :func:`sweep_gap_limits_mm`: a gap may be this many local stripe spacings (plus a cell)
-DEFAULT_BRIDGE_FACTOR = 1.5
+DEFAULT_BRIDGE_FACTOR = 2.0
 
 
 class GridMismatchError(UserError):

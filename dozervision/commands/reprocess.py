@@ -173,8 +173,8 @@ def _single_thread() -> None:
     cv2.setNumThreads(1)  # the workers are the parallelism
 
 
-def _executor(jobs: int, workers: int | None = None):
-    """``workers`` (default ``jobs``) processes, or this process alone when ``jobs`` is 1."""
+def _executor(jobs: int):
+    """``jobs`` worker processes, or this process alone when ``jobs`` is 1."""
     if jobs <= 1:
         return _Inline()
     import multiprocessing
@@ -183,7 +183,7 @@ def _executor(jobs: int, workers: int | None = None):
     methods = multiprocessing.get_all_start_methods()
     # fork: the workers start with numpy, OpenCV and dozervision already imported
     ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
-    return ProcessPoolExecutor(max_workers=workers or jobs, mp_context=ctx,
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                                initializer=_single_thread)
 
 
@@ -359,10 +359,6 @@ def run(args: argparse.Namespace) -> int:
             job.futures = [pool.submit(process_chunk, job.scan, c, job.camera, laser, grid,
                                        job.orientation, args.estimator, extract_kw,
                                        not args.no_ply) for c in job.chunks]
-        # the pictures' matplotlib import (~0.5 s) overlaps the workers' extraction
-        t_warm = time.perf_counter()
-        _warm_pyplot()
-        phases["matplotlib_import_s"] = time.perf_counter() - t_warm
         if (not args.quiet and total >= PROGRESS_MIN_FRAMES  # after the fork of the workers
                 and sys.stderr.isatty()):
             from tqdm import tqdm
@@ -398,35 +394,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_side_files(hm, pts: np.ndarray | None, out: Path, npz: Path, title: str) -> int | None:
-    """heightmap.npz (to ``npz``), profile.png and cloud.ply; the number of cloud points."""
-    from dozervision.heightmap_io import plot_mean_height_along_x, save_npz
-
-    save_npz(hm, npz)
-    plot_mean_height_along_x(hm, out / "profile.png",
-                             title=f"{title}: mean height of the known cells across Y, per X")
-    if pts is None:
-        return None
+def write_cloud(pts: np.ndarray, path: Path) -> int:
+    """cloud.ply of the points, coloured by height; the number of points."""
     from dozervision.heightmap_io import height_colours, write_ply_numpy
 
     pts = pts.astype(np.float64)
     # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
-    write_ply_numpy(pts, height_colours(pts[:, 2]), out / "cloud.ply")
+    write_ply_numpy(pts, height_colours(pts[:, 2]), path)
     return int(len(pts))
-
-
-def _warm_pyplot() -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401
 
 
 def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: float,
            phases: dict) -> str:
     """Merge one scan's chunks, write its files, return its summary line."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from dozervision.heightmap import merge
-    from dozervision.heightmap_io import save_png
+    from dozervision.heightmap_io import plot_mean_height_along_x, save_npz, save_png
 
     t_written = time.perf_counter()
     scan = job.scan
@@ -446,15 +430,16 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
     tmp_npz = out / ".heightmap.npz.part"
     title = f"{scan.directory.name} ({scan.scan_id})"
     pts = None if args.no_ply else np.concatenate([r.points for r in results])
-    # the other files are written by a process forked now (matplotlib already imported)
-    # while this one draws heightmap.png
-    side = _executor(args.jobs, workers=1)
-    try:
-        fut = side.submit(write_side_files, hm, pts, out, tmp_npz, title)
+    # written side by side: zlib, PNG encoding and most of numpy release the GIL
+    with ThreadPoolExecutor(max_workers=2) as side:
+        writing = [side.submit(save_npz, hm, tmp_npz),
+                   side.submit(plot_mean_height_along_x, hm, out / "profile.png",
+                               title=f"{title}: mean height of the known cells across Y, per X")]
+        cloud = None if pts is None else side.submit(write_cloud, pts, out / "cloud.ply")
         save_png(hm, out / "heightmap.png", title=title)
-        n_cloud = fut.result()
-    finally:
-        side.shutdown()
+        for fut in writing:
+            fut.result()
+        n_cloud = None if cloud is None else cloud.result()
     gaps = [scan.frames[i].file for i in np.flatnonzero(counts == 0)]
     t_end = time.perf_counter()
     elapsed = t_end - t0

@@ -94,3 +94,19 @@ def test_floor_with_camera_of_another_size(tmp_path, calib_set):
 def test_bad_pattern_argument_exit_2():
     proc = run_cli("calibrate", "--pattern", "nine", "--square", "30", "-o", "x.yaml", "a.png")
     assert proc.returncode == 2 and "9x6" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_every_subcommand_is_mapped_to_the_module_registering_it():
+    """main() builds a named command's parser from COMMAND_MODULES alone."""
+    import argparse
+
+    from dozervision import cli
+
+    def names(modules):
+        sub = next(a for a in cli.build_parser(modules)._actions
+                   if isinstance(a, argparse._SubParsersAction))
+        return set(sub.choices)
+
+    assert names(cli.COMMANDS) == set(cli.COMMAND_MODULES)
+    for command, module in cli.COMMAND_MODULES.items():
+        assert command in names((module,)), (command, module)

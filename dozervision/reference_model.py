@@ -95,6 +95,7 @@ __all__ = [
     "load_reference_model",
     "provisional_model",
     "save_reference_model",
+    "stripe_points",
 ]
 
 JSON_FORMAT = "dozervision-reference-model"
@@ -359,6 +360,34 @@ def height_mm(
     """
     c = np.asarray(c_prime_px, dtype=np.float64)
     return c * model.gain_mm_per_px(ref_position_px, line_px)
+
+
+def stripe_points(
+    stripe: Any, model: ReferenceModel, camera: Any, *, line_degree: int = 2,
+) -> np.ndarray:
+    """World points (N, 3) mm of one image's stripe with the reference model.
+
+    The reference line is fitted to the stripe robustly (:func:`dozervision.stripe.
+    fit_reference_line`, degree ``line_degree``: the bare floor is most of every stripe, stones
+    are its outliers), each point's height is A.26 with A.30 (:func:`height_mm`), and its world
+    X, Y are where its pixel's ray meets the plane Z = that height (the camera's floor pose:
+    the reference model itself gives heights only). One row per valid line of ``stripe`` (its
+    ``points_uv()`` order); an image whose stripe has no floor line to fit gives no points.
+    """
+    from dozervision.stripe import fit_reference_line, offsets
+
+    uv = stripe.points_uv()
+    if len(uv) == 0:
+        return np.empty((0, 3))
+    try:
+        line = fit_reference_line(stripe, degree=line_degree)
+    except ValueError:
+        return np.empty((0, 3))
+    lines = np.flatnonzero(stripe.valid).astype(np.float64)
+    c = offsets(stripe, line)[stripe.valid]
+    z = height_mm(c, line.position_at(lines), model,
+                  lines if model.f_line is not None else None)
+    return camera.pixel_to_world(uv, z)
 
 
 def floor_distance_mm(

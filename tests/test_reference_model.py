@@ -364,6 +364,41 @@ def test_calibration_without_segmentation_matches_the_truth_selected_one():
     assert auto.fit["n_used"] > 0.9 * sel.fit["n_points"]
 
 
+@pytest.mark.slow
+def test_reference_model_world_points_of_a_scan():
+    """stripe_points: heights from the model, X and Y from the camera at that height."""
+    from dozervision.reference_model import stripe_points
+    from dozervision.scandir import read_scan
+    from dozervision.stripe import extract_stripe
+    from dozervision.synth.scan import read_scan_truth, scan_set
+
+    cal_dir = scan_set("beams", frames=40, seed=0)
+    model = fit_from_known_heights(whole_stripes(cal_dir), BEAMS,
+                                   d_bref=beam_observations(cal_dir)[2], c_sign=-1, f_degree=2)
+    val_dir = scan_set("beams", frames=40, seed=1)
+    scan, truth = read_scan(val_dir), read_scan_truth(val_dir)
+    off = scan.load_laser_off()
+    dz, dxy = [], []
+    for k, fr in enumerate(scan.frames[::4]):
+        s = extract_stripe(scan.load_frame(fr), off, orientation="rows")
+        pts = stripe_points(s, model, truth.camera)
+        assert pts.shape == (int(s.valid.sum()), 3)
+        lines = np.flatnonzero(s.valid)
+        clean = truth.stripes.clean[4 * k][lines]
+        t = truth.stripes.xyz_mm[4 * k][lines]
+        dz.append((pts[:, 2] - t[:, 2])[clean])
+        dxy.append(np.hypot(*(pts[:, :2] - t[:, :2]).T)[clean])
+    dz, dxy = np.concatenate(dz), np.concatenate(dxy)
+    assert dz.size > 5000
+    # floor and beam tops alike: heights within ~0.1 mm, positions within a fraction of a mm
+    assert np.median(np.abs(dz)) < 0.1 and np.mean(np.abs(dz)) < 0.15, np.mean(np.abs(dz))
+    assert np.median(dxy) < 0.3, np.median(dxy)
+    # a stripe without a floor line to fit gives no points, not wrong ones
+    empty = extract_stripe(np.zeros((768, 1024), np.uint8), np.zeros((768, 1024), np.uint8),
+                           orientation="rows")
+    assert stripe_points(empty, model, truth.camera).shape == (0, 3)
+
+
 def _print_report() -> None:
     ds = d_bref_samples()
     cal = [o for h in BEAMS for o in plane_observations(h)]

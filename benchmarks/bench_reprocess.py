@@ -1,0 +1,88 @@
+"""Benchmark: ``dozervision reprocess`` of the 275-frame synthetic pile scan, a whole process.
+
+(a) The wall time of ``dozervision reprocess SCAN --force --quiet --jobs 2`` (true camera and
+laser of the synthetic scan, outputs in a temporary directory) as a real subprocess, Python
+start-up included: the figure the rig's operator waits for (aim <= 3 s on 2 cores). (b) The
+time to decode the same 275 PNGs with ``cv2.imread`` in one process, one OpenCV thread: the
+floor of any reprocessing on one core. Runs of (a) and (b) alternate; medians. Printed: both,
+their ratio, the per-phase times of the median run's ``reprocess.json`` and one ``--jobs 1``
+run. The scan is rendered once and cached (``scan_set("pile")``, a few minutes the first time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+
+from dozervision.scandir import read_scan
+from dozervision.synth.scan import scan_set
+
+
+def reprocess(scan: Path, out: Path, jobs: int) -> tuple[float, dict]:
+    """Wall time of one reprocess subprocess, and its reprocess.json."""
+    cmd = [sys.executable, "-m", "dozervision", "reprocess", str(scan), "-o", str(out),
+           "--camera", str(scan / "truth" / "scan_camera.yaml"),
+           "--laser", str(scan / "truth" / "laser.json"),
+           "--force", "--quiet", "--jobs", str(jobs)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"reprocess failed:\n{proc.stderr}")
+    return wall, json.loads((out / scan.name / "reprocess.json").read_text())
+
+
+def decode_all(paths: list[Path]) -> float:
+    t0 = time.perf_counter()
+    for p in paths:
+        if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
+            raise SystemExit(f"{p}: cannot decode")
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5, help="runs of each (default 5, at least 3)")
+    args = ap.parse_args(argv)
+    runs = max(3, args.runs)
+    cv2.setNumThreads(1)
+    scan = scan_set("pile")
+    paths = [f.path for f in read_scan(scan).frames]
+    load = os.getloadavg()[0]
+    walls, reports, decodes = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        decode_all(paths[:20])  # warm the page cache and OpenCV
+        for _ in range(runs):
+            wall, rep = reprocess(scan, Path(tmp), 2)
+            walls.append(wall)
+            reports.append(rep)
+            decodes.append(decode_all(paths))
+        wall1, rep1 = reprocess(scan, Path(tmp), 1)
+    wall, decode = statistics.median(walls), statistics.median(decodes)
+    median_rep = reports[walls.index(sorted(walls)[len(walls) // 2])]
+    print(f"scan {scan.name}: {len(paths)} frames of {median_rep['points']} points, "
+          f"{runs} alternating runs, medians")
+    print(f"  (a) reprocess --jobs 2, whole process: {wall:.2f} s "
+          f"(runs {', '.join(f'{w:.2f}' for w in walls)}; aim <= 3 s)")
+    print(f"  (b) cv2.imread of the {len(paths)} PNGs, one process: {decode:.2f} s "
+          f"({1e3 * decode / len(paths):.1f} ms per frame)")
+    print(f"  ratio (a) / (b): {wall / decode:.2f}")
+    phases = ", ".join(f"{k} {v:.3f}" for k, v in median_rep["time_phases_s"].items())
+    print(f"  phases of the median run (s): {phases}; in-process total "
+          f"{median_rep['time_s']:.2f} s, the rest is start-up")
+    print(f"  reprocess --jobs 1, whole process: {wall1:.2f} s (in-process {rep1['time_s']:.2f} s)")
+    print(f"  load average before the runs: {load:.2f} on {os.cpu_count()} cores (other work "
+          "on them lengthens (a) more than (b))")
+
+
+if __name__ == "__main__":
+    main()

@@ -231,4 +231,48 @@ def test_laser_files_read_as_laser_calibration_reads_them(beams, tmp_path):
     other.write_text(json.dumps({"format": "dozervision-reference-model", "version": 1}))
     proc = run_cli("reprocess", str(beams), "-o", str(tmp_path / "out"), "--camera",
                    str(beams / "truth" / "scan_camera.yaml"), "--laser", str(other))
-    assert_one_line_error(proc, str(other))
+    assert_one_line_error(proc, str(other), "missing key 'h_l_mm'")
+
+
+@pytest.mark.slow
+def test_reference_model_calibration_reprocesses_too(beams, tmp_path):
+    """A reference-model file (calibrate-laser --model reference) as --laser: heights by
+    A.26/A.30, world X, Y from the camera; beam tops within a few tenths of a mm."""
+    cam = str(beams / "truth" / "scan_camera.yaml")
+    ref = tmp_path / "laser_reference.json"
+    proc = run_cli("calibrate-laser", str(beams), "--camera", cam, "--model", "reference",
+                   "--known-height", "6.35", "12.7", "19.05", "25.4", "-o", str(ref))
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path), "--camera", cam,
+                   "--laser", str(ref), "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / beams.name
+    rep = json.loads((out / "reprocess.json").read_text())
+    assert rep["inputs"]["model"] == "reference"
+    hm = load_npz(out / "heightmap.npz")
+    truth = read_scan_truth(beams)
+    xs, ys = hm.centres()
+    h0 = truth.height_at(xs, ys)
+    flat = np.isfinite(h0)
+    for dx, dy in ((-2, -2), (-2, 2), (2, -2), (2, 2)):
+        flat &= truth.height_at(xs + dx, ys + dy) == h0
+    tops = hm.measured & flat & (h0 > 5)
+    assert tops.sum() > 1000
+    err = np.abs(hm.height_mm - h0)[tops]
+    assert np.mean(err) < 0.3, np.mean(err)
+
+
+def test_gaps_between_stripes_are_bridged_unless_measured_only(done, beams, tmp_path):
+    """40 of 275 frames: stripes ~30 mm apart, beyond the bridges' reach except where the
+    limit allows; --measured-only leaves every unmeasured cell unknown."""
+    hm = load_npz(done[1] / "heightmap.npz")
+    rep = json.loads((done[1] / "reprocess.json").read_text())
+    assert rep["cells_filled"] == int(hm.filled.sum())
+    assert rep["known_fraction"] == pytest.approx(hm.known_fraction)
+    assert not (hm.filled & hm.measured).any()
+    proc = run_cli("reprocess", str(beams), "-o", str(tmp_path), *truth_args(beams),
+                   "--measured-only")
+    assert proc.returncode == 0, proc.stderr
+    only = load_npz(tmp_path / beams.name / "heightmap.npz")
+    assert not only.filled.any() and "coverage (measured)" in proc.stdout
+    np.testing.assert_array_equal(only.count, hm.count)

@@ -2,8 +2,11 @@
 
 For every scan directory (:mod:`dozervision.scandir`): the stripe of every frame is extracted
 inside its search band, triangulated with the exact model (scan camera + laser geometry),
-binned by world X, Y on the rig's task-space grid, and written to ``OUT/<scan name>/`` (default:
-the scan directory itself):
+binned by world X, Y on the rig's task-space grid, the gaps between neighbouring stripes bridged
+along the sweep (flagged filled; :func:`~dozervision.heightmap.bridge_scan_gaps`, rig
+``heightmap.bridge_gaps``, off with ``--measured-only``), and written to ``OUT/<scan name>/``
+(default: the scan directory itself). A reference-model calibration as ``--laser`` gives the
+heights by A.26/A.30 instead (:func:`~dozervision.reference_model.stripe_points`):
 
 =================  ==========================================================================
 file               contents
@@ -95,8 +98,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-laser-off", action="store_true",
                    help="estimate the background of each frame instead of subtracting the "
                         "laser-off image (for scans without one)")
-    p.add_argument("--estimator", choices=ESTIMATOR_NAMES, default=DEFAULT_ESTIMATOR,
-                   help=f"stripe centre estimator (default {DEFAULT_ESTIMATOR})")
+    p.add_argument("--estimator", choices=ESTIMATOR_NAMES, default=None,
+                   help="stripe centre estimator (default: the rig's "
+                        f"laser.stripe_estimator, {DEFAULT_ESTIMATOR} in the packaged rig)")
+    p.add_argument("--measured-only", action="store_true",
+                   help="keep only measured cells: do not interpolate (flagged filled) across "
+                        "the gaps between neighbouring stripes (rig heightmap.bridge_gaps)")
     p.add_argument("--no-ply", action="store_true", help="do not write cloud.ply")
     p.add_argument("--quiet", action="store_true", help="no progress bar, summary lines only")
     p.set_defaults(func=run)
@@ -130,19 +137,55 @@ class ChunkResult:
 
 def process_chunk(scan, frames: list[int], camera, laser, grid, orientation: str,
                   estimator: str, extract_kw: dict, want_points: bool) -> ChunkResult:
-    """Extract, triangulate and grid frames ``frames`` (indices into ``scan.frames``)."""
+    """Extract, triangulate and grid frames ``frames`` (indices into ``scan.frames``).
+
+    ``laser``: a :class:`~dozervision.laserplane.LaserGeometry` (the exact model) or a
+    :class:`~dozervision.reference_model.ReferenceModel`.
+    """
     from dozervision.heightmap import accumulate
-    from dozervision.triangulation import extract_scan
 
     sub = dataclasses.replace(scan, frames=tuple(scan.frames[i] for i in frames))
-    stripes = extract_scan(sub, camera, laser, estimator=estimator, orientation=orientation,
-                           **extract_kw)
-    pts = stripes.triangulate(camera, laser)
+    if isinstance(laser, ReferenceLaser):
+        pts, counts = _reference_points(sub, camera, laser.model, orientation, estimator,
+                                        extract_kw)
+    else:
+        from dozervision.triangulation import extract_scan
+
+        stripes = extract_scan(sub, camera, laser, estimator=estimator,
+                               orientation=orientation, **extract_kw)
+        pts, counts = stripes.triangulate(camera, laser), stripes.counts
     partial = accumulate(pts, grid)
     cloud = None
     if want_points:
         cloud = pts[np.all(np.isfinite(pts), axis=1)].astype(np.float32)
-    return ChunkResult(list(frames), partial, stripes.counts, cloud)
+    return ChunkResult(list(frames), partial, counts, cloud)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceLaser:
+    """A reference-model calibration (A.24-A.30) and the rig's nominal geometry, which only
+    orients the stripe and sizes the bridges between stripes (the model has no planes)."""
+
+    model: Any  # dozervision.reference_model.ReferenceModel
+    nominal: Any  # LaserGeometry
+
+
+def _reference_points(scan, camera, model, orientation: str, estimator: str,
+                      extract_kw: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame's stripe (whole lines searched: no planes bound the band) -> world points
+    with the reference model; and the points per frame."""
+    from dozervision.reference_model import stripe_points
+    from dozervision.stripe import extract_stripe
+
+    off = scan.load_laser_off()
+    pts, counts = [], np.zeros(len(scan.frames), np.int64)
+    for k, fr in enumerate(scan.frames):
+        s = extract_stripe(scan.load_frame(fr), off, orientation=orientation,
+                           estimator=estimator, **extract_kw)
+        p = stripe_points(s, model, camera)
+        pts.append(p)
+        counts[k] = len(p)
+    return (np.concatenate(pts) if pts else np.empty((0, 3))), counts
 
 
 class _Deferred:
@@ -215,17 +258,30 @@ def _digest(path: Path) -> str:
 EXACT_FORMAT, EXACT_VERSION = "dozervision-laser-exact", 1
 
 
-def _load_laser(path: Path):
+#: the reference model's calibration file (reference_model.JSON_FORMAT)
+REFERENCE_FORMAT = "dozervision-reference-model"
+
+
+def _load_laser(path: Path, rig=None):
     """The laser geometry of ``path``, as :func:`~dozervision.laser_calibration.load_laser_geometry`
-    reads it. A bare geometry or a version-1 exact-model file is read here, without importing
-    that module (its scipy import costs about 0.5 s); anything else, errors included, is left
-    to it."""
+    reads it, or a :class:`ReferenceLaser` for a reference-model file (``calibrate-laser
+    --model reference``). A bare geometry or a version-1 exact-model file is read here, without
+    importing that module (its scipy import costs about 0.5 s); anything else, errors
+    included, is left to it."""
     from dozervision.laserplane import LaserGeometry
 
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         doc = None  # load_laser_geometry reports it
+    if isinstance(doc, dict) and doc.get("format") == REFERENCE_FORMAT:
+        from dozervision.reference_model import ReferenceModel
+
+        try:
+            model = ReferenceModel.from_json(doc, str(path))
+        except ValueError as exc:  # the message names the file
+            raise UserError(str(exc)) from None
+        return ReferenceLaser(model, LaserGeometry.from_rig(rig))
     if isinstance(doc, dict) and "format" not in doc:
         return LaserGeometry.from_json(doc, str(path))
     if (isinstance(doc, dict) and doc.get("format") == EXACT_FORMAT
@@ -283,7 +339,10 @@ def run(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     grid = task_space_grid(rig)
     laser_path = _laser_path(args)
-    laser = _load_laser(laser_path)
+    laser = _load_laser(laser_path, rig)
+    geometry = laser.nominal if isinstance(laser, ReferenceLaser) else laser
+    estimator = args.estimator or rig.laser.stripe_estimator
+    bridge = 0.0 if args.measured_only else rig.heightmap.bridge_gaps
     orient_cfg = rig.laser.stripe_orientation
     extract_kw = {"threshold_fraction": rig.laser.threshold_fraction,
                   "max_beam_width_px": rig.laser.max_beam_width_px}
@@ -291,7 +350,9 @@ def run(args: argparse.Namespace) -> int:
     common = {
         "laser": {"path": str(laser_path.resolve()), "sha256": _digest(laser_path)},
         "rig": {"path": rig.source, "sha256": _digest(Path(rig.source))},
-        "estimator": args.estimator, "background": background,
+        "estimator": estimator, "background": background,
+        "model": "reference" if isinstance(laser, ReferenceLaser) else "exact",
+        "bridge_gaps": bridge,
         "threshold_fraction": extract_kw["threshold_fraction"],
         "max_beam_width_px": extract_kw["max_beam_width_px"],
         "grid": dataclasses.asdict(grid), "ply": not args.no_ply,
@@ -330,8 +391,9 @@ def run(args: argparse.Namespace) -> int:
                             "scan directories need distinct names with -o")
         outs[out.resolve()] = Path(d)
         inputs = {"camera": {"path": str(key), "sha256": _digest(cpath)}, **common}
-        orientation = (orient_cfg if orient_cfg in ("rows", "columns")
-                       else stripe_orientation(laser, camera, scan.microsteps))
+        ref_orient = laser.model.orientation if isinstance(laser, ReferenceLaser) else None
+        orientation = (orient_cfg if orient_cfg in ("rows", "columns") else ref_orient
+                       or stripe_orientation(geometry, camera, scan.microsteps))
         jobs.append(Job(scan, camera, cpath, out, inputs, orientation))
 
     todo = []
@@ -357,7 +419,7 @@ def run(args: argparse.Namespace) -> int:
         for job in todo:
             job.chunks = split_frames(len(job.scan.frames), args.jobs)
             job.futures = [pool.submit(process_chunk, job.scan, c, job.camera, laser, grid,
-                                       job.orientation, args.estimator, extract_kw,
+                                       job.orientation, estimator, extract_kw,
                                        not args.no_ply) for c in job.chunks]
         if (not args.quiet and total >= PROGRESS_MIN_FRAMES  # after the fork of the workers
                 and sys.stderr.isatty()):
@@ -377,7 +439,7 @@ def run(args: argparse.Namespace) -> int:
             if bar is not None:
                 bar.clear()
             phases["waiting_for_workers_s"] = time.perf_counter() - t_wait
-            line = finish(job, results, args, t_prev, phases)
+            line = finish(job, results, args, t_prev, phases, geometry, bridge)
             t_prev = time.perf_counter()
             phases = {}
             if bar is not None:
@@ -405,11 +467,12 @@ def write_cloud(pts: np.ndarray, path: Path) -> int:
 
 
 def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: float,
-           phases: dict) -> str:
-    """Merge one scan's chunks, write its files, return its summary line."""
+           phases: dict, geometry, bridge: float) -> str:
+    """Merge one scan's chunks, bridge the gaps between its stripes (``bridge`` spacings,
+    0: none; ``geometry`` places the stripes), write its files, return its summary line."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from dozervision.heightmap import merge
+    from dozervision.heightmap import bridge_scan_gaps, merge
     from dozervision.heightmap_io import plot_mean_height_along_x, save_npz, save_png
 
     t_written = time.perf_counter()
@@ -419,6 +482,7 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
     for r in results:
         counts[r.frames] = r.counts
     hm = merge(r.partial for r in results).to_heightmap()
+    hm = bridge_scan_gaps(hm, geometry, scan.microsteps, bridge)
     out = job.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -455,7 +519,8 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
         "points_outside_grid": hm.points_outside,
         "cloud_points": n_cloud,
         "cells": int(hm.count.size), "cells_measured": int(np.count_nonzero(hm.count)),
-        "coverage": hm.coverage,
+        "cells_filled": int(np.count_nonzero(hm.filled)),
+        "coverage": hm.coverage, "known_fraction": hm.known_fraction,
         "height_range_mm": ([float(np.nanmin(hm.height_mm)), float(np.nanmax(hm.height_mm))]
                             if hm.n_points else None),
         "points_per_frame": {f.file: int(c) for f, c in zip(scan.frames, counts, strict=True)},
@@ -488,5 +553,7 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
     if scan.laser_off is None:
         notes.append("background estimated")
     note = f" [{'; '.join(notes)}]" if notes else ""
-    return (f"{scan.directory}: {n} frames, {points} points, {100 * hm.coverage:.1f} % "
-            f"coverage, {elapsed:.2f} s -> {out}{note}")
+    cover = (f"{100 * hm.known_fraction:.1f} % coverage ({100 * hm.coverage:.1f} % measured, "
+             f"{100 * (hm.known_fraction - hm.coverage):.1f} % between stripes)"
+             if hm.filled.any() else f"{100 * hm.coverage:.1f} % coverage (measured)")
+    return f"{scan.directory}: {n} frames, {points} points, {cover}, {elapsed:.2f} s -> {out}{note}"

@@ -480,5 +480,51 @@ def test_against_synthetic_scan_truth(scene):
     assert abs(e.mean()) < 0.02 and np.sqrt(np.mean(e[~big] ** 2)) <= 0.1
 
 
+def scan_errors(scene: str, estimator: str = DEFAULT_ESTIMATOR, step: int = 25,
+                noise: bool = True, speckle: bool = True) -> np.ndarray:
+    """Stripe position errors (px) on the truth's clean lines of a rendered scan's frames."""
+    renderer = _scan_renderer()(scene, noise=noise, speckle=speckle)
+    ms = list(renderer.scene.microsteps[::step])
+    truth = renderer.truth(ms)
+    off = renderer.laser_off()
+    errs = []
+    for k, m in enumerate(ms):
+        s = extract_stripe(renderer.frame(m, k), off, orientation=truth.orientation,
+                           estimator=estimator)
+        e = s.position_px[truth.clean[k]] - truth.pos_px[k][truth.clean[k]]
+        errs.append(e[np.isfinite(e)])
+    return np.concatenate(errs)
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e[np.abs(e) <= 1.0] ** 2)))
+
+
+@pytest.mark.slow
+def test_stone_pile_stripe_error():
+    """On the stone pile the per-line estimators are limited by the stones themselves.
+
+    Measured (clean lines, default centroid): 0.110 px RMS; without speckle and sensor noise
+    0.075 px, against 0.025 px on the bare floor: a stone's curvature across the thin beam
+    makes its image profile lopsided. The issue's 0.1 px is met on the floor and beams scans
+    (test_against_synthetic_scan_truth), not here; this guards the figure we have.
+    """
+    e = scan_errors("pile")
+    assert e.size > 5000 and (np.abs(e) > 1.0).mean() < 0.002
+    assert abs(e.mean()) < 0.02 and _rms(e) < 0.12, _rms(e)
+
+
+def scan_table() -> str:
+    """RMS px on clean lines of the rendered scans, with and without speckle and noise."""
+    lines = [f"{'scene':8s}{'estimator':10s}{'speckle+noise':>15s}{'neither':>10s}"]
+    for scene in ("floor", "beams", "pile"):
+        for est in ("centroid", "steger"):
+            a = _rms(scan_errors(scene, est))
+            b = _rms(scan_errors(scene, est, noise=False, speckle=False))
+            lines.append(f"{scene:8s}{est:10s}{a:15.3f}{b:10.3f}")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     print(table())
+    print(scan_table())

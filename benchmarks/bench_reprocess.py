@@ -6,7 +6,10 @@ start-up included: the figure the rig's operator waits for (aim <= 3 s on 2 core
 time to decode the same 275 PNGs with ``cv2.imread`` in one process, one OpenCV thread: the
 floor of any reprocessing on one core. Runs of (a) and (b) alternate; medians. Printed: both,
 their ratio, the per-phase times of the median run's ``reprocess.json`` and one ``--jobs 1``
-run. The scan is rendered once and cached (``scan_set("pile")``, a few minutes the first time).
+run. (c) Per image, in this process: decoding its PNG against extracting its stripe in the
+search band and triangulating every stripe point (exact model), alternately: the issue's
+ratio (aim <= 1.0), median of the per-image ratios. The scan is rendered once and cached
+(``scan_set("pile")``, about a minute the first time).
 """
 
 from __future__ import annotations
@@ -49,6 +52,37 @@ def decode_all(paths: list[Path]) -> float:
     return time.perf_counter() - t0
 
 
+def per_image(scan: Path, step: int = 5) -> tuple[float, float, float]:
+    """(decode ms, extraction + triangulation ms, ratio): medians over every ``step``-th frame
+    and 3 repeats, decode and processing of each image alternating."""
+    import numpy as np
+
+    from dozervision.camera_io import load_camera
+    from dozervision.laser_calibration import load_laser_geometry
+    from dozervision.stripe import extract_stripe
+    from dozervision.triangulation import stripe_band, triangulate_points
+
+    camera = load_camera(scan / "truth" / "scan_camera.yaml")
+    laser = load_laser_geometry(scan / "truth" / "laser.json")
+    sc = read_scan(scan)
+    off = sc.load_laser_off()
+    frames = sc.frames[::step]
+    bands = stripe_band(camera, laser, np.array([f.microstep for f in frames], float))
+    dec, proc, ratios = [], [], []
+    for _ in range(3):
+        for k, fr in enumerate(frames):
+            t0 = time.perf_counter()
+            img = cv2.imread(str(fr.path), cv2.IMREAD_UNCHANGED)
+            t1 = time.perf_counter()
+            s = extract_stripe(img, off, orientation="rows", band=bands[k])
+            triangulate_points(s.points_uv(), float(fr.microstep), camera, laser)
+            t2 = time.perf_counter()
+            dec.append(t1 - t0)
+            proc.append(t2 - t1)
+            ratios.append((t2 - t1) / (t1 - t0))
+    return 1e3 * statistics.median(dec), 1e3 * statistics.median(proc), statistics.median(ratios)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5, help="runs of each (default 5, at least 3)")
@@ -80,6 +114,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  phases of the median run (s): {phases}; in-process total "
           f"{median_rep['time_s']:.2f} s, the rest is start-up")
     print(f"  reprocess --jobs 1, whole process: {wall1:.2f} s (in-process {rep1['time_s']:.2f} s)")
+    d_ms, p_ms, ratio = per_image(scan)
+    print(f"  (c) per image: decode {d_ms:.1f} ms, extraction + triangulation {p_ms:.1f} ms: "
+          f"ratio {ratio:.2f} (aim <= 1.0)")
     print(f"  load average before the runs: {load:.2f} on {os.cpu_count()} cores (other work "
           "on them lengthens (a) more than (b))")
 

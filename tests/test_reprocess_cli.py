@@ -276,3 +276,25 @@ def test_gaps_between_stripes_are_bridged_unless_measured_only(done, beams, tmp_
     only = load_npz(tmp_path / beams.name / "heightmap.npz")
     assert not only.filled.any() and "coverage (measured)" in proc.stdout
     np.testing.assert_array_equal(only.count, hm.count)
+
+
+def test_workers_start_after_opencv_ran_threads_in_this_process(beams, tmp_path):
+    """`demo` runs reprocess in a process whose OpenCV thread pool is running: forked workers
+    used to hang in their first OpenCV call."""
+    import subprocess
+    import sys
+
+    part = link_scan(beams, tmp_path / "part", n_frames=10)
+    code = (
+        "import sys, cv2, numpy as np\n"
+        "cv2.setNumThreads(2)\n"
+        "cv2.GaussianBlur(np.random.rand(1500, 1500).astype(np.float32), (0, 0), 3)\n"
+        "from dozervision.cli import main\n"
+        f"sys.exit(main(['reprocess', {str(part)!r}, '-o', {str(tmp_path / 'out')!r}, "
+        f"'--camera', {str(beams / 'truth' / 'scan_camera.yaml')!r}, '--laser', "
+        f"{str(beams / 'truth' / 'laser.json')!r}, '--jobs', '2', '--quiet']))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "out" / "part" / "heightmap.npz").is_file()

@@ -224,7 +224,13 @@ def _executor(jobs: int):
     from concurrent.futures import ProcessPoolExecutor
 
     methods = multiprocessing.get_all_start_methods()
-    # fork: the workers start with numpy, OpenCV and dozervision already imported
+    # fork: the workers start with numpy, OpenCV and dozervision already imported. A child
+    # forked while OpenCV's thread pool runs (any parallel cv2 call before, e.g. `demo`
+    # running calibrate-laser in this process) hangs in its first cv2 call: stop the pool
+    # first. This process only merges and draws afterwards; one thread is plenty.
+    import cv2
+
+    cv2.setNumThreads(1)
     ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
     return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                                initializer=_single_thread)

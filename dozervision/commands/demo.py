@@ -14,13 +14,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "demo", help="run the pipeline on the built-in synthetic rig",
         description="Render a synthetic calibration set and floor board for a camera like the "
                     "reference rig's tracking camera, calibrate it, compare with the truth, "
-                    "then track the synthetic robot with that calibration.",
+                    "then track the synthetic robot with that calibration; then calibrate the "
+                    "scan laser from a bare-floor scan, reprocess a scan of a stone pile and "
+                    "one of the bare floor, and diff them.",
     )
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
     p.add_argument("--seed", type=int, default=1, help="seed of the synthetic rig")
     p.add_argument("--views", type=int, default=20, help="calibration views to render")
     p.add_argument("--track-frames", type=int, default=320,
                    help="frames of the synthetic tracking pass (it includes an occlusion)")
+    p.add_argument("--no-scan", action="store_true",
+                   help="skip the laser-scan part (calibrate-laser, reprocess, diff)")
     p.set_defaults(func=run_demo)
 
 
@@ -77,4 +81,46 @@ def run_demo(args: argparse.Namespace) -> int:
     if rc:
         return rc
     print(f"preview video: {out / 'track.mp4'}")
+    return 0 if args.no_scan else scan_demo(out)
+
+
+def scan_demo(out: Path) -> int:
+    """The laser-scan half: calibrate the laser, reprocess a pile and a floor scan, diff."""
+    from dozervision.cli import main
+    from dozervision.heightmap_io import load_npz
+    from dozervision.synth.evaluate import heightmap_errors, true_cell_means
+    from dozervision.synth.scan import read_scan_truth, scan_set
+
+    print("\n== rendering synthetic laser scans (scan camera 1024x768; cached after the first "
+          "run)")
+    floor60 = scan_set("floor", frames=60)
+    pile, floor = scan_set("pile"), scan_set("floor")
+    print(f"   bare floor, 60 frames: {floor60}\n   stone pile, 275 frames: {pile}\n"
+          f"   bare floor, 275 frames: {floor}")
+    cam = str(floor60 / "truth" / "scan_camera.yaml")  # the scan camera's true calibration
+    laser = out / "laser.yaml"
+    print("\n== dozervision calibrate-laser (bare floor, from the rig's nominal geometry)")
+    rc = main(["calibrate-laser", str(floor60), "--camera", cam, "-o", str(laser)])
+    if rc:
+        return rc
+    print("\n== dozervision reprocess: the pile (before a pass) and the bare floor (after)")
+    rc = main(["reprocess", str(pile), str(floor), "-o", str(out / "scans"), "--camera", cam,
+               "--laser", str(laser), "--force"])
+    if rc:
+        return rc
+    pre, post = (out / "scans" / d.name / "heightmap.npz" for d in (pile, floor))
+    truth = read_scan_truth(pile)
+    e = heightmap_errors(load_npz(pre), truth)
+    print(f"pile against the true height field: {100 * e.measured:.1f} % of the scanned area "
+          f"measured, {100 * e.known:.1f} % known; mean absolute error {e.mae_all_mm:.3f} mm "
+          f"(smooth cells {e.mae_smooth_mm:.3f} mm, cells between stripes "
+          f"{e.mae_filled_mm:.3f} mm)")
+    print("\n== dozervision diff: the material 'removed' from pile to floor")
+    rc = main(["diff", str(pre), str(post), "-o", str(out / "scans")])
+    if rc:
+        return rc
+    a, b = load_npz(pre), load_npz(post)
+    both = a.known & b.known
+    true_cm3 = float(true_cell_means(truth, a)[both].sum() * a.cell_mm**2 / 1000.0)
+    print(f"true volume of the pile over the compared cells: {true_cm3:.1f} cm^3")
     return 0

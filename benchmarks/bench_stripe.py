@@ -122,7 +122,7 @@ def _run(orientation: str, repeats: int, n_frames: int, tmp: Path) -> dict:
     for name, ts in t_est.items():
         print(f"    estimator {name:9s} (band)        {statistics.median(ts) * 1e3:7.2f} ms")
     print(f"  ratio extraction/decode, band      {statistics.median(ratios):7.2f}"
-          "  (median of per-image ratios; aim <= 1.0, triangulation to come)")
+          "  (median of per-image ratios; with triangulation: bench_reprocess.py)")
     print(f"  ratio, whole lines                 {statistics.median(ratios_free):7.2f}")
     return {"decode_ms": m_dec * 1e3, "extract_ms": m_ext * 1e3,
             "extract_whole_ms": statistics.median(t_free) * 1e3,

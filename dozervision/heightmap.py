@@ -596,7 +596,8 @@ class VolumeChange:
     ``removed_cm3`` is the volume where the surface went down, ``added_cm3`` where it went up,
     both positive, over the cells known in both maps; ``net_cm3 = added - removed``. Changes of
     at most ``threshold_mm`` in a cell are ignored for removed and added (not for net): per-cell
-    noise of sd s would otherwise add about 0.4 s x area to each.
+    noise of sd s would otherwise add about 0.4 s x area to each. ``cells_filled``: compared
+    cells that are filled (not measured) in either map.
     """
 
     removed_cm3: float
@@ -610,6 +611,7 @@ class VolumeChange:
     max_raise_mm: float
     cells_lowered: int
     cells_raised: int
+    cells_filled: int
 
     @property
     def area_compared_cm2(self) -> float:
@@ -621,6 +623,11 @@ class VolumeChange:
         """Compared cells as a fraction (0..1) of the grid."""
         return self.cells_compared / self.cells_total
 
+    @property
+    def fraction_compared_filled(self) -> float:
+        """Compared cells filled in either map, as a fraction (0..1) of the compared cells."""
+        return self.cells_filled / self.cells_compared if self.cells_compared else 0.0
+
     def as_dict(self) -> dict:
         """Plain JSON-ready numbers."""
         return {
@@ -631,7 +638,7 @@ class VolumeChange:
             "area_compared_cm2": self.area_compared_cm2, "cell_mm": self.cell_mm,
             "threshold_mm": self.threshold_mm, "max_lowering_mm": self.max_lowering_mm,
             "max_raise_mm": self.max_raise_mm, "cells_lowered": self.cells_lowered,
-            "cells_raised": self.cells_raised,
+            "cells_raised": self.cells_raised, "cells_filled": self.cells_filled,
         }
 
 
@@ -676,4 +683,5 @@ def volume_change(
         max_lowering_mm=float(max(0.0, -dd.min())) if dd.size else 0.0,
         max_raise_mm=float(max(0.0, dd.max())) if dd.size else 0.0,
         cells_lowered=int(down.sum()), cells_raised=int(up.sum()),
+        cells_filled=int(np.count_nonzero(both & (pre.filled | post.filled))),
     )

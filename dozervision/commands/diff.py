@@ -6,11 +6,9 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
-from dozervision.heightmap import GridMismatchError, height_difference, volume_change
+from dozervision.heightmap import GridMismatchError, volume_change
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -53,9 +51,6 @@ def run(args: argparse.Namespace) -> int:
     if vc.cells_compared == 0:
         raise UserError(f"{args.pre} and {args.post}: no cell is known in both height maps")
 
-    compared = np.isfinite(height_difference(pre, post, use_filled))
-    filled_share = float((compared & (pre.filled | post.filled)).sum() / max(compared.sum(), 1))
-
     written: list[Path] = []
     if not args.no_picture:
         from dozervision.heightmap_io import plot_mean_height_along_x, save_difference_png
@@ -73,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({
             "pre": str(args.pre), "post": str(args.post),
             "pre_measured_fraction": pre.coverage, "post_measured_fraction": post.coverage,
-            "measured_only": bool(args.measured_only), "compared_filled_fraction": filled_share,
+            "measured_only": bool(args.measured_only),
+            "compared_filled_fraction": vc.fraction_compared_filled,
             **vc.as_dict(), "pictures": [str(p) for p in written],
         }, indent=2))
         return 0
@@ -81,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"post {args.post}: {post.summary()}")
     both = "measured in both" if args.measured_only else "known in both"
     filled = ("" if args.measured_only else
-              f", {100 * filled_share:.0f} % of them filled in either map")
+              f", {100 * vc.fraction_compared_filled:.0f} % of them filled in either map")
     print(f"compared {vc.cells_compared} cells {both} ({100 * vc.fraction_compared:.1f} % "
           f"of the grid, {vc.area_compared_cm2:.1f} cm^2{filled})"
           + (f"; changes <= {vc.threshold_mm:g} mm ignored" if vc.threshold_mm > 0 else ""))

@@ -12,7 +12,6 @@ the first and last frame's floor stripe, inside the camera's view).
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from dozervision.camera_io import load_camera
@@ -25,7 +24,7 @@ from dozervision.heightmap import (
 )
 from dozervision.laser_calibration import calibrate_laser
 from dozervision.laserplane import LaserGeometry
-from dozervision.synth.evaluate import heightmap_errors, scanned_cells, true_cell_means
+from dozervision.synth.evaluate import heightmap_errors, scanned_cells, true_volume_cm3
 from dozervision.synth.scan import read_scan_truth, scan_set
 from dozervision.triangulation import triangulate_scan
 
@@ -95,14 +94,12 @@ def test_volume_of_the_pile_from_two_scans(pile, floor):
     """
     hm_p, br_p, truth = pile
     hm_f, br_f, _ = floor
-    true = true_cell_means(truth, br_p)
     area = scanned_cells(br_p, truth.camera, truth.laser, truth.stripes.microsteps)
-    true_cm3 = float(np.nansum(true[area]) * br_p.cell_mm**2 / 1000.0)
+    true_cm3 = true_volume_cm3(truth, br_p, area)
     assert true_cm3 > 3000.0  # the pile is there
 
     vc = volume_change(br_p, br_f, use_filled=True)
-    both = br_p.known & br_f.known
-    true_compared = float(true[both].sum() * br_p.cell_mm**2 / 1000.0)
+    true_compared = true_volume_cm3(truth, br_p, br_p.known & br_f.known)
     # about 2 % high: the valleys between stones are hidden from the camera or the laser, so
     # a pile cell's points (and the bridges between them) favour the stones' tops
     assert vc.removed_cm3 == pytest.approx(true_compared, rel=0.04)

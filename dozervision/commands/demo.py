@@ -88,7 +88,7 @@ def scan_demo(out: Path) -> int:
     """The laser-scan half: calibrate the laser, reprocess a pile and a floor scan, diff."""
     from dozervision.cli import main
     from dozervision.heightmap_io import load_npz
-    from dozervision.synth.evaluate import heightmap_errors, true_cell_means
+    from dozervision.synth.evaluate import heightmap_errors, true_volume_cm3
     from dozervision.synth.scan import read_scan_truth, scan_set
 
     print("\n== rendering synthetic laser scans (scan camera 1024x768; cached after the first "
@@ -110,7 +110,8 @@ def scan_demo(out: Path) -> int:
         return rc
     pre, post = (out / "scans" / d.name / "heightmap.npz" for d in (pile, floor))
     truth = read_scan_truth(pile)
-    e = heightmap_errors(load_npz(pre), truth)
+    pre_map = load_npz(pre)
+    e = heightmap_errors(pre_map, truth)
     print(f"pile against the true height field: {100 * e.measured:.1f} % of the scanned area "
           f"measured, {100 * e.known:.1f} % known; mean absolute error {e.mae_all_mm:.3f} mm "
           f"(smooth cells {e.mae_smooth_mm:.3f} mm, cells between stripes "
@@ -119,8 +120,6 @@ def scan_demo(out: Path) -> int:
     rc = main(["diff", str(pre), str(post), "-o", str(out / "scans")])
     if rc:
         return rc
-    a, b = load_npz(pre), load_npz(post)
-    both = a.known & b.known
-    true_cm3 = float(true_cell_means(truth, a)[both].sum() * a.cell_mm**2 / 1000.0)
+    true_cm3 = true_volume_cm3(truth, pre_map, pre_map.known & load_npz(post).known)
     print(f"true volume of the pile over the compared cells: {true_cm3:.1f} cm^3")
     return 0

@@ -157,6 +157,11 @@ def true_cell_means(truth, hm, samples: int = 4) -> np.ndarray:
     return truth.height_at(xx, yy).mean(axis=(2, 3))
 
 
+def true_volume_cm3(truth, hm, cells: np.ndarray) -> float:
+    """True volume (cm^3) above the floor over the ``cells`` (bool (ny, nx)) of ``hm``'s grid."""
+    return float(np.nansum(true_cell_means(truth, hm)[cells]) * hm.cell_mm**2 / 1000.0)
+
+
 def smooth_cells(truth, hm, range_mm: float = SMOOTH_RANGE_MM,
                  radius_mm: float = SMOOTH_RADIUS_MM) -> np.ndarray:
     """(ny, nx) bool: cells whose true height varies by < ``range_mm`` within ``radius_mm``."""

@@ -17,8 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.calibration import calibrate_intrinsics
-from dozervision.camera_io import save_camera
+from dozervision.camera.calibration import calibrate_intrinsics
+from dozervision.camera.files import save_camera
 from dozervision.commands.calibrate import detect_all
 from dozervision.synth.datasets import calibration_set
 

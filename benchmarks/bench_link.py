@@ -33,8 +33,8 @@ from pathlib import Path
 
 from bench_protocol import throughput
 
-from dozervision import protocol as p
-from dozervision.link import Link, monotonic_us, tx_time_s
+from dozervision.link import protocol as p
+from dozervision.link.serial_link import Link, monotonic_us, tx_time_s
 
 
 def _pose(frame: int) -> p.Pose:

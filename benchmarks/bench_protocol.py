@@ -4,7 +4,7 @@ Each trial feeds the decoder one corrupted frame followed by one clean frame. Th
 return the clean frame (resynchronisation) and, if it accepts the corrupted one at all, exactly
 the frame before corruption (e.g. an extra 0x00 next to a delimiter is harmless). Anything else
 accepted is a *false accept*. Every false accept of the plain decoder is also checked against
-the field validation (:func:`dozervision.protocol.field_error`, what ``Decoder(validate=True)``
+the field validation (:func:`dozervision.link.protocol.field_error`, what ``Decoder(validate=True)``
 adds, used by the link and sim-pc1) and against the direction the receiving side expects.
 
 Classes (``body`` = the CRC-protected msg_id..crc16 before COBS; ``wire`` = the COBS bytes
@@ -43,10 +43,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 try:
-    from dozervision import protocol as p
+    from dozervision.link import protocol as p
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from dozervision import protocol as p
+    from dozervision.link import protocol as p
 
 
 def random_message(rng: random.Random) -> p.Message:

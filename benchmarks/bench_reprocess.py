@@ -26,7 +26,7 @@ from pathlib import Path
 
 import cv2
 
-from dozervision.scandir import read_scan
+from dozervision.laser.scandir import read_scan
 from dozervision.synth.scan import scan_set
 
 
@@ -57,10 +57,10 @@ def per_image(scan: Path, step: int = 5) -> tuple[float, float, float]:
     and 3 repeats, decode and processing of each image alternating."""
     import numpy as np
 
-    from dozervision.camera_io import load_camera
-    from dozervision.laser_calibration import load_laser_geometry
-    from dozervision.stripe import extract_stripe
-    from dozervision.triangulation import stripe_band, triangulate_points
+    from dozervision.camera.files import load_camera
+    from dozervision.laser.calibration import load_laser_geometry
+    from dozervision.laser.stripe import extract_stripe
+    from dozervision.laser.triangulation import stripe_band, triangulate_points
 
     camera = load_camera(scan / "truth" / "scan_camera.yaml")
     laser = load_laser_geometry(scan / "truth" / "laser.json")

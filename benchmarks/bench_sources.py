@@ -28,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.sources import open_source
+from dozervision.tracking.sources import open_source
 
 N_FRAMES = 300
 SIZE = (640, 480)  # (width, height) px

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from scipy.special import ndtr
 
-from dozervision.stripe import DEFAULT_ESTIMATOR, ESTIMATORS, band_from_line, extract_stripe
+from dozervision.laser.stripe import DEFAULT_ESTIMATOR, ESTIMATORS, band_from_line, extract_stripe
 
 W, H = 1024, 768
 SHIFT_PX = -70.0  # stripe displacement for the tallest expected material (raised -> up)

@@ -30,12 +30,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
-from dozervision.camera_io import save_camera
+from dozervision.camera.files import save_camera
+from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
 from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.tracking import TrackingRenderer, make_scene, scenario, tracking_set
-from dozervision.tracker import TrackerModel, TrackerState, track_frame
+from dozervision.tracking.tracker import TrackerModel, TrackerState, track_frame
 
 PLAIN_LEVEL = 150  # between the stones (< ~170 here) and the targets' plateau (~200)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
 from dozervision.synth.evaluate import displacement_errors_pct, track_sequence, tracking_errors
 from dozervision.synth.tracking import tracking_set
 

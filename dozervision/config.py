@@ -206,7 +206,7 @@ class LaserConfig:
 class HeightmapConfig:
     """The height-map grid. Cell size in mm; ``bridge_gaps``: how many local stripe spacings
     (plus a cell) a gap along the sweep may span to be interpolated and flagged filled (0: off;
-    :func:`dozervision.heightmap.bridge_sweep_gaps`)."""
+    :func:`dozervision.laser.heightmap.bridge_sweep_gaps`)."""
 
     cell_size_mm: float
     bridge_gaps: float

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.laser_calibration import load_laser_geometry
-from dozervision.laserplane import LaserGeometry
-from dozervision.reference_model import load_reference_model
+from dozervision.laser.calibration import load_laser_geometry
+from dozervision.laser.plane import LaserGeometry
+from dozervision.laser.reference_model import load_reference_model
 
 BEAMS = ("6.35", "12.7", "19.05", "25.4")
 
@@ -133,7 +133,7 @@ def test_errors_are_one_line(floor_scan, beams_scan, tmp_path):
 
 
 def test_a_camera_without_floor_pose_is_refused(floor_scan, tmp_path):
-    from dozervision.camera_io import load_camera, save_camera
+    from dozervision.camera.files import load_camera, save_camera
 
     cam = load_camera(floor_scan / "truth" / "scan_camera.yaml")
     bare = tmp_path / "intrinsics_only.yaml"

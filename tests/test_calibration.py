@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from conftest import real_set
 
-from dozervision.calibration import (
+from dozervision.camera.calibration import (
     CalibrationOptions,
     calibrate_intrinsics,
     leave_one_out_errors,
 )
-from dozervision.chessboard import board_points, detect_chessboard
-from dozervision.floor import calibrate_floor, floor_world_points
+from dozervision.camera.chessboard import board_points, detect_chessboard
+from dozervision.camera.floor import calibrate_floor, floor_world_points
 from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.rigs import tracking_camera
 

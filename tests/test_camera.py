@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dozervision.camera import CameraModel, distort_normalized, undistort_normalized
-from dozervision.camera_io import load_camera, save_camera, save_ros_camera_info
+from dozervision.camera.files import load_camera, save_camera, save_ros_camera_info
+from dozervision.camera.model import CameraModel, distort_normalized, undistort_normalized
 from dozervision.errors import UserError
 from dozervision.synth.rigs import tracking_camera
 

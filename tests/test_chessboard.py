@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dozervision.chessboard import detect_chessboard, normalize_corner_order, refine_corners
+from dozervision.camera.chessboard import detect_chessboard, normalize_corner_order, refine_corners
 
 
 def _views(calib_set, truth, n=None):

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
 from dozervision.synth.datasets import camera_from_json
 
 
@@ -78,7 +78,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path, calib_set):
 
 
 def test_floor_with_camera_of_another_size(tmp_path, calib_set):
-    from dozervision.camera_io import save_camera
+    from dozervision.camera.files import save_camera
     from dozervision.synth.rigs import tracking_camera
 
     cam = tracking_camera(False)

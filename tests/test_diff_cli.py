@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.heightmap import GridSpec, HeightMap
-from dozervision.heightmap_io import save_npz
+from dozervision.laser.heightmap import GridSpec, HeightMap
+from dozervision.laser.heightmap_files import save_npz
 
 
 def box_map(grid: GridSpec, height_mm: float, box: tuple[float, float, float, float],

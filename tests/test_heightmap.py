@@ -13,7 +13,7 @@ from scipy.special import erf
 
 from dozervision.config import default_rig
 from dozervision.errors import UserError
-from dozervision.heightmap import (
+from dozervision.laser.heightmap import (
     GridMismatchError,
     GridSpec,
     HeightMap,
@@ -28,7 +28,7 @@ from dozervision.heightmap import (
     task_space_grid,
     volume_change,
 )
-from dozervision.heightmap_io import (
+from dozervision.laser.heightmap_files import (
     UNKNOWN_COLOUR,
     load_npz,
     plot_mean_height_along_x,
@@ -516,7 +516,7 @@ def test_numpy_ply_writer_is_read_by_open3d(tmp_path):
 
 
 def test_importing_the_height_map_modules_loads_neither_open3d_nor_matplotlib():
-    code = ("import sys, dozervision.heightmap, dozervision.heightmap_io, "
+    code = ("import sys, dozervision.laser.heightmap, dozervision.laser.heightmap_files, "
             "dozervision.commands.diff; "
             "print(sorted(m for m in ('open3d', 'matplotlib', 'scipy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from dozervision import cvplot
 from dozervision.errors import UserError
-from dozervision.heightmap import HeightMap
-from dozervision.heightmap_io import (
+from dozervision.laser import cvplot
+from dozervision.laser.heightmap import HeightMap
+from dozervision.laser.heightmap_files import (
     _MAP_MARGINS,
     PROFILE_SIZE_PX,
     UNKNOWN_COLOUR,
@@ -158,9 +158,9 @@ def test_unwritable_picture_is_a_one_line_error(tmp_path):
 
 def test_pictures_need_no_matplotlib(tmp_path):
     code = ("import sys, numpy as np; "
-            "from dozervision.heightmap_io import save_png, plot_mean_height_along_x, "
+            "from dozervision.laser.heightmap_files import save_png, plot_mean_height_along_x, "
             "height_colours; "
-            "from dozervision.heightmap import grid_points; "
+            "from dozervision.laser.heightmap import grid_points; "
             "rng = np.random.default_rng(0); p = rng.random((5000, 3)) * [100, 50, 5]; "
             "hm = grid_points(p, 2.0, (0, 100), (0, 50)); "
             f"save_png(hm, {str(tmp_path / 'a.png')!r}); "

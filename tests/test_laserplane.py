@@ -9,7 +9,7 @@ import pytest
 
 from dozervision.config import default_rig
 from dozervision.errors import UserError
-from dozervision.laserplane import LaserGeometry, nominal_start_angle_deg, stripe_orientation
+from dozervision.laser.plane import LaserGeometry, nominal_start_angle_deg, stripe_orientation
 
 
 def _tilted() -> LaserGeometry:

@@ -1,4 +1,5 @@
-"""dozervision.link over real pseudo-terminals and pyserial URLs (no mock of the serial layer).
+"""The serial link (dozervision.link.serial_link) over real pseudo-terminals and pyserial URLs
+(no mock of the serial layer).
 
 The far end of each pty is driven by :class:`PtyPeer`, a small PC1 stand-in in a thread that
 decodes everything the link writes and can write frames back, stop reading, or make the pty
@@ -20,9 +21,16 @@ from pathlib import Path
 
 import pytest
 
-from dozervision import protocol as p
 from dozervision.errors import UserError
-from dozervision.link import Link, LinkError, StepRefused, StepTimeout, monotonic_us, tx_time_s
+from dozervision.link import protocol as p
+from dozervision.link.serial_link import (
+    Link,
+    LinkError,
+    StepRefused,
+    StepTimeout,
+    monotonic_us,
+    tx_time_s,
+)
 
 POSE_WIRE = p.frame_size(p.Pose)
 

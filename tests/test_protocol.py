@@ -1,4 +1,4 @@
-"""Tests of dozervision.protocol (PC1 <-> PC2 serial protocol) and its C header."""
+"""Tests of dozervision.link.protocol (PC1 <-> PC2 serial protocol) and its C header."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dozervision import protocol as p
+from dozervision.link import protocol as p
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADER = ROOT / "include" / "dozervision_protocol.h"
@@ -523,7 +523,7 @@ def test_decoder_reset_and_stats_snapshot():
 def test_header_is_generated_from_this_module():
     assert HEADER.read_text() == p.c_header(), (
         "include/dozervision_protocol.h is stale; regenerate it with: python -c \"from "
-        "dozervision.protocol import c_header; print(c_header(), end='')\" "
+        "dozervision.link.protocol import c_header; print(c_header(), end='')\" "
         "> include/dozervision_protocol.h"
     )
 
@@ -756,7 +756,7 @@ def test_arbitrary_bytes_never_crash(data, validate):
 def test_readme_carries_the_generated_message_tables():
     from pathlib import Path
 
-    from dozervision.protocol import message_table_markdown
+    from dozervision.link.protocol import message_table_markdown
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert message_table_markdown().strip() in readme

@@ -20,7 +20,7 @@ import json
 import numpy as np
 import pytest
 
-from dozervision.reference_model import (
+from dozervision.laser.reference_model import (
     JSON_KEYS,
     Poly1D,
     ReferenceModel,
@@ -155,7 +155,7 @@ def test_assign_known_heights():
 
 def _rig():
     from dozervision.config import default_rig
-    from dozervision.laserplane import LaserGeometry
+    from dozervision.laser.plane import LaserGeometry
     from dozervision.synth.rigs import scan_camera
     from dozervision.synth.scan import true_laser_geometry
 
@@ -248,9 +248,9 @@ def beam_observations(directory):
     heights of the same extracted points with the true camera and laser, and d_B,ref samples
     (floor pose of the camera, nominal laser axis).
     """
-    from dozervision.laserplane import LaserGeometry
-    from dozervision.scandir import read_scan
-    from dozervision.stripe import extract_stripe, fit_reference_line, offsets
+    from dozervision.laser.plane import LaserGeometry
+    from dozervision.laser.scandir import read_scan
+    from dozervision.laser.stripe import extract_stripe, fit_reference_line, offsets
     from dozervision.synth.scan import read_scan_truth
 
     scan = read_scan(directory)
@@ -331,8 +331,8 @@ def test_beams_scene_reference_vs_exact():
 
 def whole_stripes(directory):
     """Per frame of a scan: (c', p, line) of every image line, no truth used."""
-    from dozervision.scandir import read_scan
-    from dozervision.stripe import extract_stripe, fit_reference_line, offsets
+    from dozervision.laser.scandir import read_scan
+    from dozervision.laser.stripe import extract_stripe, fit_reference_line, offsets
 
     scan = read_scan(directory)
     off = scan.load_laser_off()
@@ -367,9 +367,9 @@ def test_calibration_without_segmentation_matches_the_truth_selected_one():
 @pytest.mark.slow
 def test_reference_model_world_points_of_a_scan():
     """stripe_points: heights from the model, X and Y from the camera at that height."""
-    from dozervision.reference_model import stripe_points
-    from dozervision.scandir import read_scan
-    from dozervision.stripe import extract_stripe
+    from dozervision.laser.reference_model import stripe_points
+    from dozervision.laser.scandir import read_scan
+    from dozervision.laser.stripe import extract_stripe
     from dozervision.synth.scan import read_scan_truth, scan_set
 
     cal_dir = scan_set("beams", frames=40, seed=0)

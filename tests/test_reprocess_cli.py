@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.heightmap_io import load_npz
-from dozervision.scandir import read_scan, write_manifest
+from dozervision.laser.heightmap_files import load_npz
+from dozervision.laser.scandir import read_scan, write_manifest
 from dozervision.synth.scan import read_scan_truth, scan_set
 
 BEAM_FRAMES = 40
@@ -169,7 +169,7 @@ def test_bad_image_is_one_line_naming_it(beams, tmp_path, case):
 
 
 def test_camera_of_another_size(beams, tmp_path):
-    from dozervision.camera_io import load_camera, save_camera
+    from dozervision.camera.files import load_camera, save_camera
 
     cam = load_camera(beams / "truth" / "scan_camera.yaml")
     other = tmp_path / "small_camera.yaml"
@@ -206,15 +206,15 @@ def test_several_scans_in_one_run(beams, tmp_path):
 
 def test_estimator_names_are_the_stripe_modules():
     from dozervision.commands.reprocess import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES
-    from dozervision.stripe import DEFAULT_ESTIMATOR as STRIPE_DEFAULT
-    from dozervision.stripe import ESTIMATORS
+    from dozervision.laser.stripe import DEFAULT_ESTIMATOR as STRIPE_DEFAULT
+    from dozervision.laser.stripe import ESTIMATORS
 
     assert set(ESTIMATOR_NAMES) == set(ESTIMATORS) and DEFAULT_ESTIMATOR == STRIPE_DEFAULT
 
 
 def test_laser_files_read_as_laser_calibration_reads_them(beams, tmp_path):
     from dozervision.commands.reprocess import EXACT_FORMAT, EXACT_VERSION, _load_laser
-    from dozervision.laser_calibration import (
+    from dozervision.laser.calibration import (
         CALIBRATION_FORMAT,
         CALIBRATION_VERSION,
         load_laser_geometry,

@@ -14,19 +14,19 @@ from __future__ import annotations
 
 import pytest
 
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
 from dozervision.config import default_rig
-from dozervision.heightmap import (
+from dozervision.laser.calibration import calibrate_laser
+from dozervision.laser.heightmap import (
     accumulate,
     bridge_scan_gaps,
     task_space_grid,
     volume_change,
 )
-from dozervision.laser_calibration import calibrate_laser
-from dozervision.laserplane import LaserGeometry
+from dozervision.laser.plane import LaserGeometry
+from dozervision.laser.triangulation import triangulate_scan
 from dozervision.synth.evaluate import heightmap_errors, scanned_cells, true_volume_cm3
 from dozervision.synth.scan import read_scan_truth, scan_set
-from dozervision.triangulation import triangulate_scan
 
 pytestmark = pytest.mark.slow
 

@@ -12,7 +12,7 @@ import pytest
 
 from dozervision.config import default_rig
 from dozervision.errors import UserError
-from dozervision.scandir import (
+from dozervision.laser.scandir import (
     Scan,
     ScanFrame,
     frame_name,

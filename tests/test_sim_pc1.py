@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision import protocol as p
-from dozervision.link import Link, StepRefused, monotonic_us
+from dozervision.link import protocol as p
+from dozervision.link.serial_link import Link, StepRefused, monotonic_us
 
 
 class Sim:

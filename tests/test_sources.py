@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dozervision.errors import UserError
-from dozervision.sources import (
+from dozervision.tracking.sources import (
     CameraSource,
     Frame,
     ImageSequence,

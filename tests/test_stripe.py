@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from dozervision.stripe import (
+from dozervision.laser.stripe import (
     DEFAULT_ESTIMATOR,
     ESTIMATORS,
     Profiles,
@@ -164,7 +164,7 @@ def measure(scene: Scene, estimator: str, frames: int = 6, raw_gauss3: bool = Fa
 
 def _raw_gauss3_positions(on: np.ndarray, off: np.ndarray) -> np.ndarray:
     """3-point fit without the saturation fallback, for the table only."""
-    import dozervision.stripe as st
+    import dozervision.laser.stripe as st
 
     saved = st.ESTIMATORS["gauss3"]
     st.ESTIMATORS["gauss3"] = _gauss3_raw

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from dozervision.config import default_rig
-from dozervision.laserplane import LaserGeometry
-from dozervision.scandir import read_scan
+from dozervision.laser.plane import LaserGeometry
+from dozervision.laser.scandir import read_scan
 from dozervision.synth.render import SensorModel
 from dozervision.synth.rigs import scan_camera
 from dozervision.synth.scan import (
@@ -235,7 +235,7 @@ def test_scan_set_round_trips_through_read_scan() -> None:
     assert float(truth.height_at(np.array(600.0), np.array(-250.0))) == 0.0
     meta = json.loads((d / "truth.json").read_text())
     assert sorted(b["top_mm"] for b in meta["field"]["boxes"]) == list(BEAM_HEIGHTS_MM)
-    from dozervision.camera_io import load_camera
+    from dozervision.camera.files import load_camera
 
     cam = load_camera(d / "truth" / "scan_camera.yaml", (1024, 768))
     np.testing.assert_allclose(cam.rotation, scan_camera().rotation, atol=1e-12)

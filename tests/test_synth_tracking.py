@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.render import SensorModel
 from dozervision.synth.rigs import floor_pose

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.camera_io import save_camera
-from dozervision.poselog import COLUMNS, read_pose_log
+from dozervision.camera.files import save_camera
 from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.rigs import tracking_camera
+from dozervision.tracking.poselog import COLUMNS, read_pose_log
 
 
 @pytest.fixture(scope="module")

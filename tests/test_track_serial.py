@@ -8,7 +8,7 @@ from pathlib import Path
 from conftest import run_cli
 from test_sim_pc1 import Sim
 
-from dozervision.poselog import read_pose_log
+from dozervision.tracking.poselog import read_pose_log
 
 
 def track(port: Path, log: Path, *args: str) -> subprocess.CompletedProcess:

@@ -10,12 +10,25 @@ import numpy as np
 import pytest
 from conftest import REPO
 
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
 from dozervision.config import default_rig
 from dozervision.synth.evaluate import displacement_errors_pct, track_sequence, tracking_errors
 from dozervision.synth.rigs import tracking_camera
-from dozervision.targets import Finder, PlaneMapper, TargetGeometry, find_blobs, refine_targets
-from dozervision.tracker import LOST, REACQUIRED, TRACKED, TrackerModel, TrackerState, track_frame
+from dozervision.tracking.targets import (
+    Finder,
+    PlaneMapper,
+    TargetGeometry,
+    find_blobs,
+    refine_targets,
+)
+from dozervision.tracking.tracker import (
+    LOST,
+    REACQUIRED,
+    TRACKED,
+    TrackerModel,
+    TrackerState,
+    track_frame,
+)
 
 
 @lru_cache(maxsize=8)

@@ -19,9 +19,9 @@ import json
 import numpy as np
 import pytest
 
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
 from dozervision.errors import UserError
-from dozervision.laser_calibration import (
+from dozervision.laser.calibration import (
     assign_levels,
     axis_angles_deg,
     calibrate_laser,
@@ -30,16 +30,16 @@ from dozervision.laser_calibration import (
     params_from_geometry,
     save_laser_calibration,
 )
-from dozervision.laserplane import LaserGeometry
-from dozervision.stripe import Stripe
-from dozervision.synth.scan import BEAM_HEIGHTS_MM, read_scan_truth, scan_set
-from dozervision.triangulation import (
+from dozervision.laser.plane import LaserGeometry
+from dozervision.laser.stripe import Stripe
+from dozervision.laser.triangulation import (
     extract_scan,
     stripe_band,
     triangulate_frame,
     triangulate_points,
     triangulate_scan,
 )
+from dozervision.synth.scan import BEAM_HEIGHTS_MM, read_scan_truth, scan_set
 
 FLOOR_FRAMES = 60
 BEAM_FRAMES = 40

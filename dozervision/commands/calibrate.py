@@ -10,12 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from dozervision.calibration import CalibrationOptions, CalibrationResult, calibrate_intrinsics
-from dozervision.camera_io import load_camera, save_camera, save_ros_camera_info
-from dozervision.chessboard import DETECTORS, Detection, detect_chessboard
+from dozervision.camera.calibration import (
+    CalibrationOptions,
+    CalibrationResult,
+    calibrate_intrinsics,
+)
+from dozervision.camera.chessboard import DETECTORS, Detection, detect_chessboard
+from dozervision.camera.files import load_camera, save_camera, save_ros_camera_info
+from dozervision.camera.floor import calibrate_floor
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
-from dozervision.floor import calibrate_floor
 from dozervision.images import check_same_size, expand_images, read_grey
 
 PROGRESS_MIN_IMAGES = 10
@@ -131,7 +135,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.ros:
         save_ros_camera_info(result.camera, args.ros, name=args.output.stem)
     if args.report:
-        from dozervision.report import write_calibration_report
+        from dozervision.camera.report import write_calibration_report
 
         write_calibration_report(args.report, paths, dets, result, args.pattern)
     if args.json:

@@ -10,17 +10,17 @@ Which scans are what:
 * ``--floor SCAN_DIR...`` (exact model only): additional scans of the bare floor that fit the
   laser while the known-height scans refine it (or, with ``--no-fit-known``, only validate it).
 
-Outputs: the exact model's file is :func:`dozervision.laser_calibration.save_laser_calibration`'s
+Outputs: the exact model's file is :func:`dozervision.laser.calibration.save_laser_calibration`'s
 (format ``dozervision-laser-exact``, read back by ``load_laser_geometry``); the reference
-model's is :func:`dozervision.reference_model.save_reference_model`'s (format
+model's is :func:`dozervision.laser.reference_model.save_reference_model`'s (format
 ``dozervision-reference-model``). Both are JSON, which is also YAML. The reference model's
 printed residuals are over the calibration scans' own points (the points the fitted model
 assigns to each known height within 3 %): a fit figure, not an independent validation.
 
 The exact model (default) fits the stepper axis and the start angle of the laser
-(:func:`dozervision.laser_calibration.calibrate_laser`); a bare-floor scan suffices, and
+(:func:`dozervision.laser.calibration.calibrate_laser`); a bare-floor scan suffices, and
 known-height scans alone do too (their floor is most of the scene). The reference model
-(A.24-A.30, :mod:`dozervision.reference_model`) needs the known heights; d_B,ref comes from
+(A.24-A.30, :mod:`dozervision.laser.reference_model`) needs the known heights; d_B,ref comes from
 the camera's floor pose and the rig's nominal laser axis.
 
 The fit fails (exit 2, the residuals still printed, the output file not written unless
@@ -100,7 +100,7 @@ _max_res = number("a residual in mm", low=0, low_open=True)
 
 
 def _load_camera(args: argparse.Namespace, rig, scans) -> tuple:
-    from dozervision.camera_io import load_camera
+    from dozervision.camera.files import load_camera
 
     path = args.camera
     if path is None:
@@ -138,7 +138,7 @@ def _check_mae(stats, what: str, limit: float, verdict: Verdict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dozervision.config import load_rig
-    from dozervision.scandir import read_scan
+    from dozervision.laser.scandir import read_scan
 
     heights = tuple(args.known_heights)
     if args.model == "reference" and not heights:
@@ -182,12 +182,12 @@ def _finish(args: argparse.Namespace, verdict: Verdict, write, what: str) -> int
 
 
 def _run_exact(args, rig, camera, main_scans, floor_extra, heights) -> int:
-    from dozervision.laser_calibration import (
+    from dozervision.laser.calibration import (
         calibrate_laser,
         load_laser_geometry,
         save_laser_calibration,
     )
-    from dozervision.laserplane import LaserGeometry
+    from dozervision.laser.plane import LaserGeometry
 
     start = (load_laser_geometry(args.start) if args.start is not None
              else LaserGeometry.from_rig(rig))
@@ -234,8 +234,8 @@ def _c_sign(camera, laser, orientation: str, h_mm: float, microstep: float) -> i
 
 def _reference_stripes(scan, camera, nominal, orientation: str):
     """Per frame (c', p, line) of every image line, and d_B,ref samples (p px, mm)."""
-    from dozervision.reference_model import floor_distance_mm
-    from dozervision.stripe import extract_stripe, fit_reference_line, offsets
+    from dozervision.laser.reference_model import floor_distance_mm
+    from dozervision.laser.stripe import extract_stripe, fit_reference_line, offsets
 
     off = scan.load_laser_off()
     stripes, ps, ds = [], [], []
@@ -259,9 +259,9 @@ def _reference_stripes(scan, camera, nominal, orientation: str):
 
 
 def _run_reference(args, rig, camera, scans, heights) -> int:
-    from dozervision.laser_calibration import LevelStats
-    from dozervision.laserplane import LaserGeometry, stripe_orientation
-    from dozervision.reference_model import (
+    from dozervision.laser.calibration import LevelStats
+    from dozervision.laser.plane import LaserGeometry, stripe_orientation
+    from dozervision.laser.reference_model import (
         assign_known_heights,
         fit_from_known_heights,
         height_mm,

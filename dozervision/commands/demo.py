@@ -29,7 +29,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from dozervision.camera_io import load_camera
+    from dozervision.camera.files import load_camera
     from dozervision.cli import main
     from dozervision.synth.datasets import calibration_set, floor_set
     from dozervision.synth.rigs import tracking_camera
@@ -87,7 +87,7 @@ def run_demo(args: argparse.Namespace) -> int:
 def scan_demo(out: Path) -> int:
     """The laser-scan half: calibrate the laser, reprocess a pile and a floor scan, diff."""
     from dozervision.cli import main
-    from dozervision.heightmap_io import load_npz
+    from dozervision.laser.heightmap_files import load_npz
     from dozervision.synth.evaluate import heightmap_errors, true_volume_cm3
     from dozervision.synth.scan import read_scan_truth, scan_set
 

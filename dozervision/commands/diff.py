@@ -8,7 +8,7 @@ from pathlib import Path
 
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
-from dozervision.heightmap import GridMismatchError, volume_change
+from dozervision.laser.heightmap import GridMismatchError, volume_change
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +39,7 @@ _non_negative_mm = number("a height in mm", low=0)
 
 
 def run(args: argparse.Namespace) -> int:
-    from dozervision.heightmap_io import load_npz
+    from dozervision.laser.heightmap_files import load_npz
 
     pre, post = load_npz(args.pre), load_npz(args.post)
     try:
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
     written: list[Path] = []
     if not args.no_picture:
-        from dozervision.heightmap_io import plot_mean_height_along_x, save_difference_png
+        from dozervision.laser.heightmap_files import plot_mean_height_along_x, save_difference_png
 
         out = args.output if args.output is not None else args.post.parent
         title = (f"{args.pre.name} -> {args.post.name}: removed {vc.removed_cm3:.1f} cm^3, "

@@ -1,12 +1,12 @@
 """``dozervision reprocess SCAN_DIR...``: height maps of recorded scans, offline.
 
-For every scan directory (:mod:`dozervision.scandir`): the stripe of every frame is extracted
+For every scan directory (:mod:`dozervision.laser.scandir`): the stripe of every frame is extracted
 inside its search band, triangulated with the exact model (scan camera + laser geometry),
 binned by world X, Y on the rig's task-space grid, the gaps between neighbouring stripes bridged
-along the sweep (flagged filled; :func:`~dozervision.heightmap.bridge_scan_gaps`, rig
+along the sweep (flagged filled; :func:`~dozervision.laser.heightmap.bridge_scan_gaps`, rig
 ``heightmap.bridge_gaps``, off with ``--measured-only``), and written to ``OUT/<scan name>/``
 (default: the scan directory itself). A reference-model calibration as ``--laser`` gives the
-heights by A.26/A.30 instead (:func:`~dozervision.reference_model.stripe_points`):
+heights by A.26/A.30 instead (:func:`~dozervision.laser.reference_model.stripe_points`):
 
 =================  ==========================================================================
 file               contents
@@ -24,7 +24,8 @@ working directory) when it exists; the rig from ``--rig`` (default: packaged), w
 grid and the stripe threshold, beam width and orientation.
 
 Parallel: frames are split into chunks processed by ``--jobs`` worker processes (forked, so
-they start with everything imported), each returning a :class:`~dozervision.heightmap.PartialGrid`
+they start with everything imported), each returning a
+:class:`~dozervision.laser.heightmap.PartialGrid`
 and its per-frame counts, merged exactly. The chunks of every scan are queued at once, so while
 the main process writes one scan's files the workers already extract the next.
 
@@ -67,7 +68,7 @@ def _default_jobs() -> int:
 _positive_int = number("a whole number", integer=True, low=1)
 
 
-#: the stripe estimators (dozervision.stripe.ESTIMATORS, not imported: it loads OpenCV)
+#: the stripe estimators (dozervision.laser.stripe.ESTIMATORS, not imported: it loads OpenCV)
 ESTIMATOR_NAMES = ("centroid", "mean", "gauss3", "steger")
 DEFAULT_ESTIMATOR = "centroid"
 
@@ -117,7 +118,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 class Job:
     """One scan to process: its inputs, output directory and chunk futures."""
 
-    scan: Any  # dozervision.scandir.Scan
+    scan: Any  # dozervision.laser.scandir.Scan
     camera: Any  # CameraModel
     camera_path: Path
     out: Path
@@ -139,17 +140,17 @@ def process_chunk(scan, frames: list[int], camera, laser, grid, orientation: str
                   estimator: str, extract_kw: dict, want_points: bool) -> ChunkResult:
     """Extract, triangulate and grid frames ``frames`` (indices into ``scan.frames``).
 
-    ``laser``: a :class:`~dozervision.laserplane.LaserGeometry` (the exact model) or a
-    :class:`~dozervision.reference_model.ReferenceModel`.
+    ``laser``: a :class:`~dozervision.laser.plane.LaserGeometry` (the exact model) or a
+    :class:`~dozervision.laser.reference_model.ReferenceModel`.
     """
-    from dozervision.heightmap import accumulate
+    from dozervision.laser.heightmap import accumulate
 
     sub = dataclasses.replace(scan, frames=tuple(scan.frames[i] for i in frames))
     if isinstance(laser, ReferenceLaser):
         pts, counts = _reference_points(sub, camera, laser.model, orientation, estimator,
                                         extract_kw)
     else:
-        from dozervision.triangulation import extract_scan
+        from dozervision.laser.triangulation import extract_scan
 
         stripes = extract_scan(sub, camera, laser, estimator=estimator,
                                orientation=orientation, **extract_kw)
@@ -166,7 +167,7 @@ class ReferenceLaser:
     """A reference-model calibration (A.24-A.30) and the rig's nominal geometry, which only
     orients the stripe and sizes the bridges between stripes (the model has no planes)."""
 
-    model: Any  # dozervision.reference_model.ReferenceModel
+    model: Any  # dozervision.laser.reference_model.ReferenceModel
     nominal: Any  # LaserGeometry
 
 
@@ -174,8 +175,8 @@ def _reference_points(scan, camera, model, orientation: str, estimator: str,
                       extract_kw: dict) -> tuple[np.ndarray, np.ndarray]:
     """Every frame's stripe (whole lines searched: no planes bound the band) -> world points
     with the reference model; and the points per frame."""
-    from dozervision.reference_model import stripe_points
-    from dozervision.stripe import extract_stripe
+    from dozervision.laser.reference_model import stripe_points
+    from dozervision.laser.stripe import extract_stripe
 
     off = scan.load_laser_off()
     pts, counts = [], np.zeros(len(scan.frames), np.int64)
@@ -269,19 +270,19 @@ REFERENCE_FORMAT = "dozervision-reference-model"
 
 
 def _load_laser(path: Path, rig=None):
-    """The laser geometry of ``path``, as :func:`~dozervision.laser_calibration.load_laser_geometry`
+    """The laser geometry of ``path``, as :func:`~dozervision.laser.calibration.load_laser_geometry`
     reads it, or a :class:`ReferenceLaser` for a reference-model file (``calibrate-laser
     --model reference``). A bare geometry or a version-1 exact-model file is read here, without
     importing that module (its scipy import costs about 0.5 s); anything else, errors
     included, is left to it."""
-    from dozervision.laserplane import LaserGeometry
+    from dozervision.laser.plane import LaserGeometry
 
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         doc = None  # load_laser_geometry reports it
     if isinstance(doc, dict) and doc.get("format") == REFERENCE_FORMAT:
-        from dozervision.reference_model import ReferenceModel
+        from dozervision.laser.reference_model import ReferenceModel
 
         try:
             model = ReferenceModel.from_json(doc, str(path))
@@ -293,7 +294,7 @@ def _load_laser(path: Path, rig=None):
     if (isinstance(doc, dict) and doc.get("format") == EXACT_FORMAT
             and doc.get("version") == EXACT_VERSION and isinstance(doc.get("geometry"), dict)):
         return LaserGeometry.from_json(doc["geometry"], str(path))
-    from dozervision.laser_calibration import load_laser_geometry
+    from dozervision.laser.calibration import load_laser_geometry
 
     return load_laser_geometry(path)
 
@@ -336,11 +337,11 @@ def _up_to_date(out: Path, manifest: Path, inputs: dict) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    from dozervision.camera_io import load_camera
+    from dozervision.camera.files import load_camera
     from dozervision.config import load_rig
-    from dozervision.heightmap import task_space_grid
-    from dozervision.laserplane import stripe_orientation
-    from dozervision.scandir import read_scan
+    from dozervision.laser.heightmap import task_space_grid
+    from dozervision.laser.plane import stripe_orientation
+    from dozervision.laser.scandir import read_scan
 
     rig = load_rig(args.rig)
     grid = task_space_grid(rig)
@@ -464,7 +465,7 @@ def run(args: argparse.Namespace) -> int:
 
 def write_cloud(pts: np.ndarray, path: Path) -> int:
     """cloud.ply of the points, coloured by height; the number of points."""
-    from dozervision.heightmap_io import height_colours, write_ply_numpy
+    from dozervision.laser.heightmap_files import height_colours, write_ply_numpy
 
     pts = pts.astype(np.float64)
     # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
@@ -478,8 +479,8 @@ def finish(job: Job, results: list[ChunkResult], args: argparse.Namespace, t0: f
     0: none; ``geometry`` places the stripes), write its files, return its summary line."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from dozervision.heightmap import bridge_scan_gaps, merge
-    from dozervision.heightmap_io import plot_mean_height_along_x, save_npz, save_png
+    from dozervision.laser.heightmap import bridge_scan_gaps, merge
+    from dozervision.laser.heightmap_files import plot_mean_height_along_x, save_npz, save_png
 
     t_written = time.perf_counter()
     scan = job.scan

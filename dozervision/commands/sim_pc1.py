@@ -1,7 +1,7 @@
 """``dozervision sim-pc1``: an emulator of PC1, the real-time control computer.
 
 For the tests, the demo, and for trying a set-up before PC1 exists. It speaks the protocol of
-:mod:`dozervision.protocol` on a serial port (``--port``) or on a pseudo-terminal pair it
+:mod:`dozervision.link.protocol` on a serial port (``--port``) or on a pseudo-terminal pair it
 creates (``--pty [LINK]``: it prints the path of the pty's other end, which the tracker opens;
 with LINK it also keeps a symlink LINK pointing at it, so that the path stays the same when the
 emulator closes the pty and makes a new one for ``--close-for``).
@@ -48,10 +48,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from dozervision import protocol as p
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
-from dozervision.link import FrameLog, message_fields, open_port
+from dozervision.link import protocol as p
+from dozervision.link.serial_link import FrameLog, message_fields, open_port
 
 # --------------------------------------------------------------------------------------------
 # Command line

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dozervision.camera import CameraModel
-from dozervision.camera_io import load_camera
+from dozervision.camera.files import load_camera
+from dozervision.camera.model import CameraModel
 from dozervision.commands.argtypes import number
 from dozervision.config import load_rig
 from dozervision.errors import UserError
-from dozervision.tracker import (
+from dozervision.tracking.tracker import (
     LOST,
     REACQUIRED,
     TRACKED,
@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     camera = load_tracking_camera(cam_path)
     model = TrackerModel.from_rig(camera, rig)
 
-    from dozervision.sources import open_source
+    from dozervision.tracking.sources import open_source
 
     source = open_source(
         args.source, fps=args.fps, default_fps=rig.tracking_camera.frame_rate_hz,
@@ -140,11 +140,11 @@ def run(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         if args.log is not None:
-            from dozervision.poselog import PoseLogWriter
+            from dozervision.tracking.poselog import PoseLogWriter
 
             log = PoseLogWriter(args.log)
         if args.serial is not None:
-            from dozervision.link import Link
+            from dozervision.link.serial_link import Link
 
             # the link's reader and writer threads wait for the GIL while this loop runs
             # Python code; a 1 ms switch interval (default 5 ms) keeps the pose's way to the
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
                 h, w = grey.shape[:2]
                 camera.check_image_size(w, h, f"frame {frame.name}")
                 if args.preview is not None:
-                    from dozervision.preview import PreviewWriter, draw
+                    from dozervision.tracking.preview import PreviewWriter, draw
 
                     fps = args.fps or rig.tracking_camera.frame_rate_hz
                     preview = PreviewWriter(args.preview, fps, (w, h))
@@ -221,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
 
 def pose_message(result: FrameResult, capture_s: float):
     """The POSE message of one frame; ``capture_s`` on the time.monotonic() clock."""
-    from dozervision import protocol as p
+    from dozervision.link import protocol as p
 
     capture_us = int(round(capture_s * 1e6))
     pose = result.pose

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.synth.planar import Chessboard, render_chessboard
 from dozervision.synth.render import SensorModel, sensor
 from dozervision.synth.rigs import tracking_camera

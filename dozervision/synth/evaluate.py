@@ -14,10 +14,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig, default_rig
 from dozervision.synth.datasets import camera_from_json
-from dozervision.tracker import FrameResult, TrackerModel, TrackerState, track_frame
+from dozervision.tracking.tracker import FrameResult, TrackerModel, TrackerState, track_frame
 
 FALSE_POSE_MM = 3.0  # a target reported this far from the truth is a false pose
 
@@ -197,7 +197,7 @@ def scanned_cells(hm, camera: CameraModel, laser, microsteps: np.ndarray) -> np.
 
 
 def heightmap_errors(hm, truth, microsteps: np.ndarray | None = None) -> HeightMapErrors:
-    """``hm`` (a :class:`~dozervision.heightmap.HeightMap`) against a scan's truth
+    """``hm`` (a :class:`~dozervision.laser.heightmap.HeightMap`) against a scan's truth
     (:func:`~dozervision.synth.scan.read_scan_truth`); ``microsteps`` default to the truth's."""
     ms = truth.stripes.microsteps if microsteps is None else microsteps
     area = scanned_cells(hm, truth.camera, truth.laser, ms)

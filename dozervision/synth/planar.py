@@ -4,7 +4,7 @@ Board frame (OpenCV's convention for calibration targets): inner corner (i, j) s
 (i * square, j * square, 0) mm, i along a row (columns of the pattern), j down the rows, Z
 into the board. The square outside inner corner 0, diagonally, is black, and so is the square
 between corners 0, 1, cols and cols + 1 - the canonical orientation that
-:func:`dozervision.chessboard.normalize_corner_order` restores.
+:func:`dozervision.camera.chessboard.normalize_corner_order` restores.
 
 Edges are box-filtered per sample from the sample's footprint on the board, so with 3 x 3
 samples per pixel the rendered edge positions are exact to a few thousandths of a pixel.
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dozervision.chessboard import board_points
+from dozervision.camera.chessboard import board_points
 from dozervision.synth.render import downsample, sample_rays
 
 

@@ -2,7 +2,7 @@
 
 A scene is a height field Z = h(X, Y) >= 0 over the floor (world frame of SPEC.md, mm; the task
 space is X 0..1200, Y 0..-500), the true scan camera (:func:`.rigs.scan_camera`) and the true
-laser geometry (:class:`~dozervision.laserplane.LaserGeometry`). Scenes (:data:`SCENES`):
+laser geometry (:class:`~dozervision.laser.plane.LaserGeometry`). Scenes (:data:`SCENES`):
 
 * ``floor``: the bare floor;
 * ``pile``: a ~20 mm high, 0.7 m long pile of 4-10 mm stones (X 100..800, Y -440..-60 mm; the
@@ -57,10 +57,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
-from dozervision.laserplane import LaserGeometry, stripe_orientation
-from dozervision.scandir import frame_name, rig_metadata, write_manifest
+from dozervision.laser.plane import LaserGeometry, stripe_orientation
+from dozervision.laser.scandir import frame_name, rig_metadata, write_manifest
 from dozervision.synth.datasets import cached, camera_from_json, camera_to_json
 from dozervision.synth.render import SensorModel, sample_rays
 from dozervision.synth.rigs import scan_camera
@@ -1147,7 +1147,7 @@ def scan_set(
     renders that many stepper positions spread evenly over it (both ends kept; a reduced scan
     for tests). The other arguments are those of :func:`make_scan_scene`.
 
-    The directory is a scan in the :mod:`dozervision.scandir` format (``laser_off.png``,
+    The directory is a scan in the :mod:`dozervision.laser.scandir` format (``laser_off.png``,
     ``frame_0000.png`` ..., ``manifest.json`` with the rig's values, ``camera: null``, capture
     times 0.1 s apart, a fixed start time) plus the ground truth:
 
@@ -1171,7 +1171,7 @@ def scan_set(
               "sv": SCAN_SET_VERSION}
 
     def build(out: Path) -> None:
-        from dozervision.camera_io import save_camera
+        from dozervision.camera.files import save_camera
 
         renderer = scan_renderer(name, seed=seed, supersample=supersample, saturated=saturated,
                                  noise=noise, speckle=speckle)

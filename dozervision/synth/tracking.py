@@ -42,7 +42,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
 from dozervision.synth.datasets import cached, camera_from_json, camera_to_json
 from dozervision.synth.render import SensorModel, downsample, sample_rays

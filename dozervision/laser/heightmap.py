@@ -38,7 +38,7 @@ from dozervision.errors import UserError
 
 if TYPE_CHECKING:
     from dozervision.config import RigConfig
-    from dozervision.laserplane import LaserGeometry
+    from dozervision.laser.plane import LaserGeometry
 
 #: two grids are the same if their origins and cell sizes agree within this (mm)
 GRID_TOLERANCE_MM = 1e-6
@@ -537,7 +537,7 @@ def sweep_gap_limits_mm(
     """The largest gap :func:`bridge_sweep_gaps` may bridge at each cell along the sweep, mm.
 
     ``stripe_positions_mm``: where each frame's stripe lies on the floor along the sweep axis
-    (e.g. :meth:`~dozervision.laserplane.LaserGeometry.floor_x` of the scan's microsteps, mm);
+    (e.g. :meth:`~dozervision.laser.plane.LaserGeometry.floor_x` of the scan's microsteps, mm);
     ``cell_positions_mm``: the grid's cell centres along that axis. The limit is ``factor``
     times the local spacing of neighbouring stripes (interpolated at each cell; the end
     spacings beyond the first and last stripe) plus one cell, since binning can put two points

@@ -1,13 +1,13 @@
 """Triangulation with the exact model: each stripe pixel's camera ray meets its laser plane.
 
 The exact model (SPEC pipeline 4, the default): the scan camera is calibrated (intrinsics and
-floor pose, :mod:`dozervision.camera`), and the laser plane of every stepper position comes from
-the stepper geometry (:class:`~dozervision.laserplane.LaserGeometry`). A stripe point (u, v) of
+floor pose), and the laser plane of every stepper position comes from
+the stepper geometry (:class:`~dozervision.laser.plane.LaserGeometry`). A stripe point (u, v) of
 the frame taken at microstep m is the point where the ray of pixel (u, v) meets the plane of m:
 a 3-D world point, X along the task space, Y across it, Z the height above the floor (world
 frame of SPEC.md, mm).
 
-* :func:`triangulate_frame` - one extracted :class:`~dozervision.stripe.Stripe` -> (N, 3) points;
+* :func:`triangulate_frame` - one extracted :class:`~.stripe.Stripe` -> (N, 3) points;
 * :func:`stripe_band` - the search band of every image line for a set of microsteps, from the
   floor line of each plane (its intersection with Z = 0) to the line of the tallest expected
   material (Z = ``h_max_mm``), both projected into the image, plus a margin;
@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
-from dozervision.laserplane import LaserGeometry, stripe_orientation
-from dozervision.scandir import Scan, read_scan
-from dozervision.stripe import DEFAULT_ESTIMATOR, Stripe, extract_stripe
+from dozervision.laser.plane import LaserGeometry, stripe_orientation
+from dozervision.laser.scandir import Scan, read_scan
+from dozervision.laser.stripe import DEFAULT_ESTIMATOR, Stripe, extract_stripe
 
 __all__ = [
     "DEFAULT_BAND_MARGIN_PX",
@@ -119,7 +119,7 @@ def stripe_band(
     image sees, and interpolated at every image line (row v for ``"rows"``, column u for
     ``"columns"``). The band is the stretch between the two positions widened by ``margin_px``
     on either side; it is NaN (the line is not searched) on lines neither projected line
-    reaches. ``orientation`` defaults to :func:`~dozervision.laserplane.stripe_orientation`.
+    reaches. ``orientation`` defaults to :func:`~dozervision.laser.plane.stripe_orientation`.
     The band of a single microstep (a scalar) is (n_lines, 2).
     """
     ms = np.asarray(microsteps, dtype=np.float64)
@@ -211,9 +211,9 @@ def extract_scan(
     ``band``: None, the geometric band of :func:`stripe_band` for each frame's microstep (floor
     line to ``h_max_mm`` mm, plus ``margin_px`` px), computed with ``laser`` and ``camera``;
     ``"full"``, every whole line (use it while the geometry is still only nominal); or an array
-    for :func:`~dozervision.stripe.extract_stripe` (one (lo, hi), an (n_lines, 2) band for all
+    for :func:`~dozervision.laser.stripe.extract_stripe` (one (lo, hi), an (n_lines, 2) band for all
     frames, or (F, n_lines, 2)). ``orientation`` defaults to the geometry's. Other keywords go to
-    :func:`~dozervision.stripe.extract_stripe` (``threshold_fraction``, ``min_peak``, ...).
+    :func:`~dozervision.laser.stripe.extract_stripe` (``threshold_fraction``, ``min_peak``, ...).
     """
     scan = _as_scan(scan_dir)
     if scan.image_size is not None:

@@ -1,6 +1,7 @@
 """Plain pictures drawn with OpenCV: colour look-up tables, ticks, axes, colour bars, line charts.
 
-What the height-map pictures (:mod:`dozervision.heightmap_io`) need, and no more: drawing them
+What the height-map pictures (:mod:`dozervision.laser.heightmap_files`) need, and no more:
+drawing them
 here instead of with matplotlib keeps ``dozervision reprocess`` and ``diff`` from importing it
 (about 0.5-1 s of start-up). Colours are RGB in look-up tables, BGR in the images drawn.
 """

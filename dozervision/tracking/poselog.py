@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TextIO
 
 from dozervision.errors import UserError
-from dozervision.tracker import FrameResult
+from dozervision.tracking.tracker import FrameResult
 
 COLUMNS = (
     "t_s", "frame", "x_c_mm", "y_c_mm", "x_b_mm", "y_b_mm", "heading_deg", "v_b_mm_s", "x_a_mm",

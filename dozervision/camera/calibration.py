@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from dozervision.camera import CalibrationInfo, CameraModel
-from dozervision.camera_io import INTRINSIC_NAMES
-from dozervision.chessboard import board_points
+from dozervision.camera.chessboard import board_points
+from dozervision.camera.files import INTRINSIC_NAMES
+from dozervision.camera.model import CalibrationInfo, CameraModel
 from dozervision.errors import UserError
 
 COVERAGE_GRID = (4, 4)  # (columns, rows) of the coarse coverage grid
@@ -130,7 +130,7 @@ def calibrate_intrinsics(
     image_size: tuple[int, int],
     options: CalibrationOptions | None = None,
 ) -> CalibrationResult:
-    """Calibrate from detections (one :class:`~dozervision.chessboard.Detection` per image).
+    """Calibrate from detections (one :class:`~dozervision.camera.chessboard.Detection` per image).
 
     Raises UserError when fewer than 3 views are usable.
     """

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera import CalibrationInfo, CameraModel
+from dozervision.camera.model import CalibrationInfo, CameraModel
 from dozervision.errors import UserError
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",

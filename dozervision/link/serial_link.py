@@ -17,7 +17,7 @@
   ``os.write`` that cannot wait for the port (whatever does not fit goes to the writer). The
   pose then does not wait for the writer thread to get the GIL, which in a process busy in
   Python code can take several switch intervals (5 ms each by default).
-* the **reader** feeds every received byte to a validating :class:`~dozervision.protocol.
+* the **reader** feeds every received byte to a validating :class:`~dozervision.link.protocol.
   Decoder`, keeps PC1's last HEARTBEAT (its state, stepper position, last completed scan frame)
   and hands STEP_DONE and NACK to :meth:`Link.request_step`. When the port vanishes (USB
   adapter pulled, pty closed: ``SerialException``/``OSError``) it reopens it with exponential
@@ -58,9 +58,9 @@ from typing import IO, Any
 
 import serial
 
-from dozervision import protocol as p
 from dozervision.config import SerialConfig
 from dozervision.errors import UserError
+from dozervision.link import protocol as p
 
 __all__ = [
     "DEFAULT_HEARTBEAT_HZ",
@@ -544,7 +544,7 @@ class Link:
         ``arrival_s``: when the frame the pose was measured from arrived (time.monotonic()
         seconds; default: now), for the latency record (:meth:`pose_writes`). A pose not yet
         sent is replaced (counted as superseded). Raises ValueError if a field does not fit
-        or is impossible (:func:`~dozervision.protocol.field_error`), since PC1 would reject it.
+        or is impossible (:func:`~.protocol.field_error`), since PC1 would reject it.
         """
         self._check(pose, p.Pose)
         arrival = time.monotonic() if arrival_s is None else arrival_s

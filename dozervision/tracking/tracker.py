@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig
-from dozervision.targets import (
+from dozervision.tracking.targets import (
     Blob,
     Ellipse,
     Finder,

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from dozervision.errors import UserError
-from dozervision.tracker import FrameResult
+from dozervision.tracking.tracker import FrameResult
 
 _ROI = (0, 200, 255)  # BGR: orange
 _LARGE = (80, 220, 80)

@@ -7,7 +7,7 @@ horizontal axis; at one stepper position its sheet meets the floor along the ref
 horizontal distance ``d_B,ref`` from the foot of the laser (the point of the floor under the
 axis), and meets a surface of height ``a`` a distance ``d_B`` from the foot. The camera sees the
 stripe on that surface displaced by ``c'`` px from the reference line, along the image axis in
-which the stripe moves as the laser turns (:func:`dozervision.stripe.offsets`). The thesis
+which the stripe moves as the laser turns (:func:`dozervision.laser.stripe.offsets`). The thesis
 writes, with ``M`` the magnification in mm of task space per image px:
 
 * A.24: ``c = M c'``, the displacement in the task space;
@@ -36,7 +36,7 @@ scan axis at the middle of the calibrated range) and ``h_L`` only set the scale 
 corrects; errors in them, or in ``d_B,ref``, are absorbed by ``f`` as far as its polynomial can
 follow them.
 
-What it leaves out (why the exact ray-plane model of :mod:`dozervision.triangulation` is the
+What it leaves out (why the exact ray-plane model of :mod:`dozervision.laser.triangulation` is the
 default): the gain changes along the stripe as well (lens distortion, perspective, an axis not
 quite square to the task space), which a function of ``p`` alone cannot follow (the optional
 ``line_degree`` adds an additive term in the point's line index, beyond the thesis); and it is
@@ -354,7 +354,7 @@ def height_mm(
 
     ``a = M c' (cos a / sin b)(p) h_L / d_B,ref(p)``, ``p = ref_position_px``: the reference
     line's image position (px) at each point (e.g. ``line.position_at(lines)`` of
-    :class:`dozervision.stripe.ReferenceLine`, or one value per image). ``line_px``: each
+    :class:`dozervision.laser.stripe.ReferenceLine`, or one value per image). ``line_px``: each
     point's line index, needed only by models with a line term. All arguments broadcast; NaN in
     gives NaN out.
     """
@@ -367,14 +367,14 @@ def stripe_points(
 ) -> np.ndarray:
     """World points (N, 3) mm of one image's stripe with the reference model.
 
-    The reference line is fitted to the stripe robustly (:func:`dozervision.stripe.
+    The reference line is fitted to the stripe robustly (:func:`dozervision.laser.stripe.
     fit_reference_line`, degree ``line_degree``: the bare floor is most of every stripe, stones
     are its outliers), each point's height is A.26 with A.30 (:func:`height_mm`), and its world
     X, Y are where its pixel's ray meets the plane Z = that height (the camera's floor pose:
     the reference model itself gives heights only). One row per valid line of ``stripe`` (its
     ``points_uv()`` order); an image whose stripe has no floor line to fit gives no points.
     """
-    from dozervision.stripe import fit_reference_line, offsets
+    from dozervision.laser.stripe import fit_reference_line, offsets
 
     uv = stripe.points_uv()
     if len(uv) == 0:
@@ -398,7 +398,7 @@ def floor_distance_mm(
 ) -> np.ndarray:
     """d_B,ref samples: horizontal distance (mm) from the laser's foot line to floor pixels.
 
-    ``camera``: a :class:`dozervision.camera.CameraModel` with a floor pose; ``uv_px`` (..., 2)
+    ``camera``: a :class:`~.CameraModel` with a floor pose; ``uv_px`` (..., 2)
     pixels of the reference line; ``axis_point_mm`` a point of the stepper axis and
     ``axis_dir`` its direction (world; only the horizontal part is used: the foot line is the
     axis's vertical projection on the floor). The rig's nominal values suffice: the f fit of

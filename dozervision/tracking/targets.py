@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 
 __all__ = [
     "Blob",

@@ -1,6 +1,6 @@
 """Height-map files: ``.npz`` arrays, PNG pictures, PLY point clouds, the mean-height plot.
 
-OpenCV (the pictures, :mod:`dozervision.cvplot`) and open3d are imported inside the functions
+OpenCV (the pictures, :mod:`dozervision.laser.cvplot`) and open3d are imported inside the functions
 that need them, so importing this module (and the tracker) stays fast. Every bad file is a
 one-line :class:`UserError` naming it.
 
@@ -16,7 +16,7 @@ key                   shape        dtype    meaning
 ``filled``            (ny, nx)     bool     value from the small-hole fill, not measured
 ``cell_mm``           ()           float64  side of a square cell, mm
 ``points_outside``    ()           int64    points outside the grid or not finite (optional)
-``format``            ()           str      ``"dozervision.heightmap"`` (optional)
+``format``            ()           str      ``"dozervision.laser.heightmap"`` (optional)
 ``version``           ()           int64    1 (optional)
 ====================  ===========  =======  =====================================================
 """
@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from dozervision.errors import UserError
-from dozervision.heightmap import HeightMap, height_difference, mean_height_along_x
+from dozervision.laser.heightmap import HeightMap, height_difference, mean_height_along_x
 
-FORMAT = "dozervision.heightmap"
+FORMAT = "dozervision.laser.heightmap"
 VERSION = 1
 REQUIRED_KEYS = ("height_mm", "x_mm", "y_mm", "count", "filled", "cell_mm")
 #: colour of unknown cells in pictures
@@ -173,7 +173,7 @@ def _draw_map(hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool
     cells grey, mm axes, a colour bar; the colour range from :func:`_robust_range`."""
     import cv2
 
-    from dozervision import cvplot
+    from dozervision.laser import cvplot
 
     lut = cvplot.colour_lut(cmap_name)
     finite = np.isfinite(values)
@@ -205,7 +205,7 @@ def _draw_map(hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool
 
 
 def _write(img: np.ndarray, path: Path) -> Path:
-    from dozervision import cvplot
+    from dozervision.laser import cvplot
 
     try:
         if path.parent != Path():
@@ -262,7 +262,7 @@ def plot_mean_height_along_x(
     panel: mean height of the known cells of each X column (gaps where none is known); lower
     panel: the percentage of each column's cells that are known.
     """
-    from dozervision import cvplot
+    from dozervision.laser import cvplot
 
     if isinstance(maps, HeightMap):
         maps = [maps]
@@ -329,11 +329,11 @@ def cloud_points(points_or_hm: np.ndarray | HeightMap) -> np.ndarray:
 def height_colours(z_mm: np.ndarray, vmin: float | None = None, vmax: float | None = None,
                    cmap: str = HEIGHT_CMAP) -> np.ndarray:
     """(N, 3) float64 RGB in 0..1 of heights through a colour map (the pictures' look-up table:
-    :data:`HEIGHT_CMAP` unless ``cmap``, a name of :data:`dozervision.cvplot.COLOUR_MAPS`).
+    :data:`HEIGHT_CMAP` unless ``cmap``, a name of :data:`dozervision.laser.cvplot.COLOUR_MAPS`).
 
     The default range is the 0.5..99.5 percentile of ``z_mm``; values beyond it saturate.
     """
-    from dozervision import cvplot
+    from dozervision.laser import cvplot
 
     if z_mm.size == 0:
         return np.zeros((0, 3))

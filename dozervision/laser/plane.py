@@ -42,7 +42,7 @@ import numpy as np
 from dozervision.errors import UserError
 
 if TYPE_CHECKING:
-    from dozervision.camera import CameraModel
+    from dozervision.camera.model import CameraModel
     from dozervision.config import RigConfig
 
 __all__ = [

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.calibration import CalibrationResult
+from dozervision.camera.calibration import CalibrationResult
 from dozervision.images import read_grey
 
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from dozervision.camera import CameraModel
-from dozervision.chessboard import board_points
+from dozervision.camera.chessboard import board_points
+from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
 
 MAX_BOARD_MOTION_PX = 2.0

@@ -1,6 +1,6 @@
 """Calibration of the exact laser model from scans: the floor, optionally objects of known height.
 
-The exact model's laser (:class:`~dozervision.laserplane.LaserGeometry`) has five free
+The exact model's laser (:class:`~dozervision.laser.plane.LaserGeometry`) has five free
 parameters for a given angle per microstep: the stepper axis as a line in space (its X and Z
 where it crosses the world plane Y = Y0 of the starting geometry's axis point, its yaw about
 world Z and its tilt out of the floor plane; where along the axis its point lies does not change
@@ -48,12 +48,12 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from dozervision.camera import CameraModel
+from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
-from dozervision.laserplane import LaserGeometry
-from dozervision.scandir import Scan
-from dozervision.stripe import DEFAULT_ESTIMATOR
-from dozervision.triangulation import ScanStripes, extract_scan
+from dozervision.laser.plane import LaserGeometry
+from dozervision.laser.scandir import Scan
+from dozervision.laser.stripe import DEFAULT_ESTIMATOR
+from dozervision.laser.triangulation import ScanStripes, extract_scan
 
 __all__ = [
     "KnownHeightFit",
@@ -345,7 +345,7 @@ def calibrate_laser(
     - ``fit_deg_per_microstep``: also fit the angle per microstep (else fixed at ``start``'s).
     - ``point_step``: use every n-th stripe point of the floor scans (they are many and alike).
     - ``loss_scale_mm``: the soft-L1 loss's scale: residuals beyond it count less than squared.
-    - other keywords go to :func:`~dozervision.stripe.extract_stripe`.
+    - other keywords go to :func:`~dozervision.laser.stripe.extract_stripe`.
 
     Residuals in the result are for every point (not only the ``point_step`` subset).
     """

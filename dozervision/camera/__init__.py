@@ -1,0 +1,1 @@
+"""Camera calibration: the camera model, chessboards, intrinsics, the floor pose, camera files."""

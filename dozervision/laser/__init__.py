@@ -1,0 +1,2 @@
+"""Laser scanning: stripe extraction, laser planes, triangulation, laser calibration, scan
+directories, height maps."""

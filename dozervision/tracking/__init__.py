@@ -1,0 +1,1 @@
+"""Target tracking: target detection, the tracker, frame sources, pose log, preview, the session."""

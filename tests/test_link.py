@@ -16,7 +16,9 @@ import socket
 import threading
 import time
 import tty
+from collections import Counter
 from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
@@ -25,7 +27,9 @@ from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.serial_link import (
     Link,
+    LinkCounters,
     LinkError,
+    LinkStats,
     StepRefused,
     StepTimeout,
     monotonic_us,
@@ -469,3 +473,23 @@ def test_close_flushes_what_is_queued(peer):
     assert link.stats().frames_unsent == 0
     assert wait_until(lambda: len(peer.msgs(p.StepReq)) == 20 and peer.msgs(p.Pose))
     assert peer.msgs(p.Pose)[-1].frame == 7
+
+
+def test_stats_take_every_counter_by_name():
+    names = [f.name for f in fields(LinkCounters)]
+    values = {n: (Counter({"POSE": k + 1}) if n in ("sent", "received") else k + 1)
+              for k, n in enumerate(names)}
+    counters = LinkCounters(**values)
+    link = Link("loop://")  # not started: stats() of the counters given
+    link._counters = counters
+    st = link.stats()
+    for n in names:
+        assert getattr(st, n) == values[n], n
+    assert set(names) <= {f.name for f in fields(LinkStats)}
+    d = st.as_dict()
+    assert list(d) == [f.name for f in fields(LinkStats)]  # the JSON keeps the field order
+    assert all(d[n] == getattr(st, n) for n in names)
+    sent_before = names.index("sent") + 1
+    assert type(st.sent) is dict and st.sent == {"POSE": sent_before}
+    counters.sent["POSE"] += 10  # the snapshot is a copy
+    assert st.sent == {"POSE": sent_before} and link.stats().sent == {"POSE": sent_before + 10}

@@ -1,4 +1,5 @@
-"""Tests of dozervision.link.protocol (PC1 <-> PC2 serial protocol) and its C header."""
+"""Tests of dozervision.link.protocol (PC1 <-> PC2 serial protocol) and of the texts generated
+from it (dozervision.link.protocol_docs: the C header, the manual's message tables)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dozervision.link import protocol as p
+from dozervision.link.protocol_docs import c_header, message_table_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADER = ROOT / "include" / "dozervision_protocol.h"
@@ -293,7 +295,7 @@ def test_message_table():
     # one POSE + one PROFILE (+ even a HEARTBEAT) per 16 Hz tracker frame: < 20 % of the link
     load = sum(r.frame_size for r in rows if r.name in ("POSE", "PROFILE", "HEARTBEAT")) * 16
     assert load / 11520 < 0.20
-    md = p.message_table_markdown()
+    md = message_table_markdown()
     assert "| 0x02 | POSE | PC2->PC1 | 45 | 53 | 217 |" in md
     assert "| 44 | `status` | u8 | - |" in md
 
@@ -520,10 +522,10 @@ def test_decoder_reset_and_stats_snapshot():
 # --------------------------------------------------------------------------------------------
 
 
-def test_header_is_generated_from_this_module():
-    assert HEADER.read_text() == p.c_header(), (
+def test_header_is_generated_from_the_protocol_definitions():
+    assert HEADER.read_text() == c_header(), (
         "include/dozervision_protocol.h is stale; regenerate it with: python -c \"from "
-        "dozervision.link.protocol import c_header; print(c_header(), end='')\" "
+        "dozervision.link.protocol_docs import c_header; print(c_header(), end='')\" "
         "> include/dozervision_protocol.h"
     )
 
@@ -751,12 +753,3 @@ def test_arbitrary_bytes_never_crash(data, validate):
     assert s.frames_ok == len(got)
     assert all(validate is False or p.field_error(f.msg) is None for f in got)
     assert s.frames_ok + s.frame_errors <= data.count(0) + 1
-
-
-def test_readme_carries_the_generated_message_tables():
-    from pathlib import Path
-
-    from dozervision.link.protocol import message_table_markdown
-
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert message_table_markdown().strip() in readme

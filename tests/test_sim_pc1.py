@@ -1,7 +1,9 @@
-"""``dozervision sim-pc1`` as a real subprocess on a pty it creates, talking to a Link."""
+"""The PC1 emulator talking to a Link over a pty: in process (dozervision.link.pc1_emulator in a
+thread), and as ``dozervision sim-pc1``, a real subprocess on a pty it creates."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import select
@@ -15,7 +17,9 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 
 from dozervision.link import protocol as p
-from dozervision.link.serial_link import Link, StepRefused, monotonic_us
+from dozervision.link.pc1_emulator import Pc1Emulator, PtyPort, run_pc1_emulator
+from dozervision.link.pc1_model import Pc1Options
+from dozervision.link.serial_link import FrameLog, Link, StepRefused, monotonic_us
 
 
 class Sim:
@@ -72,6 +76,67 @@ def publish_for(link: Link, seconds: float, rate_hz: float = 100.0, first: int =
         link.publish_pose(pose(first + k), arrival_s=time.monotonic())
         slowest = max(slowest, time.perf_counter() - a)
         k += 1
+
+
+def test_emulator_loop_in_process_against_a_link_over_a_pty(tmp_path):
+    port = PtyPort(tmp_path / "pc1")
+    out = io.StringIO()
+    log = FrameLog(tmp_path / "sim.jsonl")
+    emu = Pc1Emulator(port, Pc1Options(move_time_s=0.01, duration_s=30), log=log, out=out)
+    result: dict = {}
+    th = threading.Thread(target=lambda: result.update(emu.run()))
+    th.start()
+    try:
+        with Link(str(tmp_path / "pc1")) as link:
+            assert link.wait_for_pc1(3.0) is not None
+            link.scan_ctrl(9, p.ScanCommand.START)
+            done = link.request_step(9, 0, 12)
+            assert (done.status, done.actual_position_usteps) == (p.StepStatus.OK, 12)
+            again = link.request_step(9, 0, 12)
+            assert (again.status, again.actual_position_usteps) == (p.StepStatus.DUPLICATE, 12)
+            n, _ = publish_for(link, 0.3)
+            assert link.flush()
+            time.sleep(0.1)
+            hb = link.pc1
+        # the link is closed: nothing more is sent; PC1 reads what is still in flight
+        st = link.stats()
+        time.sleep(0.2)
+        emu.request_stop()
+        th.join(5)
+    finally:
+        emu.request_stop()
+        th.join(5)
+        port.close()
+        log.close()
+    assert not th.is_alive() and not (tmp_path / "pc1").exists()
+    s = result
+    assert s["steps"]["ok"] == 1 and s["steps"]["duplicate"] == 1
+    assert s["stepper_position_usteps"] == 12 and s["scans"]["started"] == 1
+    assert (hb.state, hb.stepper_position_usteps, hb.last_scan_frame) == (
+        p.RigState.SCANNING, 12, 0)
+    assert s["pose"]["received"] == st.sent["POSE"] == n - st.poses_superseded
+    assert s["rx"]["frame_errors"] == 0 and s["rx"]["seq_gaps"] == 0
+    assert s["tx"]["frames"]["STEP_DONE"] == 2 == st.received["STEP_DONE"]
+    assert s["pc2"]["heartbeats"] == st.sent["HEARTBEAT"] >= 1
+    text = out.getvalue()
+    assert "PC1 emulator on" in text and "moved to 12 usteps" in text
+    assert "DUPLICATE, not moved" in text and "SCAN_CTRL scan 9 START" in text
+    lines = [json.loads(x) for x in (tmp_path / "sim.jsonl").read_text().splitlines()]
+    assert sum(r["dir"] == "rx" for r in lines) == sum(s["rx"]["frames"].values())
+    assert sum(r["dir"] == "tx" for r in lines) == sum(s["tx"]["frames"].values())
+
+
+def test_run_pc1_emulator_writes_and_prints_the_summary(tmp_path):
+    out = io.StringIO()
+    s = run_pc1_emulator(Pc1Options(duration_s=0.5, heartbeat_hz=10.0, quiet=True),
+                         pty_link=tmp_path / "pc1", summary_path=tmp_path / "s" / "sum.json",
+                         out=out)
+    assert json.loads((tmp_path / "s" / "sum.json").read_text()) == s
+    assert s["duration_s"] == pytest.approx(0.5, abs=0.1)
+    assert 3 <= s["tx"]["frames"]["HEARTBEAT"] <= 6  # nobody reads: the pty buffers them
+    text = out.getvalue()
+    assert text.startswith("sim-pc1: PC1 emulator on ") and "sim-pc1 summary (0.5 s on" in text
+    assert "sent HEARTBEAT" in text and not (tmp_path / "pc1").exists()
 
 
 def test_options_and_one_line_errors(tmp_path):

@@ -37,8 +37,8 @@ Units are in field names: ``_mm`` millimetres (world frame of the rig), ``_deg``
 ``_mm_s`` millimetres per second, ``_us`` microseconds, ``_ms`` milliseconds, ``_usteps``
 stepper microsteps.
 
-The C header ``include/dozervision_protocol.h`` for PC1 is generated from this module by
-:func:`c_header` (a test checks the two agree).
+The C header ``include/dozervision_protocol.h`` for PC1 is generated from these definitions by
+:func:`dozervision.link.protocol_docs.c_header` (a test checks the two agree).
 """
 
 from __future__ import annotations
@@ -90,7 +90,6 @@ __all__ = [
     "StepReq",
     "StepStatus",
     "UnknownIdError",
-    "c_header",
     "cobs_decode",
     "cobs_encode",
     "cobs_max_encoded_size",
@@ -103,7 +102,6 @@ __all__ = [
     "frame_size",
     "max_rate_hz",
     "message_table",
-    "message_table_markdown",
     "schema_byte",
 ]
 
@@ -237,7 +235,7 @@ def _make_crc_table() -> tuple[int, ...]:
     return tuple(table)
 
 
-#: 256-entry table of the reflected CRC (used by the reference implementation and the C header).
+#: 256-entry table of the reflected CRC (of the reference loop :func:`crc16_mcrf4xx_table`).
 CRC_TABLE = _make_crc_table()
 # Bit reversal of each byte: MCRF4XX is the bit-reflected form of the CCITT CRC that
 # binascii.crc_hqx computes in C, so reflecting the data and the register gives the same CRC.
@@ -1134,7 +1132,7 @@ class Decoder:
 
 
 # --------------------------------------------------------------------------------------------
-# Documentation helpers
+# Sizes and rates
 # --------------------------------------------------------------------------------------------
 
 
@@ -1174,279 +1172,6 @@ def message_table(baud: int = BAUD) -> list[MessageInfo]:
         )
         for _, c in sorted(MESSAGES.items())
     ]
-
-
-def message_table_markdown(baud: int = BAUD) -> str:
-    """The message table as Markdown (a summary table, then one field table per message)."""
-    rows = message_table(baud)
-    lines = [
-        f"Frame: `0x00 | COBS(msg_id u8 | seq u16 | payload | crc16) | 0x00`, little-endian, "
-        f"CRC-16/MCRF4XX + schema byte; protocol version {PROTOCOL_VERSION}; rates at "
-        f"{baud} baud 8N1.",
-        "",
-        "| id | message | direction | payload B | wire B | max rate Hz | schema |",
-        "|---:|---|---|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| 0x{r.msg_id:02X} | {r.name} | {r.direction} | {r.payload_size} | "
-            f"{r.frame_size} | {r.max_rate_hz:.0f} | 0x{r.schema:02X} |"
-        )
-    for r in rows:
-        lines += ["", f"**{r.name}** (0x{r.msg_id:02X}): {(r.cls.__doc__ or '').splitlines()[0]}",
-                  "", "| offset | field | type | unit | meaning |", "|---:|---|---|---|---|"]
-        for f in r.fields:
-            meaning = f.doc + (f" ({f.enum})" if f.enum else "")
-            lines.append(
-                f"| {f.offset} | `{f.name}` | {f.wire_type} | {f.unit or '-'} | {meaning} |"
-            )
-    return "\n".join(lines) + "\n"
-
-
-# --------------------------------------------------------------------------------------------
-# C header for PC1
-# --------------------------------------------------------------------------------------------
-
-_C_FUNCTIONS = r"""
-/* ---- CRC-16/MCRF4XX (X.25 as in MAVLink): poly 0x1021 reflected, init 0xFFFF, no xorout ---- */
-
-static inline uint16_t dv_crc16_mcrf4xx_update(uint16_t crc, const uint8_t *data, size_t len)
-{
-    while (len--) {
-        uint8_t t = (uint8_t)(*data++ ^ (uint8_t)(crc & 0xFFu));
-        t = (uint8_t)(t ^ (uint8_t)(t << 4));
-        crc = (uint16_t)((crc >> 8) ^ ((uint16_t)t << 8) ^ ((uint16_t)t << 3) ^ (t >> 4));
-    }
-    return crc;
-}
-
-/* CRC-16/MCRF4XX of data[0..len); dv_crc16_mcrf4xx("123456789", 9) == 0x6F91. */
-static inline uint16_t dv_crc16_mcrf4xx(const uint8_t *data, size_t len)
-{
-    return dv_crc16_mcrf4xx_update(DV_CRC_INIT, data, len);
-}
-
-/* ---- COBS ---- */
-
-/* Decode one frame in[0..in_len) WITHOUT its 0x00 delimiters into out[0..out_cap).
- * Returns DV_OK and sets *out_len, or DV_ERR_COBS (empty input, a 0x00 inside, a code byte
- * pointing past the end) or DV_ERR_LENGTH (out too small). */
-static inline int dv_cobs_decode(const uint8_t *in, size_t in_len, uint8_t *out, size_t out_cap,
-                                 size_t *out_len)
-{
-    size_t i = 0, o = 0, k;
-    if (in_len == 0) return DV_ERR_COBS;
-    while (i < in_len) {
-        uint8_t code = in[i];
-        if (code == 0 || (size_t)code > in_len - i) return DV_ERR_COBS;
-        for (k = 1; k < code; k++) {
-            if (in[i + k] == 0) return DV_ERR_COBS;
-            if (o >= out_cap) return DV_ERR_LENGTH;
-            out[o++] = in[i + k];
-        }
-        i += code;
-        if (code != 0xFFu && i < in_len) {
-            if (o >= out_cap) return DV_ERR_LENGTH;
-            out[o++] = 0;
-        }
-    }
-    *out_len = o;
-    return DV_OK;
-}
-
-/* COBS-encode in[0..len) into out[0..out_cap) (no delimiters). Returns the encoded length, or
- * 0 if out is too small (cobs needs at most len + 1 + len / 254 bytes). */
-static inline size_t dv_cobs_encode(const uint8_t *in, size_t len, uint8_t *out, size_t out_cap)
-{
-    size_t code_pos = 0, o = 1, i;
-    uint8_t code = 1;
-    if (out_cap == 0) return 0;
-    for (i = 0; i < len; i++) {
-        if (in[i] != 0) {
-            if (o >= out_cap) return 0;
-            out[o++] = in[i];
-            code++;
-        }
-        if (in[i] == 0 || code == 0xFFu) {
-            out[code_pos] = code;
-            code = 1;
-            if (in[i] != 0 && i + 1 == len) return o; /* ended with a full 254-byte block */
-            if (o >= out_cap) return 0;
-            code_pos = o++;
-        }
-    }
-    out[code_pos] = code;
-    return o;
-}
-
-/* ---- Frames ---- */
-
-/* Check a COBS-decoded frame body (msg_id | seq | payload | crc16): DV_OK, DV_ERR_LENGTH,
- * DV_ERR_UNKNOWN_ID or DV_ERR_CRC. On DV_OK the payload is body + DV_HEADER_SIZE. */
-static inline int dv_frame_check(const uint8_t *body, size_t len)
-{
-    int psize;
-    uint8_t schema;
-    uint16_t crc;
-    if (len == 0) return DV_ERR_LENGTH;
-    psize = dv_payload_size(body[0]);
-    if (psize < 0) return DV_ERR_UNKNOWN_ID;
-    if (len != (size_t)psize + DV_HEADER_SIZE + DV_CRC_SIZE) return DV_ERR_LENGTH;
-    schema = (uint8_t)dv_schema_byte(body[0]);
-    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, len - DV_CRC_SIZE);
-    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
-    if (crc != (uint16_t)(body[len - 2] | (body[len - 1] << 8))) return DV_ERR_CRC;
-    return DV_OK;
-}
-
-/* Sequence number of a checked frame body. */
-static inline uint16_t dv_frame_seq(const uint8_t *body)
-{
-    return (uint16_t)(body[1] | (body[2] << 8));
-}
-
-/* Build the wire frame 0x00 | COBS(msg_id | seq | payload | crc16) | 0x00 into out.
- * payload_len must be the message's payload size. Returns the number of bytes written, or 0
- * (unknown id, wrong payload_len, out too small: DV_MAX_WIRE_SIZE always suffices). */
-static inline size_t dv_encode_frame(uint8_t msg_id, uint16_t seq, const void *payload,
-                                     size_t payload_len, uint8_t *out, size_t out_cap)
-{
-    uint8_t body[DV_MAX_BODY_SIZE];
-    int psize = dv_payload_size(msg_id);
-    uint8_t schema;
-    uint16_t crc;
-    size_t n;
-    if (psize < 0 || (size_t)psize != payload_len || out_cap < 2) return 0;
-    body[0] = msg_id;
-    body[1] = (uint8_t)(seq & 0xFFu);
-    body[2] = (uint8_t)(seq >> 8);
-    memcpy(body + DV_HEADER_SIZE, payload, payload_len);
-    schema = (uint8_t)dv_schema_byte(msg_id);
-    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, DV_HEADER_SIZE + payload_len);
-    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
-    body[DV_HEADER_SIZE + payload_len] = (uint8_t)(crc & 0xFFu);
-    body[DV_HEADER_SIZE + payload_len + 1] = (uint8_t)(crc >> 8);
-    out[0] = 0;
-    n = dv_cobs_encode(body, payload_len + DV_HEADER_SIZE + DV_CRC_SIZE, out + 1, out_cap - 2);
-    if (n == 0) return 0;
-    out[n + 1] = 0;
-    return n + 2;
-}
-"""
-
-
-def _c_enum_prefix(name: str) -> str:
-    out = ""
-    for i, ch in enumerate(name):
-        if ch.isupper() and i:
-            out += "_"
-        out += ch.upper()
-    return out
-
-
-def c_header() -> str:
-    """Text of ``include/dozervision_protocol.h``: packed structs, ids, schema bytes, helpers."""
-    enums: list[type[IntEnum] | type[IntFlag]] = [
-        Node, RigState, PoseStatus, StepStatus, ScanCommand, NackReason, ProfileValid
-    ]
-    rows = message_table()
-    h = [
-        "/* dozervision_protocol.h - PC1 <-> PC2 serial protocol (GENERATED, do not edit).",
-        " *",
-        " * Generated by dozervision.link.protocol.c_header(); regenerate with",
-        " *   python -c \"from dozervision.link.protocol import c_header; "
-        "print(c_header(), end='')\" \\",
-        " *     > include/dozervision_protocol.h",
-        " *",
-        " * Frame on the wire: 0x00 | COBS(msg_id u8 | seq u16 | payload | crc16) | 0x00.",
-        " * Little-endian, packed. crc16 = CRC-16/MCRF4XX over msg_id, seq and payload, then over",
-        " * the message's schema byte DV_<NAME>_SCHEMA (a peer with another layout fails the CRC).",
-        " * seq counts frames per message id (mod 2^16). Payload lengths are fixed per id.",
-        " * The structs are the payloads; they match the wire on little-endian CPUs only.",
-        " */",
-        "#ifndef DOZERVISION_PROTOCOL_H",
-        "#define DOZERVISION_PROTOCOL_H",
-        "",
-        "#include <stddef.h>",
-        "#include <stdint.h>",
-        "#include <string.h>",
-        "",
-        "#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__",
-        "#error \"dozervision_protocol.h: the packed structs assume a little-endian CPU\"",
-        "#endif",
-        "",
-        f"#define DV_PROTOCOL_VERSION {PROTOCOL_VERSION}",
-        f"#define DV_BAUD {BAUD}",
-        "#define DV_FRAME_DELIMITER 0x00",
-        f"#define DV_HEADER_SIZE {HEADER_SIZE} /* msg_id u8 + seq u16 */",
-        f"#define DV_CRC_SIZE {CRC_SIZE}",
-        "#define DV_CRC_INIT 0xFFFFu",
-        f"#define DV_MAX_BODY_SIZE {MAX_BODY_SIZE} /* longest msg_id..crc16 */",
-        f"#define DV_MAX_ENCODED_SIZE {MAX_ENCODED_SIZE} /* longest COBS body, no delimiters */",
-        f"#define DV_MAX_WIRE_SIZE {MAX_ENCODED_SIZE + 2} /* longest frame with delimiters */",
-        "",
-        "#define DV_OK 0",
-        "#define DV_ERR_COBS (-1)",
-        "#define DV_ERR_LENGTH (-2)",
-        "#define DV_ERR_UNKNOWN_ID (-3)",
-        "#define DV_ERR_CRC (-4)",
-        "",
-        "/* Message ids, payload sizes (bytes), wire sizes (bytes, worst case with delimiters),",
-        " * schema bytes. */",
-    ]
-    for r in rows:
-        n = r.name
-        h += [
-            f"#define DV_MSG_{n} 0x{r.msg_id:02X}u /* {r.direction} */",
-            f"#define DV_{n}_PAYLOAD_SIZE {r.payload_size}",
-            f"#define DV_{n}_WIRE_SIZE {r.frame_size}",
-            f"#define DV_{n}_SCHEMA 0x{r.schema:02X}u",
-        ]
-    h.append("")
-    for e in enums:
-        p = _c_enum_prefix(e.__name__)
-        h.append(f"/* {e.__name__}: {(e.__doc__ or '').splitlines()[0]} */")
-        for m in e:
-            h.append(f"#define DV_{p}_{m.name} {int(m.value)}")
-        h.append("")
-    h.append("#pragma pack(push, 1)")
-    for r in rows:
-        doc = (r.cls.__doc__ or "").splitlines()[0]
-        h += ["", f"/* {r.name} (0x{r.msg_id:02X}, {r.direction}): {doc} */", "typedef struct {"]
-        for f in r.fields:
-            unit = f" [{f.unit}]" if f.unit else ""
-            values = f" (DV_{_c_enum_prefix(f.enum)}_*)" if f.enum else ""
-            h.append(f"    {f.c_type} {f.name}; /* @{f.offset}{unit} {f.doc}{values} */")
-        h.append(f"}} dv_{r.name.lower()}_t;")
-    h += ["", "#pragma pack(pop)", ""]
-    for r in rows:
-        t = f"dv_{r.name.lower()}_t"
-        h.append(
-            f"_Static_assert(sizeof({t}) == DV_{r.name}_PAYLOAD_SIZE, \"{t} size\");"
-        )
-        for f in r.fields:
-            h.append(
-                f"_Static_assert(offsetof({t}, {f.name}) == {f.offset}, \"{t}.{f.name}\");"
-            )
-    h += [
-        "_Static_assert(sizeof(float) == 4, \"float must be IEEE-754 binary32\");",
-        "",
-        "/* Payload size of a message id (bytes), -1 if unknown. */",
-        "static inline int dv_payload_size(uint8_t msg_id)",
-        "{",
-        "    switch (msg_id) {",
-    ]
-    for r in rows:
-        h.append(f"    case DV_MSG_{r.name}: return DV_{r.name}_PAYLOAD_SIZE;")
-    h += ["    default: return -1;", "    }", "}", "",
-          "/* Schema byte of a message id, -1 if unknown. */",
-          "static inline int dv_schema_byte(uint8_t msg_id)", "{", "    switch (msg_id) {"]
-    for r in rows:
-        h.append(f"    case DV_MSG_{r.name}: return DV_{r.name}_SCHEMA;")
-    h += ["    default: return -1;", "    }", "}"]
-    h.append(_C_FUNCTIONS.rstrip("\n"))
-    h += ["", "#endif /* DOZERVISION_PROTOCOL_H */", ""]
-    return "\n".join(h)
 
 
 def _check_registry(messages: Mapping[int, type[Message]]) -> None:

@@ -44,28 +44,27 @@ Typical use by the tracker::
 from __future__ import annotations
 
 import collections
-import json
-import math
 import os
 import termios
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field, replace
-from enum import IntEnum, IntFlag
-from pathlib import Path
-from typing import IO, Any
+from dataclasses import asdict, dataclass, field, fields, replace
+from enum import IntEnum
+from typing import Any
 
 import serial
 
 from dozervision.config import SerialConfig
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
+from dozervision.link.frame_log import FrameLog, message_fields
 
 __all__ = [
     "DEFAULT_HEARTBEAT_HZ",
     "FrameLog",
     "Link",
+    "LinkCounters",
     "LinkError",
     "LinkStats",
     "PoseWrite",
@@ -151,80 +150,6 @@ def _strip_errno(text: str) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# JSON-lines log
-# --------------------------------------------------------------------------------------------
-
-
-def _json_value(v: Any) -> Any:
-    if isinstance(v, IntFlag):
-        return int(v)
-    if isinstance(v, IntEnum):
-        return v.name
-    if isinstance(v, float):
-        if math.isnan(v):
-            return None
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-    return v
-
-
-def message_fields(msg: p.Message) -> dict[str, Any]:
-    """The fields of ``msg`` as JSON values: enum names, flags as ints, NaN as null."""
-    return {name: _json_value(v) for name, v in zip(msg._NAMES, msg._GET(msg), strict=True)}
-
-
-class FrameLog:
-    """JSON-lines log of frames and events, one object per line, thread-safe.
-
-    Frame lines: ``{"t": unix s, "dir": "tx"|"rx", "msg": NAME, "seq": n, "fields": {...}}``,
-    optionally with ``"fault": "dropped"|"corrupted"`` (the emulator's injected faults).
-    Event lines: ``{"t": unix s, "dir": "event", "event": NAME, "detail": text}``.
-    """
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f: IO[str] | None = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
-        except OSError as exc:
-            raise UserError(f"cannot write log {path}: {exc.strerror or exc}") from None
-        self._lock = threading.Lock()
-        self._last_flush = time.monotonic()
-        self.lines = 0
-
-    def frame(self, direction: str, msg: p.Message, seq: int, fault: str | None = None) -> None:
-        """Log one frame sent (``"tx"``) or received (``"rx"``)."""
-        rec: dict[str, Any] = {"t": round(time.time(), 6), "dir": direction, "msg": msg.NAME,
-                               "seq": seq, "fields": message_fields(msg)}
-        if fault:
-            rec["fault"] = fault
-        self._write(rec)
-
-    def event(self, name: str, detail: str = "") -> None:
-        """Log an event (port opened/lost, link up/lost, ...)."""
-        self._write({"t": round(time.time(), 6), "dir": "event", "event": name,
-                     "detail": detail})
-
-    def _write(self, rec: dict[str, Any]) -> None:
-        line = json.dumps(rec, separators=(",", ":")) + "\n"
-        with self._lock:
-            if self._f is None:
-                return
-            self._f.write(line)
-            self.lines += 1
-            now = time.monotonic()
-            if now - self._last_flush > 1.0:
-                self._f.flush()
-                self._last_flush = now
-
-    def close(self) -> None:
-        with self._lock:
-            if self._f is not None:
-                self._f.close()
-                self._f = None
-
-
-# --------------------------------------------------------------------------------------------
 # Statistics
 # --------------------------------------------------------------------------------------------
 
@@ -249,6 +174,43 @@ class PoseWrite:
     def tx_time_s(self, baud: int = p.BAUD) -> float:
         """Transmission time of the batch at ``baud`` bit/s, 8N1, s."""
         return tx_time_s(self.batch_bytes, baud)
+
+
+@dataclass
+class LinkCounters:
+    """The cumulative counters of a :class:`Link`, mutated with the link's lock held.
+
+    Each has the name and meaning of the :class:`LinkStats` field it becomes (see there);
+    :meth:`snapshot` hands them over by name, so the order of the fields does not matter.
+    """
+
+    sent: collections.Counter[str] = field(default_factory=collections.Counter)
+    bytes_sent: int = 0
+    poses_published: int = 0
+    poses_superseded: int = 0
+    profiles_published: int = 0
+    profiles_superseded: int = 0
+    frames_unsent: int = 0
+    write_errors: int = 0
+    write_timeouts: int = 0
+    retransmits: int = 0
+    reconnects: int = 0
+    open_failures: int = 0
+    port_lost: int = 0
+    link_lost: int = 0
+    received: collections.Counter[str] = field(default_factory=collections.Counter)
+    rx_unexpected: int = 0
+    rx_bytes: int = 0
+    step_requests: int = 0
+    step_retries: int = 0
+    step_timeouts: int = 0
+    late_acks: int = 0
+    nacks: int = 0
+
+    def snapshot(self) -> dict[str, Any]:
+        """The counters by field name; the per-message counts as plain dicts (copies)."""
+        return {f.name: dict(v) if isinstance(v := getattr(self, f.name), dict) else v
+                for f in fields(self)}
 
 
 @dataclass(frozen=True)
@@ -361,6 +323,19 @@ class _Carry:
 
 
 @dataclass
+class _Batch:
+    """One write of the writer thread, and when it started and ended (time.monotonic() s)."""
+
+    ser: serial.SerialBase
+    reliable: list[_Out]  #: the reliable frames in it (requeued if the write fails)
+    frames: list[tuple[p.Message, int, bytes]]  #: every frame in it, in order
+    poses: list[tuple[int, float]]  #: (frame, arrival_s) of its POSEs
+    data: bytes
+    t0: float = 0.0
+    t1: float = 0.0
+
+
+@dataclass
 class _Waiter:
     request: p.StepReq
     seqs: set[int] = field(default_factory=set)
@@ -449,15 +424,7 @@ class Link:
         self._writes: collections.deque[PoseWrite] = collections.deque(maxlen=latency_history)
         self._writer: threading.Thread | None = None
         self._reader: threading.Thread | None = None
-        # counters
-        self._sent: collections.Counter[str] = collections.Counter()
-        self._received: collections.Counter[str] = collections.Counter()
-        self._bytes_sent = self._rx_bytes = 0
-        self._poses = self._poses_superseded = self._profiles = self._profiles_superseded = 0
-        self._unsent = self._write_errors = self._write_timeouts = self._retransmits = 0
-        self._reconnects = self._open_failures = self._port_lost = self._link_lost = 0
-        self._rx_unexpected = self._step_requests = self._step_retries = 0
-        self._step_timeouts = self._late_acks = self._nacks = 0
+        self._counters = LinkCounters()  # mutated with self._cv held
 
     @classmethod
     def from_config(cls, cfg: SerialConfig, port: str | None = None, **kwargs: Any) -> Link:
@@ -481,7 +448,8 @@ class Link:
                 if self._log is not None:
                     self._log.close()
                 raise
-            self._open_failures += 1
+            with self._cv:
+                self._counters.open_failures += 1
             self._event("open_failed", str(exc))
         else:
             self._event("port_open", self.port)
@@ -513,7 +481,7 @@ class Link:
             with self._cv:
                 left = len(self._reliable) + (self._pose is not None) + (
                     self._profile is not None) + (len(self._carry.frames) if self._carry else 0)
-                self._unsent += left
+                self._counters.frames_unsent += left
                 self._reliable.clear()
                 self._pose = self._profile = self._carry = None
                 self._cv.notify_all()
@@ -549,12 +517,11 @@ class Link:
         self._check(pose, p.Pose)
         arrival = time.monotonic() if arrival_s is None else arrival_s
         with self._cv:
-            self._poses += 1
+            self._counters.poses_published += 1
             ser = self._ser
             fd = getattr(ser, "fd", None) if isinstance(ser, serial.Serial) else None
             if (self.direct_write and isinstance(fd, int) and not self._busy
-                    and self._pose is None and not self._reliable and self._profile is None
-                    and self._carry is None and not self._closing
+                    and not self._has_data_locked() and not self._closing
                     and time.monotonic() >= self._line_free_at):
                 frames = [self._encode_locked(self._stamped(pose))]
                 if time.monotonic() >= self._next_hb:
@@ -563,7 +530,7 @@ class Link:
                 self._busy = True
             else:
                 if self._pose is not None:
-                    self._poses_superseded += 1
+                    self._counters.poses_superseded += 1
                 self._pose = _Slot(pose, arrival)
                 self._cv.notify()
                 return
@@ -574,9 +541,9 @@ class Link:
         self._check(profile, p.Profile)
         slot = _Slot(profile, time.monotonic() if arrival_s is None else arrival_s)
         with self._cv:
-            self._profiles += 1
+            self._counters.profiles_published += 1
             if self._profile is not None:
-                self._profiles_superseded += 1
+                self._counters.profiles_superseded += 1
             self._profile = slot
             self._cv.notify()
 
@@ -634,7 +601,7 @@ class Link:
             if not self._started or self._closing:
                 raise RuntimeError("the link is not running")
             self._waiters[key] = w
-            self._step_requests += 1
+            self._counters.step_requests += 1
             try:
                 attempt = 0
                 while True:
@@ -653,11 +620,11 @@ class Link:
                     if w.ack is not None:
                         return w.ack
                     if now >= t_end or self._closing:
-                        self._step_timeouts += 1
+                        self._counters.step_timeouts += 1
                         raise StepTimeout(
                             f"no STEP_DONE from PC1 for scan {scan_id} frame {frame_index} "
                             f"after {attempt} attempt(s) in {total:.2f} s")
-                    self._step_retries += 1
+                    self._counters.step_retries += 1
             finally:
                 del self._waiters[key]
 
@@ -669,8 +636,7 @@ class Link:
         """Wait until everything queued so far is written; False on timeout."""
         t_end = time.monotonic() + timeout_s
         with self._cv:
-            while self._reliable or self._pose is not None or self._profile is not None \
-                    or self._busy or self._carry is not None:
+            while self._busy or self._has_data_locked():
                 left = t_end - time.monotonic()
                 if left <= 0:
                     return False
@@ -718,14 +684,12 @@ class Link:
         with self._cv:
             age = None if self._pc1_t is None else time.monotonic() - self._pc1_t
             return LinkStats(
-                self.port, self.baud, self._ser is not None, self.link_up, dict(self._sent),
-                self._bytes_sent, self._poses, self._poses_superseded, self._profiles,
-                self._profiles_superseded, self._unsent, self._write_errors,
-                self._write_timeouts, self._retransmits, self._reconnects, self._open_failures,
-                self._port_lost, self._link_lost, dict(self._received), self._rx_unexpected,
-                self._rx_bytes, self._decoder.stats(), self._step_requests, self._step_retries,
-                self._step_timeouts, self._late_acks, self._nacks, self._pc1, age,
-                _percentile(lat, 50) if lat else None, _percentile(lat, 99) if lat else None,
+                port=self.port, baud=self.baud, port_open=self._ser is not None,
+                link_up=self.link_up, decoder=self._decoder.stats(), pc1=self._pc1,
+                pc1_heartbeat_age_s=age,
+                pose_latency_median_s=_percentile(lat, 50) if lat else None,
+                pose_latency_p99_s=_percentile(lat, 99) if lat else None,
+                **self._counters.snapshot(),
             )
 
     # ---- internals: both threads --------------------------------------------------------
@@ -761,7 +725,7 @@ class Link:
         """Mark ``ser`` as gone (called with self._cv held); the reader closes and reopens."""
         if self._ser is ser:
             self._ser = None
-            self._port_lost += 1
+            self._counters.port_lost += 1
             self._pc1 = None  # relearned from PC1's next heartbeat after the reconnect
             self._pc1_t = None
             self._event("port_lost", why)
@@ -776,95 +740,128 @@ class Link:
             if up:
                 self._event("link_up", "PC1 heartbeat received")
             else:
-                self._link_lost += 1
+                self._counters.link_lost += 1
                 self._event("link_lost", why or f"no PC1 heartbeat for {LINK_LOST_PERIODS} "
                                                 "periods")
 
     # ---- internals: writer --------------------------------------------------------------
 
     def _writer_loop(self) -> None:
+        """The writer thread: wait until a write is due, take everything queued, write it."""
+        while True:
+            with self._cv:
+                now = self._wait_for_work_locked()
+                if now is None:
+                    return
+                batch = self._take_batch_locked(now)
+            failure = self._write_batch(batch)
+            with self._cv:
+                self._busy = False
+                self._account_write_locked(batch, failure)
+                self._cv.notify_all()
+            if self._log is not None and failure is None:
+                for m, seq, _ in batch.frames:
+                    self._log.frame("tx", m, seq)
+
+    def _has_data_locked(self) -> bool:
+        """Something waits for the writer: reliable frames, a POSE, a PROFILE or a carry."""
+        return bool(self._reliable) or self._pose is not None or (
+            self._profile is not None) or self._carry is not None
+
+    def _wait_for_work_locked(self) -> float | None:
+        """Wait (``self._cv`` held) until a write is due; return the time, None when closing.
+
+        A write is due when the port is open, no direct write is in progress, the line is free
+        (``pace``) and either something is queued or PC2's heartbeat is a quarter period
+        overdue (until then it waits for a POSE to ride along with).
+        """
         cv = self._cv
         defer = self.heartbeat_period_s / 4
         while True:
-            with cv:
-                while True:
-                    now = time.monotonic()
-                    self._update_link_locked(now)
-                    has_data = bool(self._reliable) or self._pose is not None or (
-                        self._profile is not None) or self._carry is not None
-                    if self._closing and (not has_data or self._ser is None or self._stop.
-                                          is_set()):
-                        return
-                    if self._ser is None or self._busy:  # no port, or a direct write
-                        cv.wait(0.1 if self._ser is None else 0.01)
-                        continue
-                    hb_due = now >= self._next_hb
-                    if now < self._line_free_at:
-                        wake = self._line_free_at
-                    elif has_data or (hb_due and now >= self._next_hb + defer):
-                        break
-                    else:
-                        wake = self._next_hb + (defer if hb_due else 0.0)
-                    # wake at least once per peer period to notice a lost link
-                    wake = min(wake, now + self.peer_heartbeat_period_s)
-                    cv.wait(max(wake - now, 0.0))
-                ser = self._ser
-                carry, self._carry = self._carry, None
-                batch = list(self._reliable)
-                self._reliable.clear()
-                pose, self._pose = self._pose, None
-                profile, self._profile = self._profile, None
-                self._busy = True
-                frames: list[tuple[p.Message, int, bytes]] = [(o.msg, o.seq, o.data)
-                                                              for o in batch]
-                poses: list[tuple[int, float]] = []
-                if pose is not None:
-                    msg = self._stamped(pose.msg)  # type: ignore[arg-type]
-                    frames.append(self._encode_locked(msg))
-                    poses.append((msg.frame, pose.arrival_s))
-                if profile is not None:
-                    frames.append(self._encode_locked(profile.msg))
-                if time.monotonic() >= self._next_hb:
-                    frames.append(self._encode_locked(self._heartbeat()))
-                    self._advance_hb(now)
-                if carry is not None:
-                    poses = carry.poses + poses
-            data = b"".join(f[2] for f in frames)
-            if carry is not None:
-                data = carry.data + data
-                frames = carry.frames + frames
-            t0 = time.monotonic()
-            failure = None
-            with self._io_lock:
-                try:
-                    ser.write(data)
-                    ser.flush()
-                except serial.SerialTimeoutException:
-                    failure = "timeout"
-                except _PORT_ERRORS as exc:
-                    failure = f"{type(exc).__name__}: {exc}"
-                    _cancel_read(ser)  # wake the reader, which closes and reopens the port
-            t1 = time.monotonic()
-            with cv:
-                self._busy = False
-                if failure is None:
-                    self._written_locked(frames, len(data), t0, t1, poses, direct=False)
-                else:
-                    if failure == "timeout":
-                        self._write_timeouts += 1
-                    else:
-                        self._write_errors += 1
-                        self._lose_port(ser, failure)
-                    # the reliable frames go again, first, with their seq; the rest is lost
-                    for o in reversed(batch):
-                        o.tries += 1
-                        self._retransmits += 1
-                        self._reliable.appendleft(o)
-                    self._unsent += len(frames) - len(batch)
-                cv.notify_all()
-            if self._log is not None and failure is None:
-                for m, seq, _ in frames:
-                    self._log.frame("tx", m, seq)
+            now = time.monotonic()
+            self._update_link_locked(now)
+            has_data = self._has_data_locked()
+            if self._closing and (not has_data or self._ser is None or self._stop.is_set()):
+                return None
+            if self._ser is None or self._busy:  # no port, or a direct write
+                cv.wait(0.1 if self._ser is None else 0.01)
+                continue
+            hb_due = now >= self._next_hb
+            if now < self._line_free_at:
+                wake = self._line_free_at
+            elif has_data or (hb_due and now >= self._next_hb + defer):
+                return now
+            else:
+                wake = self._next_hb + (defer if hb_due else 0.0)
+            # wake at least once per peer period to notice a lost link
+            wake = min(wake, now + self.peer_heartbeat_period_s)
+            cv.wait(max(wake - now, 0.0))
+
+    def _take_batch_locked(self, now: float) -> _Batch:
+        """Empty the queue and the outboxes into one write (``self._cv`` held); marks busy.
+
+        Order: the unwritten rest of a direct write, the reliable frames, the POSE (its age
+        stamped now), the PROFILE, PC2's heartbeat if due.
+        """
+        assert self._ser is not None
+        carry, self._carry = self._carry, None
+        reliable = list(self._reliable)
+        self._reliable.clear()
+        pose, self._pose = self._pose, None
+        profile, self._profile = self._profile, None
+        self._busy = True
+        frames = [(o.msg, o.seq, o.data) for o in reliable]
+        poses: list[tuple[int, float]] = []
+        if pose is not None:
+            msg = self._stamped(pose.msg)  # type: ignore[arg-type]
+            frames.append(self._encode_locked(msg))
+            poses.append((msg.frame, pose.arrival_s))
+        if profile is not None:
+            frames.append(self._encode_locked(profile.msg))
+        if time.monotonic() >= self._next_hb:
+            frames.append(self._encode_locked(self._heartbeat()))
+            self._advance_hb(now)
+        data = b"".join(f[2] for f in frames)
+        if carry is not None:
+            data = carry.data + data
+            frames = carry.frames + frames
+            poses = carry.poses + poses
+        return _Batch(self._ser, reliable, frames, poses, data)
+
+    def _write_batch(self, batch: _Batch) -> str | None:
+        """Write and drain ``batch`` (sets its times); None, "timeout" or the port error."""
+        ser = batch.ser
+        batch.t0 = time.monotonic()
+        failure = None
+        with self._io_lock:
+            try:
+                ser.write(batch.data)
+                ser.flush()
+            except serial.SerialTimeoutException:
+                failure = "timeout"
+            except _PORT_ERRORS as exc:
+                failure = f"{type(exc).__name__}: {exc}"
+                _cancel_read(ser)  # wake the reader, which closes and reopens the port
+        batch.t1 = time.monotonic()
+        return failure
+
+    def _account_write_locked(self, batch: _Batch, failure: str | None) -> None:
+        """Count a finished write (``self._cv`` held); after a failure, requeue its reliable
+        frames first, with their seq (the rest is lost: counted unsent)."""
+        if failure is None:
+            self._written_locked(batch.frames, len(batch.data), batch.t0, batch.t1, batch.poses,
+                                 direct=False)
+            return
+        if failure == "timeout":
+            self._counters.write_timeouts += 1
+        else:
+            self._counters.write_errors += 1
+            self._lose_port(batch.ser, failure)
+        for o in reversed(batch.reliable):
+            o.tries += 1
+            self._counters.retransmits += 1
+            self._reliable.appendleft(o)
+        self._counters.frames_unsent += len(batch.frames) - len(batch.reliable)
 
     def _write_direct(self, ser: serial.SerialBase, fd: int,
                       frames: list[tuple[p.Message, int, bytes]], frame: int,
@@ -888,8 +885,8 @@ class Link:
         with self._cv:
             self._busy = False
             if failure is not None:
-                self._write_errors += 1
-                self._unsent += len(frames)
+                self._counters.write_errors += 1
+                self._counters.frames_unsent += len(frames)
                 self._lose_port(ser, failure)
             elif n < len(data):  # buffer full (or port closing): the writer sends the rest
                 self._carry = _Carry(data[n:], frames, [(frame, arrival_s)])
@@ -903,9 +900,9 @@ class Link:
     def _written_locked(self, frames: list[tuple[p.Message, int, bytes]], n_bytes: int,
                         t0: float, t1: float, poses: list[tuple[int, float]],
                         direct: bool) -> None:
-        self._bytes_sent += n_bytes
+        self._counters.bytes_sent += n_bytes
         for m, _, _ in frames:
-            self._sent[m.NAME] += 1
+            self._counters.sent[m.NAME] += 1
         if self.pace:
             self._line_free_at = t0 + tx_time_s(n_bytes, self.baud)
         for frame, arrival in poses:
@@ -948,7 +945,7 @@ class Link:
                     new = self._open()
                 except LinkError as exc:
                     with self._cv:
-                        self._open_failures += 1
+                        self._counters.open_failures += 1
                     self._event("open_failed", str(exc))
                     backoff = min(backoff * 2, hi)
                     continue
@@ -958,10 +955,10 @@ class Link:
                         _close_quietly(new)
                         break
                     self._ser = new
-                    self._reconnects += 1
+                    self._counters.reconnects += 1
                     self._line_free_at = 0.0
                     self._cv.notify_all()
-                self._event("port_open", f"{self.port} (reconnect {self._reconnects})")
+                self._event("port_open", f"{self.port} (reconnect {self._counters.reconnects})")
                 continue
             try:
                 n = ser.in_waiting
@@ -975,7 +972,8 @@ class Link:
                     _close_quietly(ser)
                 continue
             if data:
-                self._rx_bytes += len(data)
+                with self._cv:
+                    self._counters.rx_bytes += len(data)
                 self._handle(self._decoder.feed_frames(data))
         with self._io_lock, self._cv:
             if self._ser is not None:
@@ -988,7 +986,7 @@ class Link:
             if self._log is not None:
                 self._log.frame("rx", msg, fr.seq)
             with self._cv:
-                self._received[msg.NAME] += 1
+                self._counters.received[msg.NAME] += 1
                 if isinstance(msg, p.Heartbeat):
                     if msg.sender == p.Node.PC1:
                         self._pc1 = msg
@@ -996,22 +994,22 @@ class Link:
                         self._update_link_locked(self._pc1_t)
                         self._cv.notify_all()
                     else:
-                        self._rx_unexpected += 1
+                        self._counters.rx_unexpected += 1
                 elif isinstance(msg, p.StepDone):
                     w = self._waiters.get((msg.scan_id, msg.frame_index))
                     if w is not None and w.ack is None:
                         w.ack = msg
                         self._cv.notify_all()
                     else:
-                        self._late_acks += 1
+                        self._counters.late_acks += 1
                 elif isinstance(msg, p.Nack):
-                    self._nacks += 1
+                    self._counters.nacks += 1
                     for w in self._waiters.values():
                         if msg.refused_msg_id == p.StepReq.MSG_ID and msg.refused_seq in w.seqs:
                             w.nack = msg
                             self._cv.notify_all()
                 elif msg.DIRECTION == "PC2->PC1":
-                    self._rx_unexpected += 1
+                    self._counters.rx_unexpected += 1
             if self.on_message is not None:
                 self.on_message(msg, fr.seq)
 

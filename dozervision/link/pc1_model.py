@@ -1,0 +1,497 @@
+"""A model of PC1, the real-time control computer, as PC2 sees it over the serial link.
+
+Pure: no I/O and no clock of its own. Every method is given the time ``now`` (s, on any
+monotonic clock; :mod:`dozervision.link.pc1_emulator` passes ``time.monotonic()``) and returns
+what PC1 does in response, in order, as a list of
+
+* :class:`~dozervision.link.protocol.Frame`: a frame received and accepted (for a log);
+* :class:`Sent`: a frame PC1 sends, with its wire bytes and the fault injected into it, if any;
+* :class:`Note`: a line for the operator.
+
+The rules modelled:
+
+* HEARTBEATs (state, uptime, the receive counters, stepper position, last completed scan frame)
+  every ``1 / heartbeat_hz`` s while the port is open;
+* the stepper: a STEP_REQ is acknowledged with STEP_DONE OK ``move_time_s`` after it arrived
+  (plus ``ack_delay_s``); a repeat of the last completed (scan id, frame index) is re-acked
+  DUPLICATE without moving; a repeat of the step being executed is ignored (its STEP_DONE
+  follows); a request for another frame while moving gets NACK BUSY; within a scan, a frame
+  index other than the next one is answered OUT_OF_SEQ without moving (the first request of a
+  new scan id may have any index); with ``max_step``, a step farther than that from the current
+  position gets NACK OUT_OF_RANGE;
+* SCAN_CTRL starts, ends or aborts a scan and switches the laser;
+* PC2 counts as lost once its last HEARTBEAT is 3 of its periods old (``peer_heartbeat_hz``);
+* faults, from a ``random.Random(seed)``: drop or corrupt (one flipped bit, always detected) a
+  fraction of the frames received (``drop_rx``, ``corrupt_rx``) or sent (``drop_tx``,
+  ``corrupt_tx``).
+
+:meth:`Pc1Model.summary` gives the counters of a run as a JSON-friendly dict.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import random
+from dataclasses import dataclass
+from typing import Any
+
+from dozervision.link import protocol as p
+from dozervision.link.frame_log import message_fields
+
+__all__ = ["Note", "Output", "Pc1Model", "Pc1Options", "Sent", "flip_bit"]
+
+#: PC2 heartbeat periods without one after which PC2 counts as lost.
+PC2_LOST_PERIODS = 3
+#: Received POSEs make PC1 report TRACKING for this long after the last one, s.
+TRACKING_HOLD_S = 1.0
+#: A POSE's transit time (reception - capture_time_us) is plausible below this (the same
+#: monotonic clock on both sides: PC2 on this machine), us.
+MAX_TRANSIT_US = 10_000_000
+
+
+@dataclass(frozen=True)
+class Pc1Options:
+    """Settings of the PC1 model and its emulator; times in s, rates in Hz, fractions 0..1."""
+
+    baud: int = p.BAUD  #: line speed of the emulator's port, bit/s
+    heartbeat_hz: float = 5.0  #: rate of PC1's HEARTBEATs
+    peer_heartbeat_hz: float = 5.0  #: rate of PC2's HEARTBEATs (sets the PC2-lost time)
+    move_time_s: float = 0.02  #: stepper move time per STEP_REQ
+    ack_delay_s: float = 0.0  #: extra delay before each STEP_DONE
+    max_step: int | None = None  #: farthest STEP_REQ accepted from the position, usteps
+    drop_rx: float = 0.0  #: fraction of the received frames dropped
+    drop_tx: float = 0.0  #: fraction of the sent frames dropped
+    corrupt_rx: float = 0.0  #: fraction of the received frames corrupted (one bit)
+    corrupt_tx: float = 0.0  #: fraction of the sent frames corrupted (one bit)
+    close_after_s: float | None = None  #: emulator: close the port this long after the start
+    close_for_s: float | None = None  #: emulator: for this long
+    duration_s: float | None = None  #: emulator: stop after this long (None: when told)
+    seed: int = 1  #: seed of the fault injection
+    print_rate_hz: float = 5.0  #: most notes about received POSEs per second
+    quiet: bool = False  #: notes only for faults and the port (``Note.always``)
+
+
+@dataclass(frozen=True)
+class Sent:
+    """A frame PC1 sends: write ``data`` to the port unless ``fault == "dropped"``."""
+
+    msg: p.Message
+    seq: int
+    data: bytes  #: the wire frame (one bit flipped if ``fault == "corrupted"``)
+    fault: str | None = None  #: None, "dropped" or "corrupted"
+
+
+@dataclass(frozen=True)
+class Note:
+    """A line for the operator, ``t_s`` seconds after the model started."""
+
+    t_s: float
+    text: str
+    always: bool = False  #: shown even when quiet (faults, the port)
+
+
+Output = p.Frame | Sent | Note
+
+
+@dataclass(frozen=True)
+class _Move:
+    key: tuple[int, int]  # (scan_id, frame_index)
+    target: int  # usteps
+    done_at: float  # s
+
+
+def flip_bit(chunk: bytes, rng: random.Random) -> bytes:
+    """``chunk`` with one bit, chosen by ``rng``, flipped."""
+    i = rng.randrange(len(chunk))
+    b = bytearray(chunk)
+    b[i] ^= 1 << rng.randrange(8)
+    return bytes(b)
+
+
+class Pc1Model:
+    """PC1's state and counters (see the module docstring); ``t0_s``: its start time, s.
+
+    Call :meth:`receive` with every chunk of bytes from the port and :meth:`tick` at least by
+    :meth:`next_event_s`; write what they return. Tell it when the port closes and opens again
+    (:meth:`port_closed`, :meth:`port_reopened`: nothing is sent meanwhile) and whether each
+    write succeeded (:meth:`written`).
+    """
+
+    def __init__(self, opts: Pc1Options, t0_s: float) -> None:
+        self.opts = opts
+        self.t0 = t0_s
+        self.rng = random.Random(opts.seed)
+        self.enc = p.Encoder()
+        self.dec = p.Decoder(validate=True)
+        self.dec.feed(b"\x00")  # every chunk below is fed with its delimiter
+        self._rxbuf = b""
+        self._out: list[Output] = []
+        self.port_open = True
+        self._closed_t = 0.0
+        self._hb_period_s = 1.0 / opts.heartbeat_hz
+        self.next_hb = t0_s
+        # stepper and scan state
+        self.position = 0
+        self.last_done: tuple[int, int] | None = None
+        self.moving: _Move | None = None
+        self.acks: list[tuple[float, p.StepDone]] = []
+        self.scanning = False
+        self.scan_id: int | None = None
+        self.laser_on = False
+        # counters
+        self.rx_frames: collections.Counter[str] = collections.Counter()
+        self.tx_frames: collections.Counter[str] = collections.Counter()
+        self.tx_dropped: collections.Counter[str] = collections.Counter()
+        self.tx_corrupted: collections.Counter[str] = collections.Counter()
+        self.rx_bytes = self.rx_dropped = self.rx_corrupted = self.tx_blocked = 0
+        self.rx_unexpected = 0
+        self.steps: collections.Counter[str] = collections.Counter()
+        self.scans: collections.Counter[str] = collections.Counter()
+        self.nacks_received = 0
+        self.last_rx_t: float | None = None
+        self.longest_silence_s = 0.0
+        self.closed: list[dict[str, float]] = []
+        # poses
+        self.pose_first: int | None = None
+        self.pose_last: int | None = None
+        self.pose_backwards = self.pose_skipped = self.pose_max_jump = 0
+        self.pose_ages_us: list[int] = []
+        self.pose_transit_us: list[int] = []
+        self.last_pose_t = -math.inf
+        self._next_print = 0.0
+        self.profiles_known = 0
+        # PC2 link
+        self.pc2_hb: p.Heartbeat | None = None
+        self.pc2_t: float | None = None
+        self.pc2_up = False
+        self.pc2_link_lost = 0
+        self.pc2_heartbeats = 0
+
+    # ---- the interface ------------------------------------------------------------------
+
+    def tick(self, now: float) -> list[Output]:
+        """Finish a move that is done, send the acknowledgements and heartbeat due, check PC2."""
+        if self.moving is not None and now >= self.moving.done_at:
+            self._finish_move(now)
+        if self.acks:
+            due = [a for a in self.acks if a[0] <= now]
+            if due:
+                self.acks = [a for a in self.acks if a[0] > now]
+                for _, ack in due:
+                    self._send(ack)
+        if self.port_open and now >= self.next_hb:
+            self._send(self._heartbeat(now))
+            self.next_hb += self._hb_period_s
+            if self.next_hb < now:  # fell behind (port closed): restart the grid
+                self.next_hb = now + self._hb_period_s
+        self._check_pc2(now)
+        return self._take()
+
+    def next_event_s(self) -> float:
+        """The earliest time :meth:`tick` has something to do, s."""
+        times = [self.next_hb, *(a[0] for a in self.acks)]
+        if self.moving is not None:
+            times.append(self.moving.done_at)
+        return min(times)
+
+    def receive(self, data: bytes, now: float) -> list[Output]:
+        """Take bytes from the port (any chunking); inject the receive faults, act on the frames.
+
+        Faults are drawn per frame, i.e. per run of bytes between two 0x00 delimiters.
+        """
+        self.rx_bytes += len(data)
+        parts = (self._rxbuf + data).split(b"\x00")
+        self._rxbuf = parts.pop()
+        if len(self._rxbuf) > 4 * p.MAX_ENCODED_SIZE:  # no delimiter for long: let it go
+            parts.append(self._rxbuf)
+            self._rxbuf = b""
+        o, rng = self.opts, self.rng
+        frames: list[p.Frame] = []
+        for chunk in parts:
+            if not chunk:
+                continue
+            if o.drop_rx and rng.random() < o.drop_rx:
+                self.rx_dropped += 1
+                continue
+            if o.corrupt_rx and rng.random() < o.corrupt_rx:
+                chunk = flip_bit(chunk, rng)
+                self.rx_corrupted += 1
+            frames.extend(self.dec.feed_frames(chunk + b"\x00"))
+        for fr in frames:
+            self._on_frame(fr, now)
+        return self._take()
+
+    def port_closed(self, now: float) -> None:
+        """The port was closed at ``now``: nothing is sent until :meth:`port_reopened`."""
+        self.port_open = False
+        self._closed_t = now
+
+    def port_reopened(self, now: float) -> None:
+        """The port is open again (a partial frame received before is forgotten)."""
+        self.port_open = True
+        self._rxbuf = b""
+        self.closed.append({"at_s": round(self._closed_t - self.t0, 3),
+                            "for_s": round(now - self._closed_t, 3)})
+
+    def written(self, sent: Sent, ok: bool) -> None:
+        """Count a frame written to the port (``ok``) or refused by it (buffer full, gone)."""
+        if ok:
+            self.tx_frames[sent.msg.NAME] += 1
+        else:
+            self.tx_blocked += 1
+
+    # ---- receiving ----------------------------------------------------------------------
+
+    def _on_frame(self, fr: p.Frame, now: float) -> None:
+        msg = fr.msg
+        self.rx_frames[msg.NAME] += 1
+        if self.last_rx_t is not None:
+            self.longest_silence_s = max(self.longest_silence_s, now - self.last_rx_t)
+        self.last_rx_t = now
+        self._out.append(fr)
+        if isinstance(msg, p.Pose):
+            self._on_pose(msg, now)
+        elif isinstance(msg, p.Profile):
+            if msg.valid_mask:
+                self.profiles_known += 1
+        elif isinstance(msg, p.Heartbeat):
+            if msg.sender != p.Node.PC2:
+                self.rx_unexpected += 1
+                return
+            self.pc2_hb, self.pc2_t = msg, now
+            self.pc2_heartbeats += 1
+            self._check_pc2(now)
+        elif isinstance(msg, p.StepReq):
+            self._on_step(msg, fr.seq, now)
+        elif isinstance(msg, p.ScanCtrl):
+            self._on_scan_ctrl(msg, now)
+        elif isinstance(msg, p.Nack):
+            self.nacks_received += 1
+            self._say(now, f"NACK from PC2: {message_fields(msg)}")
+        else:
+            self.rx_unexpected += 1
+
+    def _on_pose(self, pose: p.Pose, now: float) -> None:
+        f = pose.frame
+        if self.pose_first is None:
+            self.pose_first = f
+        elif self.pose_last is not None:
+            if f <= self.pose_last:
+                self.pose_backwards += 1
+            else:
+                jump = f - self.pose_last
+                self.pose_skipped += jump - 1
+                self.pose_max_jump = max(self.pose_max_jump, jump)
+        self.pose_last = f
+        self.pose_ages_us.append(pose.age_us)
+        transit = int(now * 1e6) - pose.capture_time_us
+        if 0 <= transit < MAX_TRANSIT_US:  # same monotonic clock: PC2 on this machine (a pty)
+            self.pose_transit_us.append(transit)
+        self.last_pose_t = now
+        if not self.opts.quiet and now >= self._next_print:
+            self._next_print = now + 1.0 / self.opts.print_rate_hz
+            st = pose.status.name if isinstance(pose.status, p.PoseStatus) else pose.status
+            self._say(now, f"POSE frame {f} x_c {pose.x_c_mm:.1f} y_c {pose.y_c_mm:.1f} x_b "
+                           f"{pose.x_b_mm:.1f} y_b {pose.y_b_mm:.1f} mm heading "
+                           f"{pose.heading_deg:.2f} deg v_b {pose.v_b_mm_s:.1f} mm/s {st} "
+                           f"age {pose.age_us / 1000:.2f} ms")
+
+    def _on_step(self, req: p.StepReq, seq: int, now: float) -> None:
+        key = (req.scan_id, req.frame_index)
+        self.steps["requests"] += 1
+        o = self.opts
+        if self.moving is not None and self.moving.key == key:
+            self.steps["repeat_while_moving"] += 1
+            return
+        if key == self.last_done:
+            self.steps["duplicate"] += 1
+            self._ack(now, p.StepDone(req.scan_id, req.frame_index, p.StepStatus.DUPLICATE,
+                                      self.position))
+            self._say(now, f"STEP_REQ scan {key[0]} frame {key[1]} again: DUPLICATE, not moved")
+            return
+        if self.moving is not None:
+            self.steps["busy"] += 1
+            self._send(p.Nack(p.StepReq.MSG_ID, seq, p.NackReason.BUSY))
+            return
+        if (self.last_done is not None and req.scan_id == self.last_done[0]
+                and req.frame_index != self.last_done[1] + 1):
+            self.steps["out_of_seq"] += 1
+            self._ack(now, p.StepDone(req.scan_id, req.frame_index, p.StepStatus.OUT_OF_SEQ,
+                                      self.position))
+            self._say(now, f"STEP_REQ scan {key[0]} frame {key[1]}: OUT_OF_SEQ (last done "
+                           f"{self.last_done[1]}), not moved")
+            return
+        if o.max_step is not None and abs(req.target_position_usteps - self.position) > o.max_step:
+            self.steps["out_of_range"] += 1
+            self._send(p.Nack(p.StepReq.MSG_ID, seq, p.NackReason.OUT_OF_RANGE))
+            self._say(now, f"STEP_REQ scan {key[0]} frame {key[1]} to "
+                           f"{req.target_position_usteps}: farther than --max-step "
+                           f"{o.max_step}, refused")
+            return
+        self.moving = _Move(key, req.target_position_usteps, now + o.move_time_s)
+        if o.move_time_s == 0:
+            self._finish_move(now)
+
+    def _finish_move(self, now: float) -> None:
+        m = self.moving
+        assert m is not None
+        self.moving = None
+        self.position = m.target
+        self.last_done = m.key
+        self.steps["ok"] += 1
+        self._ack(now, p.StepDone(m.key[0], m.key[1], p.StepStatus.OK, self.position))
+        self._say(now, f"STEP_REQ scan {m.key[0]} frame {m.key[1]}: moved to {self.position} "
+                       "usteps")
+
+    def _ack(self, now: float, ack: p.StepDone) -> None:
+        if self.opts.ack_delay_s > 0:
+            self.acks.append((now + self.opts.ack_delay_s, ack))
+        else:
+            self._send(ack)
+
+    def _on_scan_ctrl(self, msg: p.ScanCtrl, now: float) -> None:
+        cmd = msg.command
+        if cmd == p.ScanCommand.START:
+            self.scanning, self.scan_id = True, msg.scan_id
+            self.scans["started"] += 1
+        elif cmd in (p.ScanCommand.END, p.ScanCommand.ABORT):
+            self.scanning = False
+            self.scans["ended" if cmd == p.ScanCommand.END else "aborted"] += 1
+        elif cmd == p.ScanCommand.LASER_ON:
+            self.laser_on = True
+        elif cmd == p.ScanCommand.LASER_OFF:
+            self.laser_on = False
+        name = cmd.name if isinstance(cmd, p.ScanCommand) else str(cmd)
+        self._say(now, f"SCAN_CTRL scan {msg.scan_id} {name}")
+
+    def _check_pc2(self, now: float) -> None:
+        up = self.pc2_t is not None and (
+            now - self.pc2_t < PC2_LOST_PERIODS / self.opts.peer_heartbeat_hz)
+        if up != self.pc2_up:
+            self.pc2_up = up
+            if up:
+                self._say(now, "link to PC2 up (heartbeat received)")
+            else:
+                self.pc2_link_lost += 1
+                self._say(now, "link to PC2 LOST (3 heartbeats missed)", always=True)
+
+    # ---- sending ------------------------------------------------------------------------
+
+    def _state(self, now: float) -> p.RigState:
+        if self.scanning:
+            return p.RigState.SCANNING
+        if now - self.last_pose_t < TRACKING_HOLD_S:
+            return p.RigState.TRACKING
+        return p.RigState.IDLE
+
+    def _heartbeat(self, now: float) -> p.Heartbeat:
+        return p.Heartbeat.from_stats(
+            self.dec.stats(), state=self._state(now), uptime_ms=int((now - self.t0) * 1000),
+            sender=p.Node.PC1, stepper_position_usteps=self.position,
+            last_scan_frame=self.last_done[1] if self.last_done is not None else -1,
+        )
+
+    def _send(self, msg: p.Message) -> None:
+        """Encode ``msg`` (nothing while the port is closed) and inject the send faults."""
+        if not self.port_open:
+            return
+        seq = self.enc.next_seq(type(msg))
+        data = self.enc.encode(msg)
+        o, rng = self.opts, self.rng
+        fault = None
+        if o.drop_tx and rng.random() < o.drop_tx:
+            self.tx_dropped[msg.NAME] += 1
+            fault = "dropped"
+        elif o.corrupt_tx and rng.random() < o.corrupt_tx:
+            data = data[:1] + flip_bit(data[1:-1], rng) + data[-1:]
+            self.tx_corrupted[msg.NAME] += 1
+            fault = "corrupted"
+        self._out.append(Sent(msg, seq, data, fault))
+
+    def _say(self, now: float, text: str, always: bool = False) -> None:
+        self._out.append(Note(now - self.t0, text, always))
+
+    def _take(self) -> list[Output]:
+        out, self._out = self._out, []
+        return out
+
+    # ---- summary ------------------------------------------------------------------------
+
+    def summary(self, now: float, port: str) -> dict[str, Any]:
+        """Counters of the run until ``now`` on ``port`` (its description) as a JSON-friendly
+        dict. ``pose.age_ms_*``: the POSEs' own ``age_us``; ``pose.transit_ms_*``: reception
+        time minus ``capture_time_us``, counted only when plausible (same clock), ms."""
+        return {
+            "port": port,
+            "duration_s": round(now - self.t0, 3),
+            "rx": self._rx_summary(),
+            "tx": {
+                "frames": dict(sorted(self.tx_frames.items())),
+                "injected_drops": dict(sorted(self.tx_dropped.items())),
+                "injected_corruptions": dict(sorted(self.tx_corrupted.items())),
+                "blocked": self.tx_blocked,
+            },
+            "pose": self._pose_summary(),
+            "profile": {"received": self.rx_frames.get("PROFILE", 0),
+                        "with_known_values": self.profiles_known},
+            "steps": {k: self.steps.get(k, 0) for k in
+                      ("requests", "ok", "duplicate", "out_of_seq", "busy", "out_of_range",
+                       "repeat_while_moving")},
+            "stepper_position_usteps": self.position,
+            "last_scan_frame": self.last_done[1] if self.last_done is not None else -1,
+            "scans": {k: self.scans.get(k, 0) for k in ("started", "ended", "aborted")},
+            "laser_on": self.laser_on,
+            "pc2": {
+                "heartbeats": self.pc2_heartbeats,
+                "link_lost": self.pc2_link_lost,
+                "last_heartbeat": message_fields(self.pc2_hb) if self.pc2_hb else None,
+            },
+            "nacks_received": self.nacks_received,
+            "port_closed": list(self.closed),
+        }
+
+    def _rx_summary(self) -> dict[str, Any]:
+        s = self.dec.stats()
+        return {
+            "bytes": self.rx_bytes,
+            "frames": dict(sorted(self.rx_frames.items())),
+            "frames_ok": s.frames_ok,
+            "crc_errors": s.crc_errors,
+            "length_errors": s.length_errors,
+            "unknown_ids": s.unknown_ids,
+            "cobs_errors": s.cobs_errors,
+            "invalid_fields": s.invalid_fields,
+            "frame_errors": s.frame_errors,
+            "seq_gaps": s.seq_gaps,
+            "seq_resets": s.seq_resets,
+            "bytes_discarded": s.bytes_discarded,
+            "unexpected": self.rx_unexpected,
+            "injected_drops": self.rx_dropped,
+            "injected_corruptions": self.rx_corrupted,
+            "longest_silence_s": round(self.longest_silence_s, 3),
+        }
+
+    def _pose_summary(self) -> dict[str, Any]:
+        ages = sorted(self.pose_ages_us)
+        transit = sorted(self.pose_transit_us)
+        return {
+            "received": self.rx_frames.get("POSE", 0),
+            "first_frame": self.pose_first,
+            "last_frame": self.pose_last,
+            "frames_skipped": self.pose_skipped,
+            "max_frame_jump": self.pose_max_jump,
+            "backwards": self.pose_backwards,
+            "age_ms_median": _percentile_ms(ages, 50),
+            "age_ms_p99": _percentile_ms(ages, 99),
+            "transit_ms_median": _percentile_ms(transit, 50),
+            "transit_ms_p99": _percentile_ms(transit, 99),
+            "transit_samples": len(transit),
+        }
+
+
+def _percentile_ms(sorted_us: list[int], q: float) -> float | None:
+    """Percentile ``q`` (0..100, nearest rank below) of sorted microseconds, in ms (3 places)."""
+    if not sorted_us:
+        return None
+    return round(sorted_us[min(len(sorted_us) - 1, int(q / 100 * len(sorted_us)))] / 1000, 3)

@@ -58,7 +58,7 @@ def per_image(scan: Path, step: int = 5) -> tuple[float, float, float]:
     import numpy as np
 
     from dozervision.camera.files import load_camera
-    from dozervision.laser.calibration import load_laser_geometry
+    from dozervision.laser.laser_files import load_laser_geometry
     from dozervision.laser.stripe import extract_stripe
     from dozervision.laser.triangulation import stripe_band, triangulate_points
 

@@ -28,7 +28,8 @@ that names the file and the key, e.g.
 
 The schema is the single declarative table :data:`SCHEMA` (section -> key -> :class:`Key`) plus
 the cross-field rules :data:`CROSS_CHECKS`; a new key is one row there plus one field in its
-section's dataclass (checked at import). :func:`describe_schema` lists the rows for the README.
+section's dataclass (checked at import). :func:`describe_schema` lists the rows, and
+:func:`rig_keys_markdown` renders them as the table of ``docs/rig-config.md``.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from dozervision.errors import UserError
+from dozervision.laser import ESTIMATOR_NAMES
 
 __all__ = [
     "CROSS_CHECKS",
@@ -70,6 +72,7 @@ __all__ = [
     "describe_schema",
     "load_rig",
     "parse_rig",
+    "rig_keys_markdown",
 ]
 
 #: The packaged default configuration (identical to the repository's ``calib/rig.toml``).
@@ -435,7 +438,7 @@ SCHEMA: dict[str, Section] = {
             "stripe_estimator", "str",
             "Sub-pixel stripe centre: 'centroid' (windowed, the default by measurement), "
             "'steger', 'gauss3' or 'mean' (the reference rig's).",
-            choices=("centroid", "steger", "gauss3", "mean"),
+            choices=ESTIMATOR_NAMES,
         ),
         "wavelength": Key("wavelength_mm", "length", "Laser wavelength.", **_POS),
         "start_angle": Key(
@@ -774,7 +777,7 @@ class SchemaRow(NamedTuple):
 def describe_schema() -> list[SchemaRow]:
     """Every key of :data:`SCHEMA` in order, with its canonical unit and the default file's value.
 
-    Meant for the README's configuration table (and for a test that it is up to date).
+    Meant for the manual's rig-key table, docs/rig-config.md (and for a test that it is up to date).
     """
     defaults = tomllib.loads(DEFAULT_RIG_PATH.read_text(encoding="utf-8"))
     rows: list[SchemaRow] = []
@@ -785,3 +788,47 @@ def describe_schema() -> list[SchemaRow]:
             shown = "" if raw is None else (raw if isinstance(raw, str) else _show(raw))
             rows.append(SchemaRow(name, key_name, unit, shown, key.doc))
     return rows
+
+
+def _type_text(key: Key) -> str:
+    """A key's type for the documentation: 'length (mm)', 'int (px)', 'str', ..."""
+    if key.kind in DIMENSIONS:
+        return f"{key.kind} ({DIMENSIONS[key.kind].canonical})"
+    return f"{key.kind} ({key.unit})" if key.unit else key.kind
+
+
+def _allowed_text(key: Key) -> str:
+    """A key's accepted values for the documentation: '> 0 mm', '`rows`, `columns`', ...
+
+    The rules are those :func:`_convert` applies (bounds in the canonical unit, the accepted
+    strings, a free string must not be blank).
+    """
+    unit = DIMENSIONS[key.kind].canonical if key.kind in DIMENSIONS else ""
+    bounds = ((">", key.gt), (">=", key.ge), ("<", key.lt), ("<=", key.le))
+    rule = " and ".join(f"{sym} {_fmt(b, unit)}" for sym, b in bounds if b is not None)
+    choices = ", ".join(f"`{c}`" for c in key.choices)
+    if rule and choices:
+        return f"{rule}, or {choices}"
+    if key.kind == "str" and not choices:
+        return "non-empty"
+    return rule or choices
+
+
+def rig_keys_markdown() -> str:
+    """The table of every rig key as Markdown, in :data:`SCHEMA` order.
+
+    Columns: section, key, type with its canonical unit, the accepted values (bounds in the
+    canonical unit, or the accepted strings), the packaged default as written in the file, and
+    the meaning. ``docs/rig-config.md`` carries this table (a test keeps the copy identical).
+    """
+    keys = [key for section in SCHEMA.values() for key in section.keys.values()]
+    lines = [
+        "| section | key | type (unit) | accepted | default | meaning |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row, key in zip(describe_schema(), keys, strict=True):
+        default = f"`{row.default}`" if row.default else ""
+        cells = (f"[{row.section}]", f"`{row.key}`", _type_text(key), _allowed_text(key),
+                 default, row.meaning)
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines) + "\n"

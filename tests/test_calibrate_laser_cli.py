@@ -2,6 +2,7 @@
 
 The exact model from a bare-floor scan must recover the true laser planes; the reference model
 from the four-beam scan must reach ~0.1 mm on the known heights; every failure is one line.
+The engine (:mod:`dozervision.laser.calibration_run`) is also run in this process.
 """
 
 from __future__ import annotations
@@ -15,7 +16,15 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.laser.calibration import load_laser_geometry
+from dozervision.errors import UserError
+from dozervision.laser.calibration import LevelStats
+from dozervision.laser.calibration_run import (
+    LaserCalibrationRequest,
+    calibrate_from_scans,
+    check_request,
+    mae_problems,
+)
+from dozervision.laser.laser_files import load_laser_geometry
 from dozervision.laser.plane import LaserGeometry
 from dozervision.laser.reference_model import load_reference_model
 
@@ -188,3 +197,43 @@ def test_floor_fit_checked_on_the_beams(floor_scan, beams_scan, tmp_path):
     doc = json.loads(out.read_text())
     assert doc["fit"]["fit_known"] is False and len(doc["fit"]["known"]) == 5
     assert doc["fit"]["start"] == json.loads((floor_scan / "truth" / "laser.json").read_text())
+
+
+def test_calibrate_from_scans_in_process(beams_scan, tmp_path):
+    """The engine yields the report lines as they come, then writes; a failed check raises
+    after the residual lines, and the file is not written."""
+    cam = beams_scan / "truth" / "scan_camera.yaml"
+    out = tmp_path / "sub" / "laser.yaml"
+    req = LaserCalibrationRequest(scans=(beams_scan,), known_heights_mm=(6.35, 12.7, 19.05, 25.4),
+                                  camera=cam, output=out)
+    lines = list(calibrate_from_scans(req))
+    assert lines[0] == f"camera {cam}" and lines[-1] == f"wrote {out}"
+    assert lines[1].startswith("exact model from 0 floor scan(s) and 1 known-height scan(s)")
+    assert sum(ln.startswith("fitted ") for ln in lines) == 5
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "dozervision-laser-exact" and doc["fit"]["fit_known"] is True
+    ang, dx = _plane_errors(load_laser_geometry(out), _truth(beams_scan), _microsteps(beams_scan))
+    assert ang < 0.01 and dx < 0.05, (ang, dx)
+    bad = dataclasses.replace(req, known_heights_mm=(6.35, 30.0), output=tmp_path / "bad.yaml")
+    seen = []
+    with pytest.raises(UserError, match="not written, the exact-model fit failed: no points "
+                                        "found at 30 mm"):
+        for line in calibrate_from_scans(bad):
+            seen.append(line)
+    assert any(ln.startswith("fitted    6.35 mm") for ln in seen)
+    assert not (tmp_path / "bad.yaml").exists()
+
+
+def test_request_checks_and_residual_checks(beams_scan):
+    req = LaserCalibrationRequest(scans=(beams_scan,))
+    check_request(req)
+    for change, text in ((dict(model="reference"), "--known-height"),
+                         (dict(floor_scans=(beams_scan,)), "without --known-height"),
+                         (dict(fit_known=False), "--floor")):
+        with pytest.raises(UserError, match=text):
+            check_request(dataclasses.replace(req, **change))
+    good = LevelStats.of(6.35, np.array([0.1, -0.1, 0.2]))
+    assert mae_problems(good, "6.35 mm", 0.5) == []
+    assert mae_problems(good, "6.35 mm", 0.1) == ["6.35 mm: mean abs residual 0.133 mm > 0.1 mm"]
+    assert mae_problems(LevelStats.of(30.0, np.array([])), "30 mm", 0.5) == [
+        "no points found at 30 mm"]

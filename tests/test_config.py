@@ -424,3 +424,50 @@ def test_schema_matches_the_dataclasses() -> None:
                 unit = config.DIMENSIONS[key.kind].canonical
                 suffix = {"mm/s": "_mm_per_s", "mm/px": "_mm_per_px"}.get(unit, "_" + unit)
                 assert key.field.endswith(suffix.lower()), key.field
+
+
+# ---------------------------------------------------------------------------- documentation
+
+
+def _rig_key_rows() -> dict[tuple[str, str], list[str]]:
+    lines = config.rig_keys_markdown().splitlines()
+    assert lines[0] == "| section | key | type (unit) | accepted | default | meaning |"
+    assert lines[1] == "|---|---|---|---|---|---|"
+    rows = [[cell.strip() for cell in line.strip().strip("|").split(" | ")] for line in lines[2:]]
+    assert all(len(row) == 6 for row in rows)
+    return {(row[0].strip("[]"), row[1].strip("`")): row for row in rows}
+
+
+def test_rig_keys_markdown_has_every_key_with_type_bounds_and_default() -> None:
+    rows = _rig_key_rows()
+    assert list(rows) == [(row.section, row.key) for row in describe_schema()]
+    assert rows["targets", "height"][2:5] == ["length (mm)", "> 0 mm", "`190 mm`"]
+    assert rows["tracking_camera", "threshold"][2:5] == [
+        "int", ">= 0 and <= 255, or `auto`", "`auto`"]
+    assert rows["laser", "start_angle"][2:4] == ["angle (deg)", "> -90 deg and < 90 deg"]
+    assert rows["laser", "wavelength"][4] == "`635 nm`"
+    assert rows["laser", "stripe_orientation"][3] == "`columns`, `rows`, `auto`"
+    assert rows["serial", "baud"][2:5] == ["int (bit/s)", ">= 1", "`115200`"]
+    assert rows["serial", "port"][3] == "non-empty"
+    assert rows["robot", "max_speed"][5] == "Largest robot speed."
+
+
+def _outside(op: str, bound: float, kind: str) -> str:
+    """TOML text of a value just outside the rule ``op bound`` for a key of ``kind``."""
+    step = 1.0 if kind == "int" else 0.5
+    value = {">=": bound - step, "<=": bound + step}.get(op, bound)  # '>' and '<': the bound
+    if kind in config.DIMENSIONS:
+        return f'"{value:g} {config.DIMENSIONS[kind].canonical}"'
+    return str(int(value)) if kind == "int" else repr(float(value))
+
+
+def test_rig_keys_markdown_bounds_are_the_ones_loading_enforces() -> None:
+    checked = 0
+    for (section, key_name), row in _rig_key_rows().items():
+        key = SCHEMA[section].keys[key_name]
+        for op, number in re.findall(r"(>=|<=|>|<) (-?\d+(?:\.\d+)?)", row[3]):
+            text = edited(section, key_name, _outside(op, float(number), key.kind))
+            with pytest.raises(UserError, match=re.escape(f"[{section}] {key_name}: must be")):
+                parse_rig(text, "rig.toml")
+            checked += 1
+    assert checked >= 40

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
+from dozervision.errors import UserError
+from dozervision.laser.height_diff import diff_height_maps
 from dozervision.laser.heightmap import GridSpec, HeightMap
 from dozervision.laser.heightmap_files import save_npz
 
@@ -48,7 +50,7 @@ def test_diff_prints_volumes_and_writes_the_picture(scans, tmp_path):
     assert "added   0.00 cm^3" in text
     assert "net     -150.00 cm^3" in text
     assert "compared 137500 cells known in both (91.7 % of the grid" in text
-    for name in ("diff.png", "diff_profile.png"):
+    for name in ("diff.png", "diff_mean_height.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[1] > 800, name
         assert f"wrote {out / name}" in text
@@ -121,3 +123,19 @@ def test_filled_cells_are_compared_unless_measured_only(scans, tmp_path):
     assert s["cells_compared"] == 137500 // 2 and s["removed_cm3"] == pytest.approx(75.0)
     text = run_cli("diff", str(tmp_path / "pre.npz"), post, "--no-picture").stdout
     assert "cells known in both" in text and "50 % of them filled in either map" in text
+
+
+def test_diff_height_maps_in_process(scans, tmp_path):
+    d = diff_height_maps(scans / "pre.npz", scans / "post.npz", picture_dir=tmp_path)
+    assert d.change.removed_cm3 == pytest.approx(150.0) and d.change.added_cm3 == 0.0
+    assert d.change.cells_compared == 137500 and not d.measured_only
+    assert d.pictures == (tmp_path / "diff.png", tmp_path / "diff_mean_height.png")
+    assert all(p.is_file() for p in d.pictures)
+    s = d.as_dict()
+    assert s["pictures"] == [str(p) for p in d.pictures] and s["pre_measured_fraction"] == 1.0
+    assert s["removed_cm3"] == d.change.removed_cm3 and s["pre"] == str(scans / "pre.npz")
+    quiet = diff_height_maps(scans / "post.npz", scans / "pre.npz", threshold_mm=6.0,
+                             pictures=False)
+    assert quiet.pictures == () and quiet.change.added_cm3 == 0.0  # 5 mm changes <= 6 mm
+    with pytest.raises(UserError, match="different grids"):
+        diff_height_maps(scans / "pre.npz", scans / "coarse.npz", pictures=False)

@@ -322,7 +322,7 @@ def test_bridges_do_not_start_from_filled_cells():
     assert np.isnan(out.height_mm[0, 9:]).all()
 
 
-# -- profiles and volumes --------------------------------------------------------------------
+# -- mean heights and volumes ----------------------------------------------------------------
 
 
 def test_mean_height_along_x_excludes_unknown_cells():
@@ -474,7 +474,7 @@ def test_png_is_written_with_unknown_cells_grey(tmp_path):
     assert n_grey > 5000  # the unmeasured quarter of the task space
     d = save_difference_png(hm, hm, tmp_path / "diff.png")
     assert cv2.imread(str(d)) is not None
-    p = plot_mean_height_along_x([hm, hm], tmp_path / "profile.png", labels=["a", "b"])
+    p = plot_mean_height_along_x([hm, hm], tmp_path / "mean_height.png", labels=["a", "b"])
     assert cv2.imread(str(p)) is not None
 
 

@@ -1,4 +1,4 @@
-"""The height-map pictures drawn with OpenCV: their layout, colours, scale bar and profile."""
+"""The height-map pictures drawn with OpenCV: layout, colours, scale bar, mean-height plot."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from dozervision.laser import cvplot
 from dozervision.laser.heightmap import HeightMap
 from dozervision.laser.heightmap_files import (
     _MAP_MARGINS,
-    PROFILE_SIZE_PX,
+    MEAN_HEIGHT_SIZE_PX,
     UNKNOWN_COLOUR,
     _map_size,
     _percentiles,
@@ -133,11 +133,11 @@ def test_difference_picture(tmp_path):
     assert np.all(area[:, -10:] == GREY)
 
 
-def test_profile_plot(tmp_path):
+def test_mean_height_plot(tmp_path):
     hm = ramp_map()
     img = cv2.imread(str(plot_mean_height_along_x([hm, hm], tmp_path / "p.png",
                                                   labels=["pre", "post"], title="t")))
-    assert img.shape[1::-1] == PROFILE_SIZE_PX
+    assert img.shape[1::-1] == MEAN_HEIGHT_SIZE_PX
     blue, orange = cvplot.LINE_COLOURS[:2]
 
     def near(im, c):  # pixels of a colour, anti-aliased edges included

@@ -3,6 +3,7 @@
 The four-beam scene at 40 stepper positions (true camera and laser geometry) is reprocessed and
 its height map compared with the true height field; damaged copies of a 10-frame part of it
 (symlinks to the cached images, with the damaged file replaced) exercise the bad-input rules.
+The engine (:mod:`dozervision.laser.scan_pipeline`) is also run in this process.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
+from dozervision.errors import UserError
+from dozervision.laser import scan_pipeline as sp
 from dozervision.laser.heightmap_files import load_npz
 from dozervision.laser.scandir import read_scan, write_manifest
 from dozervision.synth.scan import read_scan_truth, scan_set
@@ -51,7 +54,7 @@ def link_scan(src: Path, dst: Path, n_frames: int = 10, camera: str | None = Non
     for name in ["laser_off.png"] + [f.file for f in frames]:
         (dst / name).symlink_to(src / name)
     (dst / "truth").symlink_to(src / "truth")
-    write_manifest(dst, frames, scan_id=f"part-{n_frames}", start_time=scan.start_time,
+    write_manifest(dst, frames, scan_id=n_frames, start_time=scan.start_time,
                    camera=camera, rig=scan.rig, image_size=scan.image_size)
     return dst
 
@@ -76,7 +79,7 @@ def test_outputs_written_and_readable(done, beams):
     hm = load_npz(out / "heightmap.npz")
     assert hm.shape == (250, 600) and hm.cell_mm == 2.0
     assert hm.n_points == rep["points_gridded"] and abs(hm.coverage - rep["coverage"]) < 1e-12
-    for name in ("heightmap.png", "profile.png"):
+    for name in ("heightmap.png", "mean_height.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 500
     head = (out / "cloud.ply").read_bytes()[:400].decode("ascii", "replace")
@@ -204,29 +207,7 @@ def test_several_scans_in_one_run(beams, tmp_path):
                                   *truth_args(beams)), "distinct names")
 
 
-def test_estimator_names_are_the_stripe_modules():
-    from dozervision.commands.reprocess import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES
-    from dozervision.laser.stripe import DEFAULT_ESTIMATOR as STRIPE_DEFAULT
-    from dozervision.laser.stripe import ESTIMATORS
-
-    assert set(ESTIMATOR_NAMES) == set(ESTIMATORS) and DEFAULT_ESTIMATOR == STRIPE_DEFAULT
-
-
-def test_laser_files_read_as_laser_calibration_reads_them(beams, tmp_path):
-    from dozervision.commands.reprocess import EXACT_FORMAT, EXACT_VERSION, _load_laser
-    from dozervision.laser.calibration import (
-        CALIBRATION_FORMAT,
-        CALIBRATION_VERSION,
-        load_laser_geometry,
-    )
-
-    assert (EXACT_FORMAT, EXACT_VERSION) == (CALIBRATION_FORMAT, CALIBRATION_VERSION)
-    bare = beams / "truth" / "laser.json"
-    wrapped = tmp_path / "laser.yaml"
-    wrapped.write_text(json.dumps({"format": EXACT_FORMAT, "version": EXACT_VERSION,
-                                   "geometry": json.loads(bare.read_text())}))
-    for p in (bare, wrapped):
-        assert _load_laser(p).to_json() == load_laser_geometry(p).to_json()
+def test_a_malformed_reference_model_file_is_one_line(beams, tmp_path):
     other = tmp_path / "reference.yaml"
     other.write_text(json.dumps({"format": "dozervision-reference-model", "version": 1}))
     proc = run_cli("reprocess", str(beams), "-o", str(tmp_path / "out"), "--camera",
@@ -298,3 +279,58 @@ def test_workers_start_after_opencv_ran_threads_in_this_process(beams, tmp_path)
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "out" / "part" / "heightmap.npz").is_file()
+
+
+def _options(beams: Path, **kw) -> sp.ReprocessOptions:
+    return sp.ReprocessOptions(camera=beams / "truth" / "scan_camera.yaml",
+                               laser=beams / "truth" / "laser.json", **kw)
+
+
+def test_reprocess_scans_in_process(beams, tmp_path):
+    """The engine's events, report and files, run in this process (one job: no workers)."""
+    scan = link_scan(beams, tmp_path / "scan", n_frames=10)
+    (scan / "frame_0004.png").unlink()
+    options = _options(beams, output=tmp_path / "out", ply=False)
+    events = list(sp.reprocess_scans([scan], options))
+    kinds = [type(e).__name__ for e in events]
+    assert kinds[0] == "Notice" and events[0].warning and "frame_0004.png" in events[0].text
+    assert kinds[1:] == ["FramesQueued", "FramesDone", "ScanExtracted", "ScanDone"]
+    assert events[1].total == 9 and events[2].count == 9
+    done = events[-1]
+    out = tmp_path / "out" / "scan"
+    assert done.out == out and done.line.startswith(f"{scan}: 9 frames, ")
+    assert "[1 missing]" in done.line and f"-> {out}" in done.line
+    rep = json.loads((out / sp.REPORT_NAME).read_text())
+    assert rep == done.report and rep["scan_id"] == 10 and rep["frames_missing"] == [
+        "frame_0004.png"]
+    assert rep["points"] == sum(rep["points_per_frame"].values()) > 9 * 700
+    assert rep["outputs"] == ["heightmap.npz", "heightmap.png", "mean_height.png"]
+    assert rep["cloud_points"] is None and not (out / "cloud.ply").exists()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "heightmap.npz", "heightmap.png", "mean_height.png", "reprocess.json"]
+    assert load_npz(out / "heightmap.npz").n_points == rep["points_gridded"]
+    assert sp.up_to_date(out, scan / "manifest.json", rep["inputs"])
+    assert not sp.up_to_date(out, scan / "manifest.json", {**rep["inputs"], "estimator": "x"})
+    again = list(sp.reprocess_scans([scan], options))
+    assert len(again) == 1 and "up to date" in again[0].text and not again[0].warning
+    forced = list(sp.reprocess_scans([scan], dataclasses.replace(options, force=True)))
+    assert isinstance(forced[-1], sp.ScanDone)
+
+
+def test_reprocess_scans_refuses_bad_inputs_before_any_work(beams, tmp_path):
+    scan = link_scan(beams, tmp_path / "scan")
+    events = sp.reprocess_scans([scan], sp.ReprocessOptions(laser=beams / "truth" / "laser.json"))
+    with pytest.raises(UserError, match="the manifest names no camera file"):
+        next(events)
+    with pytest.raises(UserError, match="distinct names"):
+        list(sp.reprocess_scans([scan, scan], _options(beams, output=tmp_path / "out")))
+    assert not (tmp_path / "out").exists()
+
+
+def test_split_frames_covers_every_frame_in_order():
+    for n, jobs in ((1, 1), (7, 4), (10, 2), (40, 2), (275, 2), (275, 8), (1000, 3)):
+        chunks = sp.split_frames(n, jobs)
+        assert [i for c in chunks for i in c] == list(range(n))
+        assert all(len(c) <= sp.CHUNK_FRAMES for c in chunks) or n // sp.MIN_CHUNK_FRAMES < 2
+        assert len(chunks) == 1 or min(map(len, chunks)) >= sp.MIN_CHUNK_FRAMES
+    assert len(sp.split_frames(275, 2)) == 8 and sp.split_frames(0, 4) == []

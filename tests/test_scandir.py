@@ -20,6 +20,7 @@ from dozervision.laser.scandir import (
     new_scan_id,
     read_scan,
     rig_metadata,
+    scan_id_from_text,
     write_manifest,
 )
 
@@ -38,7 +39,7 @@ def make_scan(d: Path, n: int = 4, *, start: int = 100, laser_off: bool = True) 
     for i in range(n):
         cv2.imwrite(str(d / frame_name(i)), _img(20 + i))
         rows.append({"file": frame_name(i), "microstep": start + 2 * i, "t_s": 0.2 + 0.1 * i})
-    write_manifest(d, rows, scan_id="s1", start_time="2024-05-01T10:00:00+00:00",
+    write_manifest(d, rows, scan_id=7, start_time="2024-05-01T10:00:00+00:00",
                    camera="../calib/scan_camera.yaml", rig=rig_metadata(default_rig()),
                    image_size=SIZE, laser_off="laser_off.png" if laser_off else None)
     return d
@@ -54,7 +55,7 @@ def test_round_trip(tmp_path: Path) -> None:
     d = make_scan(tmp_path / "scan")
     scan = read_scan(d)
     assert isinstance(scan, Scan)
-    assert scan.scan_id == "s1" and scan.version == 1 and scan.complete
+    assert scan.scan_id == 7 and scan.version == 2 and scan.complete
     assert scan.start_time == "2024-05-01T10:00:00+00:00"
     assert [f.file for f in scan.frames] == [frame_name(i) for i in range(4)]
     np.testing.assert_array_equal(scan.microsteps, [100, 102, 104, 106])
@@ -78,17 +79,46 @@ def test_write_manifest_from_frames_and_defaults(tmp_path: Path) -> None:
     path = write_manifest(tmp_path, frames, start_time=start, complete=False, laser_off=None,
                           extra={"source": "test"})
     doc = json.loads(path.read_text())
-    assert doc["format"] == "dozervision-scan" and doc["version"] == 1
+    assert doc["format"] == "dozervision-scan" and doc["version"] == 2
     assert doc["complete"] is False and doc["laser_off"] is None and doc["camera"] is None
     assert doc["start_time"].startswith("2024-05-01T10:00:00")
     assert doc["frames"] == [{"file": "frame_0000.png", "microstep": 7, "t_s": 0.5}]
-    assert doc["source"] == "test" and doc["scan_id"]
+    assert doc["source"] == "test" and doc["scan_id"] == new_scan_id(start)
     with pytest.raises(ValueError, match="clash"):
         write_manifest(tmp_path, frames, extra={"frames": []})
     with pytest.raises(ValueError, match="aware"):
         write_manifest(tmp_path, frames, start_time=dt.datetime(2024, 5, 1))
-    assert len(new_scan_id()) > 16 and new_scan_id() != new_scan_id()
+    for bad in (70000, -1, "s1", True, 2.0):
+        with pytest.raises(ValueError, match="scan_id must be an integer in 0..65535"):
+            write_manifest(tmp_path, frames, scan_id=bad)
     assert not list(tmp_path.glob(".manifest-*"))  # no temporary files left behind
+
+
+def test_new_scan_id_is_the_start_second_modulo_65536() -> None:
+    start = dt.datetime(2024, 5, 1, 10, 0, tzinfo=dt.UTC)
+    assert new_scan_id(start) == int(start.timestamp()) % 65536 == 4768
+    assert new_scan_id(start + dt.timedelta(seconds=1.7)) == 4769
+    assert new_scan_id(start + dt.timedelta(seconds=65536)) == 4768  # wraps after 18.2 h
+    assert new_scan_id(start.astimezone(dt.timezone(dt.timedelta(hours=2)))) == 4768
+    assert 0 <= new_scan_id() <= 65535
+    with pytest.raises(ValueError, match="aware"):
+        new_scan_id(dt.datetime(2024, 5, 1))
+
+
+def test_version_1_manifests_with_a_string_id_are_read(tmp_path: Path) -> None:
+    d = make_scan(tmp_path / "scan")
+    _edit(d, lambda m: m.update(version=1, scan_id="20240501T101500Z-3f2a"))
+    scan = read_scan(d)
+    assert scan.version == 1 and scan.scan_id == scan_id_from_text("20240501T101500Z-3f2a")
+    assert scan.manifest["scan_id"] == "20240501T101500Z-3f2a" and len(scan.frames) == 4
+    assert 0 <= scan.scan_id <= 65535 and scan.scan_id != scan_id_from_text("synth-pile")
+    _edit(d, lambda m: m.update(scan_id="1234"))
+    assert read_scan(d).scan_id == 1234 == scan_id_from_text("1234")
+    assert scan_id_from_text("70000") == scan_id_from_text("70000") != 70000
+    _edit(d, lambda m: m.update(scan_id=7))
+    with pytest.raises(UserError) as exc:
+        read_scan(d)
+    _one_line(exc, "manifest.json", "'scan_id' must be a non-empty string (format version 1)")
 
 
 def test_missing_and_extra_frames_are_listed_not_fatal(tmp_path: Path) -> None:
@@ -146,7 +176,10 @@ def test_malformed_json(tmp_path: Path) -> None:
         (lambda m: m["frames"][0].update(t_s=None), ("frames[0]", "t_s", "finite number")),
         (lambda m: m["frames"][0].update(file="../x.png"), ("frames[0]", "plain file name")),
         (lambda m: m["frames"][1].update(file="frame_0000.png"), ("listed twice",)),
-        (lambda m: m.update(version=2), ("version 2 is newer",)),
+        (lambda m: m.update(version=3), ("version 3 is newer",)),
+        (lambda m: m.update(scan_id="s1"), ("'scan_id' must be an integer in 0..65535",)),
+        (lambda m: m.update(scan_id=65536), ("scan_id", "65536", "the id PC1 sees")),
+        (lambda m: m.update(scan_id=True), ("'scan_id' must be an integer", "got True")),
         (lambda m: m.update(version="1"), ("'version' must be a positive integer",)),
         (lambda m: m.update(complete="yes"), ("'complete' must be true or false",)),
         (lambda m: m.update(start_time="yesterday"), ("ISO 8601",)),

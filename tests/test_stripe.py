@@ -1,6 +1,6 @@
 """Stripe extraction against an exact stripe model with a known sub-pixel centre.
 
-The model (:func:`render`): a Gaussian beam profile integrated over each pixel's area (exact
+The model (:func:`render`): a beam of Gaussian section integrated over each pixel's area (exact
 along the search axis with the normal CDF, 4 sub-samples across it) along a sloped, gently
 curved line; then optical blur, speckle (multiplicative noise correlated over about 1.5 px),
 ambient light with texture, independent additive sensor noise in the laser-on and laser-off
@@ -22,13 +22,12 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
+from dozervision.laser.estimators import BeamSections, _gauss3_raw
 from dozervision.laser.stripe import (
     DEFAULT_ESTIMATOR,
     ESTIMATORS,
-    Profiles,
     ReferenceLine,
     Stripe,
-    _gauss3_raw,
     band_from_line,
     beam_sigma_from_width,
     estimate_background,
@@ -71,7 +70,7 @@ def truth_of(scene: Scene, sub: int = 4) -> np.ndarray:
 
 
 def _beam(scene: Scene, centre: np.ndarray, level: float, sub: int = 4) -> np.ndarray:
-    """Beam light per pixel (H, W): the Gaussian profile integrated over each pixel area."""
+    """Beam light per pixel (H, W): the Gaussian beam section integrated over each pixel area."""
     v = np.arange(scene.height, dtype=np.float64)[:, None, None]
     c = centre[None, :, :]
     s = scene.sigma
@@ -373,7 +372,7 @@ def test_estimators_share_one_interface():
         assert s.estimator == name and np.all(s.valid)
         assert callable(fn)
     assert {"mean", "centroid", "gauss3", "steger"} <= set(ESTIMATORS)
-    assert Profiles.__doc__
+    assert BeamSections.__doc__
 
 
 # --------------------------------------------------------------------------------------------
@@ -506,7 +505,7 @@ def test_stone_pile_stripe_error():
 
     Measured (clean lines, default centroid): 0.110 px RMS; without speckle and sensor noise
     0.075 px, against 0.025 px on the bare floor: a stone's curvature across the thin beam
-    makes its image profile lopsided. The issue's 0.1 px is met on the floor and beams scans
+    makes its beam section lopsided. The issue's 0.1 px is met on the floor and beams scans
     (test_against_synthetic_scan_truth), not here; this guards the figure we have.
     """
     e = scan_errors("pile")

@@ -26,10 +26,9 @@ from dozervision.laser.calibration import (
     axis_angles_deg,
     calibrate_laser,
     geometry_from_params,
-    load_laser_geometry,
     params_from_geometry,
-    save_laser_calibration,
 )
+from dozervision.laser.laser_files import load_laser_geometry, save_laser_calibration
 from dozervision.laser.plane import LaserGeometry
 from dozervision.laser.stripe import Stripe
 from dozervision.laser.triangulation import (

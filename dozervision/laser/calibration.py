@@ -38,21 +38,19 @@ SPEC.md, mm; angles in deg.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
+from dozervision.laser.estimators import DEFAULT_ESTIMATOR
+from dozervision.laser.laser_files import EXACT_FORMAT, EXACT_VERSION
 from dozervision.laser.plane import LaserGeometry
 from dozervision.laser.scandir import Scan
-from dozervision.laser.stripe import DEFAULT_ESTIMATOR
 from dozervision.laser.triangulation import ScanStripes, extract_scan
 
 __all__ = [
@@ -63,13 +61,8 @@ __all__ = [
     "axis_angles_deg",
     "calibrate_laser",
     "geometry_from_params",
-    "load_laser_geometry",
     "params_from_geometry",
-    "save_laser_calibration",
 ]
-
-CALIBRATION_FORMAT = "dozervision-laser-exact"
-CALIBRATION_VERSION = 1
 
 PARAM_NAMES = ("axis_x_mm", "axis_z_mm", "yaw_deg", "tilt_deg", "angle0_deg",
                "deg_per_microstep")
@@ -217,8 +210,8 @@ class LaserCalibration:
                     for k, v in asdict(s).items()}
 
         return {
-            "format": CALIBRATION_FORMAT,
-            "version": CALIBRATION_VERSION,
+            "format": EXACT_FORMAT,
+            "version": EXACT_VERSION,
             "model": "exact",
             "geometry": self.geometry.to_json(),
             "fit": {
@@ -298,17 +291,133 @@ def _known_fit(stripes: ScanStripes, camera: CameraModel, laser: LaserGeometry,
 # The fit
 
 
-def _rays(stripes: ScanStripes, camera: CameraModel, step: int) -> tuple[np.ndarray, ...]:
-    """Camera rays and microsteps of every ``step``-th point of a scan's stripes."""
+@dataclass(frozen=True, eq=False)
+class _Rays:
+    """Camera rays of stripe points (origin (3,) or (N, 3) mm, directions (N, 3)), the
+    microstep of each, and the known height each should meet its plane at (None: the floor,
+    residual Z itself)."""
+
+    origin: np.ndarray
+    dirs: np.ndarray
+    microsteps: np.ndarray
+    height_mm: np.ndarray | None = None
+
+    def residual_mm(self, g: LaserGeometry) -> np.ndarray:
+        """Z (mm) where each ray meets its plane under ``g``, minus its known height."""
+        z = g.ray_plane(self.origin, self.dirs, self.microsteps)[:, 2]
+        return z if self.height_mm is None else z - self.height_mm
+
+
+def _rays(stripes: ScanStripes, camera: CameraModel, step: int) -> _Rays:
+    """Camera rays and microsteps of every ``step``-th unambiguous point of a scan's stripes."""
     sel = np.arange(0, len(stripes.uv), step)
     sel = sel[~stripes.ambiguous[sel]]
     origin, dirs = camera.pixel_to_ray(stripes.uv[sel])
-    return origin, dirs, stripes.point_microsteps[sel].astype(np.float64)
+    return _Rays(origin, dirs, stripes.point_microsteps[sel].astype(np.float64))
 
 
-def _plane_z(g: LaserGeometry, origin: np.ndarray, dirs: np.ndarray, ms: np.ndarray
-             ) -> np.ndarray:
-    return g.ray_plane(origin, dirs, ms)[:, 2]
+def _level_rays(fit: KnownHeightFit, camera: CameraModel, step: int) -> _Rays:
+    """Rays of every ``step``-th point assigned to a known height, with that height."""
+    sel = np.flatnonzero(fit.level >= 0)[::step]
+    origin, dirs = camera.pixel_to_ray(fit.stripes.uv[sel])
+    return _Rays(origin, dirs, fit.stripes.point_microsteps[sel].astype(np.float64),
+                 np.asarray(fit.heights_mm)[fit.level[sel]])
+
+
+def _residuals(g: LaserGeometry, rays: Sequence[_Rays]) -> np.ndarray:
+    if not rays:
+        return np.empty(0)
+    return np.concatenate([r.residual_mm(g) for r in rays])
+
+
+@dataclass(frozen=True, eq=False)
+class _Parameters:
+    """What a fit varies: the :data:`PARAM_NAMES` of the start geometry, the ``free`` ones
+    (bool per name) as the vector ``q``, with the axis point kept at world Y ``y0_mm``."""
+
+    start: np.ndarray
+    free: np.ndarray
+    y0_mm: float
+
+    @classmethod
+    def of(cls, start: LaserGeometry, fit_deg_per_microstep: bool) -> _Parameters:
+        free = np.array([True] * 5 + [bool(fit_deg_per_microstep)])
+        return cls(params_from_geometry(start), free, start.axis_point_mm[1])
+
+    @property
+    def fitted(self) -> tuple[str, ...]:
+        return tuple(n for n, f in zip(PARAM_NAMES, self.free, strict=True) if f)
+
+    @property
+    def q0(self) -> np.ndarray:
+        return self.start[self.free].copy()
+
+    def geometry(self, q: np.ndarray) -> LaserGeometry:
+        p = self.start.copy()
+        p[self.free] = q
+        return geometry_from_params(p, self.y0_mm)
+
+    def solve(self, q0: np.ndarray, rays: Sequence[_Rays], loss: str, f_scale: float
+              ) -> tuple[np.ndarray, object]:
+        """Least squares of the rays' residuals from ``q0``: (the solution, scipy's result)."""
+        from scipy.optimize import least_squares  # about 0.5 s: only when fitting
+
+        # scales: mm for positions, deg for angles; deg_per_microstep varies by parts per million
+        x_scale = np.array([10.0, 10.0, 0.1, 0.1, 0.1, 1e-5])[self.free]
+
+        def wrapped(q: np.ndarray) -> np.ndarray:
+            r = _residuals(self.geometry(q), rays)
+            return np.where(np.isfinite(r), r, 100.0)  # a ray missing its plane: a big residual
+
+        sol = least_squares(wrapped, q0, x_scale=x_scale, loss=loss, f_scale=f_scale,
+                            method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
+        return sol.x, sol
+
+
+def _levels(floor_scans: Sequence, known_scans: Sequence, known_heights_mm: Sequence[float],
+            fit_known: bool) -> tuple[float, ...]:
+    """The known heights with the floor first (0 mm), after checking there is something to
+    fit."""
+    heights = (0.0,) + tuple(float(h) for h in known_heights_mm if float(h) != 0.0)
+    if known_scans and len(heights) < 2:
+        raise UserError("scans of objects of known height need --known-height values")
+    if not floor_scans and not (known_scans and fit_known):
+        raise UserError("laser calibration needs a scan of the bare floor or scans of objects "
+                        "of known height to fit")
+    return heights
+
+
+def _floor_stripes(floor_scans: Sequence, camera: CameraModel, start: LaserGeometry,
+                   estimator: str, extract_kw: dict) -> tuple[ScanStripes, ...]:
+    """The floor scans' stripes over whole image lines (the start may be too far off for a
+    band); a scan without any is a UserError."""
+    floor = tuple(extract_scan(s, camera, start, estimator=estimator, band="full", **extract_kw)
+                  for s in floor_scans)
+    for s, st in zip(floor_scans, floor, strict=True):
+        if len(st.uv) == 0:
+            raise UserError(f"{getattr(s, 'directory', s)}: no laser stripe found in any frame")
+    return floor
+
+
+def _fit_known_heights(
+    params: _Parameters, q: np.ndarray, floor_rays: list[_Rays],
+    known_st: tuple[ScanStripes, ...], camera: CameraModel, heights: tuple[float, ...], *,
+    point_step: int, loss_scale_mm: float, assign_kw: dict,
+) -> tuple[np.ndarray, object]:
+    """The known-height scans join the fit: assign their points with the current geometry,
+    fit with the floor rays, reassign (twice; three times without a floor fit, which a
+    Cauchy-loss fit of the known scans' floor, most of their points, replaces)."""
+    sol = None
+    if not floor_rays:
+        # the objects all but ignored (Cauchy), so that the heights can then be assigned
+        boot = [_rays(st, camera, point_step) for st in known_st]
+        q, sol = params.solve(q, boot, loss="cauchy", f_scale=1.0)
+    for _ in range(2 if floor_rays else 3):
+        g = params.geometry(q)
+        fits = [_known_fit(st, camera, g, heights, **assign_kw) for st in known_st]
+        krays = [_level_rays(f, camera, max(1, point_step // 2)) for f in fits]
+        q, sol = params.solve(q, floor_rays + krays, loss="soft_l1", f_scale=loss_scale_mm)
+    return q, sol
 
 
 def calibrate_laser(
@@ -350,132 +459,31 @@ def calibrate_laser(
     Residuals in the result are for every point (not only the ``point_step`` subset).
     """
     start = start or LaserGeometry.from_rig()
-    heights = (0.0,) + tuple(float(h) for h in known_heights_mm if float(h) != 0.0)
-    if known_scans and len(heights) < 2:
-        raise UserError("scans of objects of known height need --known-height values")
-    if not floor_scans and not (known_scans and fit_known):
-        raise UserError("laser calibration needs a scan of the bare floor or scans of objects "
-                        "of known height to fit")
-    y0 = start.axis_point_mm[1]
-    p_all = params_from_geometry(start)
-    free = np.array([True] * 5 + [bool(fit_deg_per_microstep)])
-    fitted = tuple(n for n, f in zip(PARAM_NAMES, free, strict=True) if f)
-    # scales: mm for positions, deg for angles; deg_per_microstep varies by parts per million
-    x_scale = np.array([10.0, 10.0, 0.1, 0.1, 0.1, 1e-5])[free]
-
-    def geom(q: np.ndarray) -> LaserGeometry:
-        p = p_all.copy()
-        p[free] = q
-        return geometry_from_params(p, y0)
-
-    floor = tuple(extract_scan(s, camera, start, estimator=estimator, band="full", **extract_kw)
-                  for s in floor_scans)
-    for s, st in zip(floor_scans, floor, strict=True):
-        if len(st.uv) == 0:
-            raise UserError(f"{getattr(s, 'directory', s)}: no laser stripe found in any frame")
+    heights = _levels(floor_scans, known_scans, known_heights_mm, fit_known)
+    params = _Parameters.of(start, fit_deg_per_microstep)
+    floor = _floor_stripes(floor_scans, camera, start, estimator, extract_kw)
     rays = [_rays(st, camera, point_step) for st in floor]
-
-    def floor_res(g: LaserGeometry) -> np.ndarray:
-        if not rays:
-            return np.empty(0)
-        return np.concatenate([_plane_z(g, *r) for r in rays])
-
-    def solve(q0: np.ndarray, fun, loss: str = "soft_l1", f_scale: float = loss_scale_mm
-              ) -> tuple[np.ndarray, object]:
-        def wrapped(q: np.ndarray) -> np.ndarray:
-            r = fun(geom(q))
-            return np.where(np.isfinite(r), r, 100.0)  # a ray missing its plane: a big residual
-
-        sol = least_squares(wrapped, q0, x_scale=x_scale, loss=loss, f_scale=f_scale,
-                            method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
-        return sol.x, sol
-
-    q = p_all[free].copy()
-    sol = None
+    q, sol = params.q0, None
     if rays:
-        q, sol = solve(q, floor_res)
-    g = geom(q)
-
+        q, sol = params.solve(q, rays, loss="soft_l1", f_scale=loss_scale_mm)
     # a band from the floor-fitted geometry; whole lines if there was no floor fit
-    known_band = None if rays else "full"
     known_st = tuple(
-        extract_scan(s, camera, g, estimator=estimator, band=known_band, h_max_mm=max(heights),
+        extract_scan(s, camera, params.geometry(q), estimator=estimator,
+                     band=None if rays else "full", h_max_mm=max(heights),
                      margin_px=known_band_margin_px, **extract_kw)
         for s in known_scans)
     assign_kw = {"assign_tol_mm": assign_tol_mm, "flat_tol_mm": flat_tol_mm}
-    if known_st and fit_known and not rays:
-        # no floor scan: first fit the known scans' floor, most of their points, with a loss
-        # that all but ignores the objects (Cauchy), so that the heights can then be assigned
-        boot = [_rays(st, camera, point_step) for st in known_st]
-
-        def boot_res(gg: LaserGeometry) -> np.ndarray:
-            return np.concatenate([_plane_z(gg, *r) for r in boot])
-
-        q, sol = solve(q, boot_res, loss="cauchy", f_scale=1.0)
-        g = geom(q)
     if known_st and fit_known:
-        for _ in range(2 if rays else 3):  # assign with the current geometry, fit, reassign
-            fits = [_known_fit(st, camera, g, heights, **assign_kw) for st in known_st]
-            krays, klev = [], []
-            for f in fits:
-                sel = np.flatnonzero(f.level >= 0)[::max(1, point_step // 2)]
-                o, d = camera.pixel_to_ray(f.stripes.uv[sel])
-                krays.append((o, d, f.stripes.point_microsteps[sel].astype(np.float64)))
-                klev.append(np.asarray(heights)[f.level[sel]])
-
-            def all_res(gg: LaserGeometry, krays=krays, klev=klev) -> np.ndarray:
-                parts = [floor_res(gg)]
-                parts += [_plane_z(gg, *r) - lv for r, lv in zip(krays, klev, strict=True)]
-                return np.concatenate(parts)
-
-            q, sol = solve(q, all_res)
-            g = geom(q)
+        q, sol = _fit_known_heights(params, q, rays, known_st, camera, heights,
+                                    point_step=point_step, loss_scale_mm=loss_scale_mm,
+                                    assign_kw=assign_kw)
+    g = params.geometry(q)
     known = tuple(_known_fit(st, camera, g, heights, **assign_kw) for st in known_st)
     floor_full = (np.concatenate([st.triangulate(camera, g)[:, 2] for st in floor])
                   if floor else np.empty(0))
     return LaserCalibration(
-        geometry=g, start=start, floor_residual_mm=floor_full, known=known, fitted=fitted,
-        fit_known=bool(known_st) and fit_known,
+        geometry=g, start=start, floor_residual_mm=floor_full, known=known,
+        fitted=params.fitted, fit_known=bool(known_st) and fit_known,
         success=bool(sol.success) if sol is not None else True,
         message=str(sol.message) if sol is not None else "no fit", floor_stripes=floor,
     )
-
-
-# --------------------------------------------------------------------------------------------
-# Files
-
-
-def save_laser_calibration(cal: LaserCalibration, path: str | os.PathLike) -> Path:
-    """Write ``cal`` (:meth:`LaserCalibration.to_json`) as JSON, which is also YAML; returns
-    the path."""
-    p = Path(path)
-    p.write_text(json.dumps(cal.to_json(), indent=1) + "\n")
-    return p
-
-
-def load_laser_geometry(path: str | os.PathLike) -> LaserGeometry:
-    """The laser geometry of a file from :func:`save_laser_calibration`, or a bare
-    :meth:`LaserGeometry.to_json` document (a synthetic scan's ``truth/laser.json``).
-
-    A missing, unreadable or malformed file is a one-line :class:`UserError` naming it.
-    """
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{p}: laser calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{p}: cannot read laser calibration ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{p}: not a laser calibration (bad JSON: {exc.msg}, line "
-                        f"{exc.lineno})") from None
-    if isinstance(doc, dict) and "format" in doc:
-        if doc.get("format") != CALIBRATION_FORMAT:
-            raise UserError(f"{p}: not an exact-model laser calibration (format "
-                            f"{doc.get('format')!r})")
-        version = doc.get("version")
-        if not isinstance(version, int) or not 1 <= version <= CALIBRATION_VERSION:
-            raise UserError(f"{p}: laser calibration version {version!r} not supported (this "
-                            f"reads {CALIBRATION_VERSION})")
-        doc = doc.get("geometry")
-    return LaserGeometry.from_json(doc, str(p))

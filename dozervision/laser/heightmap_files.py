@@ -249,7 +249,7 @@ def save_difference_png(
     return _write(img, Path(path))
 
 
-PROFILE_SIZE_PX = (1100, 605)  # width, height
+MEAN_HEIGHT_SIZE_PX = (1100, 605)  # width, height
 
 
 def plot_mean_height_along_x(
@@ -268,7 +268,7 @@ def plot_mean_height_along_x(
         maps = [maps]
     labels = list(labels) if labels is not None else [None] * len(maps)
     curves = [mean_height_along_x(hm) for hm in maps]
-    w, h = PROFILE_SIZE_PX
+    w, h = MEAN_HEIGHT_SIZE_PX
     img = np.full((h, w, 3), 255, np.uint8)
     left, right, top, gap, bottom = 90, 25, 42, 16, 58
     lower_h = 110

@@ -74,7 +74,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,10 +91,13 @@ __all__ = [
     "fit_from_known_heights",
     "fit_reference_model",
     "floor_distance_mm",
+    "floor_line",
     "height_mm",
     "load_reference_model",
     "provisional_model",
+    "raised_surface_sign",
     "save_reference_model",
+    "scan_floor_lines",
     "stripe_points",
 ]
 
@@ -324,10 +327,11 @@ def _jsonable(obj: Any) -> Any:
 
 
 def save_reference_model(model: ReferenceModel, path: str | os.PathLike) -> Path:
-    """Write ``model`` as JSON to ``path``; returns the path."""
-    p = Path(path)
-    p.write_text(json.dumps(model.to_json(), indent=1) + "\n")
-    return p
+    """Write ``model`` as JSON to ``path`` (:mod:`dozervision.laser.laser_files`); returns the
+    path."""
+    from dozervision.laser.laser_files import write_laser_file
+
+    return write_laser_file(model.to_json(), path)
 
 
 def load_reference_model(path: str | os.PathLike) -> ReferenceModel:
@@ -362,32 +366,73 @@ def height_mm(
     return c * model.gain_mm_per_px(ref_position_px, line_px)
 
 
+def floor_line(stripe: Any, *, degree: int = 2) -> Any:
+    """The stripe's reference line on the floor (:func:`dozervision.laser.stripe.
+    fit_reference_line`, robust, of ``degree``: the bare floor is most of every stripe, stones
+    are its outliers), or None when too few of its points are left to fit one."""
+    from dozervision.laser.stripe import fit_reference_line
+
+    try:
+        return fit_reference_line(stripe, degree=degree)
+    except ValueError:
+        return None
+
+
+def scan_floor_lines(
+    scan: Any, orientation: str, *, line_degree: int = 2, **extract_kw: Any,
+) -> Iterator[tuple[Any, Any]]:
+    """Per frame of a :class:`~dozervision.laser.scandir.Scan`, in order: its stripe over whole
+    image lines (no laser planes bound a search band in this model; laser-off image
+    subtracted, ``extract_kw`` to :func:`~dozervision.laser.stripe.extract_stripe`) and its
+    :func:`floor_line` (None when it has none): the reference model's input, for its
+    calibration and for its heights alike."""
+    from dozervision.laser.stripe import extract_stripe
+
+    off = scan.load_laser_off()
+    for fr in scan.frames:
+        s = extract_stripe(scan.load_frame(fr), off, orientation=orientation, **extract_kw)
+        yield s, floor_line(s, degree=line_degree)
+
+
 def stripe_points(
     stripe: Any, model: ReferenceModel, camera: Any, *, line_degree: int = 2,
+    line: Any = None,
 ) -> np.ndarray:
     """World points (N, 3) mm of one image's stripe with the reference model.
 
-    The reference line is fitted to the stripe robustly (:func:`dozervision.laser.stripe.
-    fit_reference_line`, degree ``line_degree``: the bare floor is most of every stripe, stones
-    are its outliers), each point's height is A.26 with A.30 (:func:`height_mm`), and its world
+    The reference line is ``line`` or else fitted to the stripe (:func:`floor_line`, degree
+    ``line_degree``), each point's height is A.26 with A.30 (:func:`height_mm`), and its world
     X, Y are where its pixel's ray meets the plane Z = that height (the camera's floor pose:
     the reference model itself gives heights only). One row per valid line of ``stripe`` (its
     ``points_uv()`` order); an image whose stripe has no floor line to fit gives no points.
     """
-    from dozervision.laser.stripe import fit_reference_line, offsets
+    from dozervision.laser.stripe import offsets
 
     uv = stripe.points_uv()
     if len(uv) == 0:
         return np.empty((0, 3))
-    try:
-        line = fit_reference_line(stripe, degree=line_degree)
-    except ValueError:
+    line = line if line is not None else floor_line(stripe, degree=line_degree)
+    if line is None:
         return np.empty((0, 3))
     lines = np.flatnonzero(stripe.valid).astype(np.float64)
     c = offsets(stripe, line)[stripe.valid]
     z = height_mm(c, line.position_at(lines), model,
                   lines if model.f_line is not None else None)
     return camera.pixel_to_world(uv, z)
+
+
+def raised_surface_sign(camera: Any, laser: Any, orientation: str, h_mm: float,
+                        microstep: float) -> int:
+    """The side (+1/-1 along the stripe's search axis) a surface ``h_mm`` high moves the
+    stripe to: the sign of c' for raised material (``c_sign``), from a nominal
+    :class:`~dozervision.laser.plane.LaserGeometry` at ``microstep``, in the middle of the task
+    space's width (the axis point's Y)."""
+    ms = float(microstep)
+    y = np.array([laser.axis_point_mm[1]])
+    p0 = camera.world_to_pixel(np.stack([laser.floor_x(ms, y, 0.0), y, [0.0]], 1))
+    p1 = camera.world_to_pixel(np.stack([laser.floor_x(ms, y, h_mm), y, [h_mm]], 1))
+    axis = 0 if orientation == "rows" else 1
+    return 1 if float(p1[0, axis] - p0[0, axis]) > 0 else -1
 
 
 def floor_distance_mm(
@@ -449,6 +494,82 @@ def _stack(observations: Sequence[Observation]) -> tuple[np.ndarray, ...]:
     return c, p, h, line
 
 
+def _default_h_l_mm(h_l_mm: float | None) -> float:
+    """h_L, mm: as given, else the packaged rig's ``[laser] height_above_floor``."""
+    if h_l_mm is not None:
+        return float(h_l_mm)
+    from dozervision.config import default_rig
+
+    return default_rig().laser.height_above_floor_mm
+
+
+def _usable(observations: Sequence[Observation], n_coef: int, line_degree: int
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The observations' finite points of positive known height: (c', p, h, line or None)."""
+    c, p, h, line = _stack(observations)
+    ok = np.isfinite(c) & np.isfinite(p) & np.isfinite(h) & (h > 0)
+    if line is not None:
+        ok &= np.isfinite(line)
+    if line_degree > 0 and line is None:
+        raise ValueError("line_degree > 0 needs the line index in the observations")
+    if ok.sum() < n_coef + 1:
+        raise ValueError(f"{int(ok.sum())} usable points of known height: too few")
+    return c[ok], p[ok], h[ok], (None if line is None else line[ok])
+
+
+@dataclass(frozen=True, eq=False)
+class _FDesign:
+    """The linear least-squares problem for f's coefficients: ``design @ coef ~ target``,
+    rows weighted by ``w``; ``p_norm`` and ``line_norm`` (centre, scale) of the two
+    polynomials' variables."""
+
+    design: np.ndarray
+    target: np.ndarray
+    w: np.ndarray
+    p_norm: tuple[float, float]
+    line_norm: tuple[float, float]
+
+
+def _f_design(p: np.ndarray, h: np.ndarray, h_uncal: np.ndarray, line: np.ndarray | None,
+              f_degree: int, line_degree: int, weighting: str) -> _FDesign:
+    """``h_known f = h_known - h_uncal`` (A.28-A.29 rearranged), linear in f's coefficients:
+    a polynomial in p, plus one in the line index without constant if ``line_degree`` > 0."""
+    pc, ps = _norm(p)
+    cols = [np.vander((p - pc) / ps, f_degree + 1)]
+    lc = ls = 0.0
+    if line_degree > 0:
+        lc, ls = _norm(line)
+        cols.append(np.vander((line - lc) / ls, line_degree + 1)[:, :-1])  # no constant
+    if weighting not in ("height", "relative"):
+        raise ValueError(f"weighting must be 'height' or 'relative', got {weighting!r}")
+    w = h if weighting == "height" else np.ones_like(h)
+    design = np.concatenate(cols, axis=1) * w[:, None]
+    target = (h - h_uncal) * (w / h)
+    return _FDesign(design, target, w, (pc, ps), (lc, ls))
+
+
+def _trimmed_solve(fd: _FDesign, h: np.ndarray, h_uncal: np.ndarray, n_coef: int,
+                   trim: float | None, iterations: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least squares, then drop points beyond ``trim`` robust sd of height residual and repeat
+    (up to ``iterations`` times): (coefficients, points used, height residuals mm)."""
+    use = np.ones(h.size, bool)
+    coef = np.zeros(fd.design.shape[1])
+    for _ in range((max(int(iterations), 0) if trim is not None else 0) + 1):
+        if use.sum() < n_coef + 1:
+            raise ValueError("too few points left after trimming outliers")
+        coef = np.linalg.lstsq(fd.design[use], fd.target[use], rcond=None)[0]
+        f_all = fd.design @ coef / fd.w
+        resid = h_uncal / (1.0 - f_all) - h
+        med = np.median(resid[use])
+        sd = max(1.4826 * float(np.median(np.abs(resid[use] - med))), 0.05)
+        new = np.abs(resid - med) <= (trim if trim is not None else np.inf) * sd
+        if trim is None or np.array_equal(new, use):
+            break
+        use = new
+    return coef, use, resid
+
+
 def fit_reference_model(
     observations: Sequence[Observation],
     *,
@@ -488,22 +609,9 @@ def fit_reference_model(
     sign of the median ``c' / h``). The model's ``fit`` holds n_points, n_used, rms_mm,
     mean_abs_mm of the used points and the distinct known heights.
     """
-    c, p, h, line = _stack(observations)
-    ok = np.isfinite(c) & np.isfinite(p) & np.isfinite(h) & (h > 0)
-    if line is not None:
-        ok &= np.isfinite(line)
-    if line_degree > 0 and line is None:
-        raise ValueError("line_degree > 0 needs the line index in the observations")
     n_coef = f_degree + 1 + max(line_degree, 0)
-    if ok.sum() < n_coef + 1:
-        raise ValueError(f"{int(ok.sum())} usable points of known height: too few")
-    c, p, h = c[ok], p[ok], h[ok]
-    if line is not None:
-        line = line[ok]
-    if h_l_mm is None:
-        from dozervision.config import default_rig
-
-        h_l_mm = default_rig().laser.height_above_floor_mm
+    c, p, h, line = _usable(observations, n_coef, line_degree)
+    h_l_mm = _default_h_l_mm(h_l_mm)
     if not isinstance(d_bref, Poly1D):
         d_bref = Poly1D.fit(d_bref[0], d_bref[1], d_bref_degree)
     d = d_bref(p)
@@ -516,36 +624,12 @@ def fit_reference_model(
             raise ValueError("d_B,ref does not change with p: give m_mm_per_px")
     c_sign = 1 if np.median(c / h) >= 0 else -1
     h_uncal = c_sign * m_mm_per_px * c * h_l_mm / d  # A.27
-
-    pc, ps = _norm(p)
-    cols = [np.vander((p - pc) / ps, f_degree + 1)]
-    lc = ls = 0.0
-    if line_degree > 0:
-        lc, ls = _norm(line)
-        cols.append(np.vander((line - lc) / ls, line_degree + 1)[:, :-1])  # no constant
-    if weighting not in ("height", "relative"):
-        raise ValueError(f"weighting must be 'height' or 'relative', got {weighting!r}")
-    w = h if weighting == "height" else np.ones_like(h)
-    design = np.concatenate(cols, axis=1) * w[:, None]
-    target = (h - h_uncal) * (w / h)
-    use = np.ones(h.size, bool)
-    coef = np.zeros(design.shape[1])
-    for _ in range((max(int(iterations), 0) if trim is not None else 0) + 1):
-        if use.sum() < n_coef + 1:
-            raise ValueError("too few points left after trimming outliers")
-        coef = np.linalg.lstsq(design[use], target[use], rcond=None)[0]
-        f_all = design @ coef / w
-        resid = h_uncal / (1.0 - f_all) - h
-        med = np.median(resid[use])
-        sd = max(1.4826 * float(np.median(np.abs(resid[use] - med))), 0.05)
-        new = np.abs(resid - med) <= (trim if trim is not None else np.inf) * sd
-        if trim is None or np.array_equal(new, use):
-            break
-        use = new
-    f_poly = Poly1D(tuple(coef[:f_degree + 1]), pc, ps)
+    fd = _f_design(p, h, h_uncal, line, f_degree, line_degree, weighting)
+    coef, use, resid = _trimmed_solve(fd, h, h_uncal, n_coef, trim, iterations)
+    f_poly = Poly1D(tuple(coef[:f_degree + 1]), *fd.p_norm)
     f_line = None
     if line_degree > 0:
-        f_line = Poly1D(tuple(coef[f_degree + 1:]) + (0.0,), lc, ls)
+        f_line = Poly1D(tuple(coef[f_degree + 1:]) + (0.0,), *fd.line_norm)
     r = resid[use]
     stats = {"n_points": int(h.size), "n_used": int(use.sum()),
              "rms_mm": float(np.sqrt(np.mean(r * r))), "mean_abs_mm": float(np.mean(np.abs(r))),
@@ -569,10 +653,7 @@ def provisional_model(
     ``M`` defaults to ``|d d_B,ref / dp|`` at the middle of the d_B,ref samples (or of the
     polynomial's normalisation range).
     """
-    if h_l_mm is None:
-        from dozervision.config import default_rig
-
-        h_l_mm = default_rig().laser.height_above_floor_mm
+    h_l_mm = _default_h_l_mm(h_l_mm)
     if not isinstance(d_bref, Poly1D):
         d_bref = Poly1D.fit(d_bref[0], d_bref[1], d_bref_degree)
     if m_mm_per_px is None:

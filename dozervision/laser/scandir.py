@@ -9,12 +9,12 @@ A scan directory holds
   ``complete: false``, and a last time with ``complete: true``) and read by every reprocessing
   tool. Other files (previews, a ``truth/`` folder of a synthetic scan) are ignored.
 
-Manifest (format version 1)::
+Manifest (format version 2)::
 
     {
       "format": "dozervision-scan",
-      "version": 1,
-      "scan_id": "20240501T101500Z-3f2a",          # any unique string
+      "version": 2,
+      "scan_id": 5668,                              # 0..65535: the id PC1 sees (new_scan_id)
       "start_time": "2024-05-01T10:15:00.123+00:00", # ISO 8601, when the laser-off image was taken
       "complete": true,                             # false: the scan was interrupted
       "camera": "calib/scan_camera.yaml",           # camera file used at capture time, or null
@@ -25,14 +25,20 @@ Manifest (format version 1)::
       "frames": [{"file": "frame_0000.png", "microstep": 0, "t_s": 0.21}, ...]
     }
 
-``microstep`` is the absolute stepper position (microsteps, as the laser geometry counts them) at
-which the frame was captured; ``t_s`` the capture time in s since ``start_time``. Relative paths
-(``camera``, ``rig.path``) are relative to the scan directory; image files must be plain names
-inside it.
+``scan_id`` is the u16 the scan's STEP_REQ and SCAN_CTRL messages carry to PC1
+(:mod:`dozervision.link.protocol`), so that a manifest names the scan PC1 stepped for; by default
+:func:`new_scan_id` derives it from the start time. ``microstep`` is the absolute stepper position
+(microsteps, as the laser geometry counts them) at which the frame was captured; ``t_s`` the
+capture time in s since ``start_time``. Relative paths (``camera``, ``rig.path``) are relative to
+the scan directory; image files must be plain names inside it.
+
+Version 1 manifests (written before the id went to PC1) carry a free string as ``scan_id``;
+they are still read, and get the integer :func:`scan_id_from_text` of that string.
 
 Rules of :func:`read_scan` (each failure is one :class:`UserError` line naming the file):
 
-* fatal: no ``manifest.json``, malformed JSON, a missing or mistyped key, a newer format version,
+* fatal: no ``manifest.json``, malformed JSON, a missing or mistyped key (``scan_id`` an integer
+  outside 0..65535 included), a newer format version,
   a frame file name used twice or not a plain file name, microsteps not strictly increasing, no
   laser-off image (listed as null or its file absent) unless ``allow_no_laser_off``;
 * not fatal, reported in :attr:`Scan.missing` and :attr:`Scan.extra` (and in one line by
@@ -48,8 +54,8 @@ import datetime as _dt
 import json
 import math
 import os
-import secrets
 import tempfile
+import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
@@ -64,6 +70,7 @@ __all__ = [
     "FORMAT",
     "LASER_OFF_NAME",
     "MANIFEST_NAME",
+    "SCAN_ID_MAX",
     "SCAN_VERSION",
     "Scan",
     "ScanFrame",
@@ -72,11 +79,13 @@ __all__ = [
     "new_scan_id",
     "read_scan",
     "rig_metadata",
+    "scan_id_from_text",
     "write_manifest",
 ]
 
 FORMAT = "dozervision-scan"
-SCAN_VERSION = 1
+SCAN_VERSION = 2  # 2: scan_id is the integer PC1 sees (1: a free string)
+SCAN_ID_MAX = 0xFFFF  # scan ids are u16 on the serial link
 MANIFEST_NAME = "manifest.json"
 LASER_OFF_NAME = "laser_off.png"
 _REQUIRED = ("version", "scan_id", "start_time", "complete", "frames")
@@ -87,10 +96,34 @@ def frame_name(index: int) -> str:
     return f"frame_{index:04d}.png"
 
 
-def new_scan_id(start_time: _dt.datetime | None = None) -> str:
-    """A unique scan id: the UTC start time and 4 random hex digits, ``20240501T101500Z-3f2a``."""
-    t = (start_time or _dt.datetime.now(_dt.UTC)).astimezone(_dt.UTC)
-    return f"{t:%Y%m%dT%H%M%SZ}-{secrets.token_hex(2)}"
+def new_scan_id(start_time: _dt.datetime | None = None) -> int:
+    """The scan id for a scan started at ``start_time`` (an aware datetime; default now).
+
+    Its UNIX time in whole seconds modulo 65536 (the ids are u16 on the serial link): scans
+    started at different seconds less than 18 h 12 min apart get different ids, and the id of
+    a manifest can be recomputed from its ``start_time``.
+    """
+    t = start_time or _dt.datetime.now(_dt.UTC)
+    if t.tzinfo is None:
+        raise ValueError("start_time must be timezone-aware")
+    return math.floor(t.timestamp()) % (SCAN_ID_MAX + 1)
+
+
+def scan_id_from_text(text: str) -> int:
+    """The integer id (0..65535) of a scan whose id was written as text (a version-1 manifest).
+
+    A decimal number in range is that number; any other text is the low 16 bits of the CRC-32
+    of its UTF-8 bytes (deterministic, so a scan keeps its id from one run to the next).
+    """
+    if text.isascii() and text.isdigit() and int(text) <= SCAN_ID_MAX:
+        return int(text)
+    return zlib.crc32(text.encode("utf-8")) & SCAN_ID_MAX
+
+
+def _checked_scan_id(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= SCAN_ID_MAX:
+        raise ValueError(f"scan_id must be an integer in 0..{SCAN_ID_MAX}, got {value!r}")
+    return value
 
 
 def rig_metadata(rig: Any | None, path: str | os.PathLike | None = None) -> dict | None:
@@ -139,11 +172,13 @@ class Scan:
     ``laser_off``: the laser-off image's path, or None when the scan has none and that was
     allowed. ``camera_path``: the manifest's camera file resolved against the directory (None if
     the manifest names none); ``rig``: the manifest's ``rig`` entry as written (or None).
+    ``scan_id``: the id PC1 sees, 0..65535 (of a version-1 manifest: :func:`scan_id_from_text`
+    of its string; the string stays in ``manifest``).
     """
 
     directory: Path
     manifest_path: Path
-    scan_id: str
+    scan_id: int
     version: int
     start_time: str
     complete: bool
@@ -225,15 +260,25 @@ def load_grey(path: str | os.PathLike, expected_size: tuple[int, int] | None = N
     return img
 
 
-def _iso_now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+def _start_time(start_time: str | _dt.datetime | None) -> tuple[str, _dt.datetime]:
+    """A manifest's ``start_time``: (as written, as an aware datetime). A string is kept as
+    given (one without a zone is taken as UTC); a datetime must be aware; None is now, UTC."""
+    if isinstance(start_time, _dt.datetime):
+        if start_time.tzinfo is None:
+            raise ValueError("start_time must be timezone-aware")
+        return start_time.isoformat(timespec="milliseconds"), start_time
+    if start_time:
+        t = _dt.datetime.fromisoformat(start_time)
+        return start_time, (t if t.tzinfo is not None else t.replace(tzinfo=_dt.UTC))
+    t = _dt.datetime.now(_dt.UTC)
+    return t.isoformat(timespec="milliseconds"), t
 
 
 def write_manifest(
     directory: str | os.PathLike,
     frames: Sequence[ScanFrame | Mapping[str, Any]],
     *,
-    scan_id: str | None = None,
+    scan_id: int | None = None,
     start_time: str | _dt.datetime | None = None,
     complete: bool = True,
     camera: str | os.PathLike | None = None,
@@ -247,17 +292,16 @@ def write_manifest(
 
     ``frames``: :class:`ScanFrame` s or mappings with ``file``, ``microstep`` (absolute, int) and
     ``t_s`` (s since ``start_time``). ``start_time`` is an ISO 8601 string or an aware datetime
-    (default: now, UTC); ``scan_id`` defaults to :func:`new_scan_id`. ``rig`` is the manifest's
+    (default: now, UTC; a string is written as given, and one without a zone is taken as UTC
+    for the default id); ``scan_id`` (0..65535, the id the scan's messages to PC1 carry)
+    defaults to :func:`new_scan_id` of ``start_time``. ``rig`` is the manifest's
     ``rig`` entry (see :func:`rig_metadata`); ``laser_off`` the laser-off file name or None.
     ``extra`` adds keys at the top level (e.g. ``"source": "synthetic"``). The live scan calls
     this after every frame with ``complete=False``. Returns the manifest's path.
     """
     d = Path(directory)
-    if isinstance(start_time, _dt.datetime):
-        if start_time.tzinfo is None:
-            raise ValueError("start_time must be timezone-aware")
-        start_time = start_time.isoformat(timespec="milliseconds")
-    start_time = start_time or _iso_now()
+    start_text, start = _start_time(start_time)
+    scan_id = new_scan_id(start) if scan_id is None else _checked_scan_id(scan_id)
     rows = []
     for f in frames:
         row = f.to_json() if isinstance(f, ScanFrame) else {
@@ -266,8 +310,8 @@ def write_manifest(
     doc: dict[str, Any] = {
         "format": FORMAT,
         "version": SCAN_VERSION,
-        "scan_id": scan_id or new_scan_id(),
-        "start_time": start_time,
+        "scan_id": scan_id,
+        "start_time": start_text,
         "complete": bool(complete),
         "camera": None if camera is None else os.fspath(camera),
         "rig": None if rig is None else dict(rig),
@@ -309,13 +353,8 @@ def _number(value: Any, where: str, manifest: Path) -> float:
     return float(value)
 
 
-def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False) -> Scan:
-    """Read and check a scan directory's manifest; see the module docstring for the rules.
-
-    Image files are checked for existence only (no decoding): use :meth:`Scan.load_frame`,
-    :meth:`Scan.load_laser_off` or :func:`load_grey`.
-    """
-    d = Path(directory)
+def _manifest_doc(d: Path) -> dict:
+    """The parsed ``manifest.json`` of directory ``d`` (a JSON object), or a UserError."""
     if not d.is_dir():
         raise UserError(f"{d}: no such scan directory" if not d.exists()
                         else f"{d}: not a directory (a scan is a directory with manifest.json)")
@@ -335,6 +374,11 @@ def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False)
                         f"{exc.colno})") from None
     if not isinstance(doc, dict):
         raise UserError(f"{mpath}: the manifest must be a JSON object")
+    return doc
+
+
+def _version(doc: dict, mpath: Path) -> int:
+    """The manifest's format version, after checking its format and required keys."""
     if "format" in doc and doc["format"] != FORMAT:
         raise UserError(f"{mpath}: format {doc['format']!r} is not {FORMAT!r}")
     missing_keys = [k for k in _REQUIRED if k not in doc]
@@ -346,9 +390,27 @@ def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False)
     if version > SCAN_VERSION:
         raise UserError(f"{mpath}: format version {version} is newer than this dozervision "
                         f"reads ({SCAN_VERSION})")
-    for key in ("scan_id", "start_time"):
-        if not isinstance(doc[key], str) or not doc[key]:
-            raise UserError(f"{mpath}: '{key}' must be a non-empty string")
+    return version
+
+
+def _scan_id(doc: dict, version: int, mpath: Path) -> int:
+    """``scan_id`` as an integer: version 2's as written, version 1's string converted."""
+    value = doc["scan_id"]
+    if version == 1:
+        if not isinstance(value, str) or not value:
+            raise UserError(f"{mpath}: 'scan_id' must be a non-empty string (format version 1)")
+        return scan_id_from_text(value)
+    try:
+        return _checked_scan_id(value)
+    except ValueError:
+        raise UserError(f"{mpath}: 'scan_id' must be an integer in 0..{SCAN_ID_MAX} (the id PC1 "
+                        f"sees), got {value!r}") from None
+
+
+def _header(doc: dict, mpath: Path) -> dict[str, Any]:
+    """The manifest's scalar entries, checked: start_time, complete, camera, rig, image_size."""
+    if not isinstance(doc["start_time"], str) or not doc["start_time"]:
+        raise UserError(f"{mpath}: 'start_time' must be a non-empty string")
     try:
         _dt.datetime.fromisoformat(doc["start_time"])
     except ValueError:
@@ -370,8 +432,13 @@ def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False)
                            for v in size)):
             raise UserError(f"{mpath}: 'image_size' must be [width, height] in px or null")
         image_size = (size[0], size[1])
+    return {"start_time": doc["start_time"], "complete": doc["complete"], "camera_file": camera,
+            "rig": rig, "image_size": image_size}
 
-    rows = doc["frames"]
+
+def _listed_frames(rows: Any, d: Path, mpath: Path) -> list[ScanFrame]:
+    """The manifest's ``frames``, checked: plain unique names, integer microsteps strictly
+    increasing, finite times."""
     if not isinstance(rows, list):
         raise UserError(f"{mpath}: 'frames' must be a list")
     listed: list[ScanFrame] = []
@@ -395,7 +462,13 @@ def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False)
             raise UserError(f"{mpath}: {where}: microstep {ms} does not increase (previous "
                             f"frame at {listed[-1].microstep})")
         listed.append(ScanFrame(i, name, d / name, ms, t))
+    return listed
 
+
+def _laser_off(doc: dict, d: Path, mpath: Path, frame_names: set[str],
+               allow_missing: bool) -> tuple[Path | None, float | None]:
+    """The laser-off image's path and time (s), or (None, None) when it is absent and that is
+    allowed."""
     off = doc.get("laser_off")
     off_path: Path | None = None
     off_t: float | None = None
@@ -404,29 +477,46 @@ def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False)
             raise UserError(f"{mpath}: 'laser_off' must be an object with 'file' (and 't_s') "
                             "or null")
         name = _plain_name(off["file"], "laser_off", mpath)
-        if name in seen:
+        if name in frame_names:
             raise UserError(f"{mpath}: laser_off: {name} is also listed as a frame")
         off_path = d / name
         off_t = _number(off.get("t_s", 0.0), "laser_off: 't_s'", mpath)
     if off_path is None or not off_path.is_file():
-        if not allow_no_laser_off:
+        if not allow_missing:
             what = (f"{off_path}: laser-off image not found" if off_path is not None
                     else f"{mpath}: the scan has no laser-off image")
             raise UserError(f"{what} (the background must be estimated instead: "
                             "--no-laser-off)")
-        off_path, off_t = None, None
+        return None, None
+    return off_path, off_t
 
+
+def read_scan(directory: str | os.PathLike, *, allow_no_laser_off: bool = False) -> Scan:
+    """Read and check a scan directory's manifest; see the module docstring for the rules.
+
+    Image files are checked for existence only (no decoding): use :meth:`Scan.load_frame`,
+    :meth:`Scan.load_laser_off` or :func:`load_grey`.
+    """
+    d = Path(directory)
+    doc = _manifest_doc(d)
+    mpath = d / MANIFEST_NAME
+    version = _version(doc, mpath)
+    scan_id = _scan_id(doc, version, mpath)
+    header = _header(doc, mpath)
+    listed = _listed_frames(doc["frames"], d, mpath)
+    seen = {f.file for f in listed}
+    off_path, off_t = _laser_off(doc, d, mpath, seen, allow_no_laser_off)
     present = [f for f in listed if f.path.is_file()]
     absent = tuple(f for f in listed if not f.path.is_file())
     names = seen | ({off_path.name} if off_path is not None else set())
     extra = tuple(sorted(p for p in d.glob("frame_*.png") if p.name not in names))
+    camera = header["camera_file"]
     cam_path = None
     if camera is not None:
         cp = Path(camera)
         cam_path = cp if cp.is_absolute() else d / cp
     return Scan(
-        directory=d, manifest_path=mpath, scan_id=doc["scan_id"], version=version,
-        start_time=doc["start_time"], complete=doc["complete"], frames=tuple(present),
-        laser_off=off_path, laser_off_t_s=off_t, camera_file=camera, camera_path=cam_path,
-        rig=rig, image_size=image_size, missing=absent, extra=extra, manifest=doc,
+        directory=d, manifest_path=mpath, scan_id=scan_id, version=version,
+        frames=tuple(present), laser_off=off_path, laser_off_t_s=off_t, camera_path=cam_path,
+        missing=absent, extra=extra, manifest=doc, **header,
     )

@@ -12,8 +12,9 @@ The steps, for one laser-on image and the scan's laser-off image:
 3. **Peak and threshold**: the brightest pixel of the line; the beam is what lies above
    ``threshold_fraction`` of that peak (15 % by default, A.6.3 step 2). Lines whose peak is
    below ``min_peak`` have no stripe (NaN).
-4. **Sub-pixel centre**: one of :data:`ESTIMATORS` on the profile around the peak: the
-   reference rig's mean of the thresholded pixels (``"mean"``, A.6.3 step 3), an intensity
+4. **Sub-pixel centre**: one of :data:`ESTIMATORS` (:mod:`dozervision.laser.estimators`) on
+   the beam section around the peak (the cut through the beam along the line): the reference
+   rig's mean of the thresholded pixels (``"mean"``, A.6.3 step 3), an intensity
    weighted centroid (``"centroid"``, the default), a 3-point Gaussian fit (``"gauss3"``) or a
    1-D Steger line detector (``"steger"``).
 5. **Two pieces**: a line with a second beam piece more than ``max_beam_width_px`` away keeps
@@ -40,17 +41,25 @@ chooses per rig.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 
 import cv2
 import numpy as np
+
+from dozervision.laser.estimators import (
+    DEFAULT_ESTIMATOR,
+    ESTIMATORS,
+    BeamSections,
+    Estimator,
+    _run_through_centre,
+)
 
 __all__ = [
     "DEFAULT_ESTIMATOR",
     "ESTIMATORS",
     "ORIENTATIONS",
-    "Profiles",
+    "BeamSections",
     "ReferenceLine",
     "Stripe",
     "band_from_line",
@@ -64,7 +73,6 @@ __all__ = [
 ]
 
 ORIENTATIONS: tuple[str, ...] = ("columns", "rows")
-DEFAULT_ESTIMATOR = "centroid"
 
 _GAP_CLOSE_PX = 2  # this few below-threshold px (speckle holes) do not split a beam piece
 
@@ -209,196 +217,6 @@ def estimate_background(
 
 
 # --------------------------------------------------------------------------------------------
-# Estimators
-
-
-@dataclass(frozen=True)
-class Profiles:
-    """Background-subtracted profiles around the peak of ``m`` lines: the estimators' input.
-
-    Arrays are ``(m, K)``, one row per line, ``K = 2 * R + 1`` pixels along the search axis
-    centred on the line's peak pixel (offsets ``-R .. R`` px). Pixels outside the image or the
-    search band are 0 and never saturated.
-
-    - ``values``: grey levels above background (float32).
-    - ``offsets``: (K,) px of each column of ``values`` relative to ``centre``.
-    - ``centre``: (m,) full-image index along the search axis of each line's peak pixel.
-    - ``threshold``: (m,) grey levels: the beam is what lies above it.
-    - ``saturated``: (m, K) bool, the laser-on image reached the saturation level there.
-    - ``core_lo``, ``core_hi``: (m,) px offsets of the first and last saturated pixel of the
-      beam piece around the peak (0, 0 on an unsaturated line).
-    - ``sigma_px``: (m,) beam sd along the search axis, px (from the beam width).
-    """
-
-    values: np.ndarray
-    offsets: np.ndarray
-    centre: np.ndarray
-    threshold: np.ndarray
-    saturated: np.ndarray
-    core_lo: np.ndarray
-    core_hi: np.ndarray
-    sigma_px: np.ndarray
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
-
-    @property
-    def radius(self) -> int:
-        return (len(self.offsets) - 1) // 2
-
-    @property
-    def core_mid(self) -> np.ndarray:
-        """(m,) px offset of the middle of the saturated plateau (0 when unsaturated)."""
-        return 0.5 * (self.core_lo + self.core_hi)
-
-    @property
-    def above(self) -> np.ndarray:
-        """(m, K) bool: above the threshold."""
-        if "above" not in self._cache:
-            self._cache["above"] = self.values > self.threshold[:, None]
-        return self._cache["above"]
-
-    @property
-    def run(self) -> np.ndarray:
-        """(m, K) bool: the connected run of above-threshold pixels containing the peak."""
-        if "run" not in self._cache:
-            self._cache["run"] = _run_through_centre(self.above, self.radius)
-        return self._cache["run"]
-
-
-Estimator = Callable[[Profiles], np.ndarray]
-"""Maps :class:`Profiles` of ``m`` lines to (m,) sub-pixel offsets from ``centre``, px (NaN
-where it cannot estimate)."""
-
-
-def _run_through_centre(mask: np.ndarray, r: int) -> np.ndarray:
-    """(m, K) bool: the connected run of ``mask`` that contains index ``r`` of each row."""
-    k = mask.shape[1]
-    fwd = ~mask[:, r:]
-    n_f = np.where(fwd.any(axis=1), fwd.argmax(axis=1), k - r)  # run covers r .. r + n_f - 1
-    bwd = ~mask[:, r::-1]
-    n_b = np.where(bwd.any(axis=1), bwd.argmax(axis=1), r + 1)  # ... and r - n_b + 1 .. r
-    j = np.arange(k)[None, :]
-    return (j >= (r + 1 - n_b)[:, None]) & (j < (r + n_f)[:, None])
-
-
-def est_mean(p: Profiles) -> np.ndarray:
-    """The reference rig's estimator (A.6.3 step 3): mean index of the thresholded pixels.
-
-    Unweighted, over the beam piece (the connected run above the threshold around the peak);
-    its resolution is half a pixel at best and speckle moves whole pixels in or out.
-    """
-    run = p.run
-    n = run.sum(axis=1)
-    s = (run * p.offsets[None, :]).sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, s / np.maximum(n, 1), np.nan)
-
-
-def est_centroid(p: Profiles) -> np.ndarray:
-    """Intensity-weighted centroid above the threshold in a window of 3 sd around the peak.
-
-    Weights ``max(value - threshold, 0)`` inside ``|offset - plateau middle| <= 3 sd + plateau
-    half-width``: the window holds the whole above-threshold beam wherever the true centre
-    lies within the peak pixel, so it does not truncate one side; on a saturated line the flat
-    top is symmetric about the centre and still centres the estimate.
-    """
-    half = 3.0 * p.sigma_px + 0.5 * (p.core_hi - p.core_lo)
-    cols = _needed(p, half)
-    k = p.offsets[None, cols].astype(np.float32)
-    win = np.abs(k - p.core_mid[:, None]) <= half[:, None]
-    w = np.where(win, p.values[:, cols] - p.threshold[:, None], np.float32(0.0))
-    np.maximum(w, 0.0, out=w)
-    sw = w.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(sw > 0, (w * k).sum(axis=1) / sw, np.nan)
-
-
-def _needed(p: Profiles, half: np.ndarray) -> slice:
-    """Columns of the profiles within ``half`` px (per line) of some line's plateau middle."""
-    k_lo = max(int(np.floor(np.min(p.core_mid - half))), -p.radius)
-    k_hi = min(int(np.ceil(np.max(p.core_mid + half))), p.radius)
-    return slice(k_lo + p.radius, k_hi + p.radius + 1)
-
-
-def _gauss3_raw(p: Profiles) -> np.ndarray:
-    """3-point Gaussian fit (a parabola through the logs of the peak and its two neighbours).
-
-    Exact for a sampled Gaussian; on a saturated line the top is flat and it is wrong by up
-    to half the plateau (see :func:`est_gauss3`).
-    """
-    r = p.radius
-    a = np.log(np.maximum(p.values[:, r - 1], 0.5))
-    b = np.log(np.maximum(p.values[:, r], 0.5))
-    c = np.log(np.maximum(p.values[:, r + 1], 0.5))
-    den = a - 2.0 * b + c
-    with np.errstate(invalid="ignore", divide="ignore"):
-        d = 0.5 * (a - c) / den
-    ok = (den < 0) & (np.abs(d) <= 1.0)
-    return np.where(ok, d, np.nan)
-
-
-def est_gauss3(p: Profiles) -> np.ndarray:
-    """3-point Gaussian fit; saturated lines fall back to the windowed centroid.
-
-    A saturated peak has no curvature to fit (the log-parabola through a flat top lands
-    anywhere on the plateau), so those lines are measured by :func:`est_centroid` instead;
-    they remain flagged in :attr:`Stripe.saturated`.
-    """
-    d = _gauss3_raw(p)
-    sat = (p.saturated & p.run).any(axis=1)
-    if sat.any():
-        d = np.where(sat, est_centroid(p), d)
-    return d
-
-
-_STEGER_STEPS = 3  # Newton steps from the peak pixel: quadratic convergence, < 1e-3 px left
-
-
-def est_steger(p: Profiles) -> np.ndarray:
-    """1-D Steger: zero of the first derivative of the Gaussian-smoothed profile.
-
-    The profile is taken as a sum of pixel-centred samples and smoothed with a Gaussian of sd
-    matched to the beam (its own sd; on a saturated line at least ``plateau / sqrt 3``, above
-    Steger's bound ``plateau / (2 sqrt 3)`` for a bar-shaped line, where the smoothed top is
-    still flat). The zero of the derivative is found by three Newton steps from the plateau
-    middle with the analytic first and second derivatives, so it is the zero of the
-    continuous smoothed profile, not of a resampled one. Uses every
-    pixel of the window, below the threshold too, so it averages noise over more pixels than
-    the centroid does; it is best at low noise.
-    """
-    plateau = (p.core_hi - p.core_lo + 1).astype(np.float64)
-    s = np.maximum(p.sigma_px, np.where(plateau > 1, plateau / math.sqrt(3.0), 0.0))
-    reach = 4.0 * s + 1.0
-    cols = _needed(p, reach)
-    k = p.offsets[None, cols].astype(np.float32)
-    win = np.abs(k - p.core_mid[:, None]) <= reach[:, None]
-    vals = np.where(win, p.values[:, cols], np.float32(0.0))
-    x = p.core_mid.astype(np.float32)
-    inv2 = (1.0 / (s * s)).astype(np.float32)[:, None]
-    for _ in range(_STEGER_STEPS):
-        dx = x[:, None] - k
-        dx2 = dx * dx * inv2
-        vg = vals * np.exp(-0.5 * dx2)
-        d1 = -(vg * dx).sum(axis=1)  # S'(x), times sigma^2 sqrt(2 pi) sigma: signs only matter
-        d2 = (vg * (dx2 - 1.0)).sum(axis=1)  # S''(x), times the same
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # Newton where the smoothed profile is concave, else half a pixel uphill
-            step = np.where(d2 < 0, -d1 / d2, 0.5 * np.sign(d1))
-        x = x + np.clip(step, -1.0, 1.0)
-    x = x.astype(np.float64)
-    ok = np.isfinite(x) & (np.abs(x - p.core_mid) <= 1.5 + 0.5 * plateau)
-    return np.where(ok, x, np.nan)
-
-
-ESTIMATORS: dict[str, Estimator] = {
-    "mean": est_mean,
-    "centroid": est_centroid,
-    "gauss3": est_gauss3,
-    "steger": est_steger,
-}
-"""Sub-pixel stripe-centre estimators by name (the rig config's choice)."""
-
-
-# --------------------------------------------------------------------------------------------
 # Geometry helpers
 
 
@@ -481,35 +299,83 @@ def _lines_view(img: np.ndarray, orientation: str) -> np.ndarray:
     return np.ascontiguousarray(img.T)
 
 
-def _profiles(
-    lines_img: np.ndarray,
+@dataclass(frozen=True, eq=False)
+class _Slab:
+    """The stretch of the image that holds every line's search band, one row per line.
+
+    Index ``i`` along a row is full-image index ``s0 + i`` along the search axis. ``beam``:
+    the beam-only grey levels (n_lines, S); ``masked``: the same with 0 outside each line's
+    band (its own array: the second-piece search writes into it and restores it); ``lo``,
+    ``hi``: each line's inclusive band limits, slab indices (``lo > hi``: not searched).
+    """
+
+    beam: np.ndarray
+    masked: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    s0: int
+
+
+def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
+                 max_beam_width_px: float) -> _Slab:
+    """Steps 1 and 2: the beam only (``on - off``, or ``on`` minus its estimated background)
+    on the slab of the image that holds every line's band, with the band applied."""
+    n_lines, n_search = (on.shape[1], on.shape[0]) if orientation == "columns" else on.shape
+    limits = _band_limits(band, n_lines, n_search)
+    if limits is None:
+        lo = np.zeros(n_lines, np.int64)
+        hi = np.full(n_lines, n_search - 1, np.int64)
+    else:
+        lo, hi = limits
+    usable = lo <= hi
+    # work on the slab of the image that holds every line's band: s0 <= index < s1
+    s0 = int(lo[usable].min()) if usable.any() else 0
+    s1 = int(hi[usable].max()) + 1 if usable.any() else 1
+    cut = np.s_[s0:s1] if orientation == "columns" else np.s_[:, s0:s1]
+    on_s = on[cut]
+    if off is None:
+        off_s = estimate_background(on_s, orientation=orientation,
+                                    max_beam_width_px=max_beam_width_px)
+    else:
+        off_s = np.asarray(off)[cut]
+    beam = _lines_view(subtract_background(on_s, off_s), orientation)  # (n_lines, S)
+    lo, hi = lo - s0, hi - s0
+    if band is None:
+        masked = beam.copy()
+    else:
+        idx = np.arange(s1 - s0, dtype=np.int16)[None, :]
+        inband = (idx >= lo.astype(np.int16)[:, None])
+        inband &= idx <= hi.astype(np.int16)[:, None]
+        masked = np.where(inband, beam, beam.dtype.type(0))
+    return _Slab(beam, masked, lo, hi, s0)
+
+
+def _beam_sections(
+    slab: _Slab,
     on: np.ndarray,
     orientation: str,
-    rows: np.ndarray,
-    centre: np.ndarray,
-    limits: tuple[np.ndarray, np.ndarray],
-    origin: int,
     radius: int,
     threshold_fraction: float,
     saturation_level: float,
+    rows: np.ndarray,
+    centre: np.ndarray,
     sigma: float | None,
-) -> Profiles:
-    """Gather the profiles of lines ``rows`` around their peak pixel ``centre``.
+) -> BeamSections:
+    """Cut the beam sections of lines ``rows`` around their peak pixel ``centre`` (slab index).
 
-    ``lines_img`` (n_lines, S) is the beam-only slab in line layout, whose index ``i`` is
-    full-image index ``origin + i`` along the search axis; ``on`` is the whole laser-on image
-    (C-contiguous). ``centre`` and ``limits`` are slab indices.
+    ``on`` is the whole laser-on image (C-contiguous), for the saturation test; ``radius``
+    px either side of the peak; ``sigma`` the beam sd, px, or None to measure it on these
+    lines (:func:`_measured_sigma`).
     """
-    n_search = lines_img.shape[1]
+    n_search = slab.beam.shape[1]
     offs = np.arange(-radius, radius + 1)
     idx = centre[:, None] + offs[None, :]
-    lo, hi = limits
-    inside = (idx >= lo[rows, None]) & (idx <= hi[rows, None])
+    inside = (idx >= slab.lo[rows, None]) & (idx <= slab.hi[rows, None])
     idxc = np.clip(idx, 0, n_search - 1)
     # flat-index gathers (much faster than 2-D fancy indexing)
-    vals = np.take(lines_img.reshape(-1), rows[:, None] * n_search + idxc).astype(np.float32)
+    vals = np.take(slab.beam.reshape(-1), rows[:, None] * n_search + idxc).astype(np.float32)
     vals[~inside] = 0.0
-    full = idxc + origin  # along the search axis of the whole image `on`
+    full = idxc + slab.s0  # along the search axis of the whole image `on`
     flat = full * on.shape[1] + rows[:, None] if orientation == "columns" else \
         rows[:, None] * on.shape[1] + full
     raw = np.take(on.reshape(-1), flat)
@@ -535,22 +401,88 @@ def _profiles(
         core_lo[any_sat] = np.argmax(sat_run[any_sat], axis=1) - radius
         core_hi[any_sat] = radius - np.argmax(sat_run[any_sat, ::-1], axis=1)
     if sigma is None:
-        # sd from the width at the threshold; sampled widths are whole pixels, so take a
-        # trimmed mean over the unsaturated lines of the frame, kept within sensible bounds
-        counts = np.bincount(run[~any_sat].sum(axis=1), minlength=len(offs) + 1)
-        counts[0] = 0  # no beam
-        if counts.sum():
-            med = int(np.searchsorted(np.cumsum(counts), 0.5 * counts.sum()))
-            near = np.arange(len(counts))
-            near = (np.abs(near - med) <= 2) * counts
-            w = float((near * np.arange(len(counts))).sum() / near.sum())
-        else:
-            w = 5.0
-        sigma = min(max(beam_sigma_from_width(w, threshold_fraction), 0.6), radius / 3.0)
+        sigma = _measured_sigma(run[~any_sat], threshold_fraction, radius)
     sig = np.full(len(rows), float(sigma))
-    p = Profiles(vals, offs, centre + origin, thr, sat, core_lo, core_hi, sig)
+    p = BeamSections(vals, offs, centre + slab.s0, thr, sat, core_lo, core_hi, sig)
     p._cache["run"] = run
     return p
+
+
+def _measured_sigma(runs: np.ndarray, threshold_fraction: float, radius: int) -> float:
+    """Beam sd, px, from the widths at the threshold of the unsaturated lines' beam pieces
+    ``runs`` (m, 2 radius + 1): sampled widths are whole pixels, so a trimmed mean around their
+    median, kept within sensible bounds."""
+    counts = np.bincount(runs.sum(axis=1), minlength=runs.shape[1] + 1)
+    counts[0] = 0  # no beam
+    if counts.sum():
+        med = int(np.searchsorted(np.cumsum(counts), 0.5 * counts.sum()))
+        near = np.arange(len(counts))
+        near = (np.abs(near - med) <= 2) * counts
+        w = float((near * np.arange(len(counts))).sum() / near.sum())
+    else:
+        w = 5.0
+    return min(max(beam_sigma_from_width(w, threshold_fraction), 0.6), radius / 3.0)
+
+
+@dataclass(frozen=True, eq=False)
+class _Found:
+    """The per-line results of :func:`extract_stripe` as they are filled in (the fields of
+    :class:`Stripe`)."""
+
+    position: np.ndarray
+    peak: np.ndarray
+    width: np.ndarray
+    saturated: np.ndarray
+    ambiguous: np.ndarray
+
+    @classmethod
+    def empty(cls, n_lines: int) -> _Found:
+        return cls(np.full(n_lines, np.nan), np.zeros(n_lines, np.float32),
+                   np.zeros(n_lines, np.float32), np.zeros(n_lines, bool), np.zeros(n_lines, bool))
+
+    def fill(self, sections: BeamSections, lines: np.ndarray, estimator: Estimator) -> None:
+        """Step 4 on ``lines``: their centre by ``estimator``, width, saturation and peak."""
+        self.position[lines] = sections.centre + estimator(sections)
+        self.width[lines] = sections.run.sum(axis=1)
+        self.saturated[lines] = (sections.saturated & sections.run).any(axis=1)
+        self.peak[lines] = sections.values[:, sections.radius]
+
+    def stripe(self, orientation: str, estimator: str) -> Stripe:
+        return Stripe(self.position, self.peak, self.width, self.saturated, self.ambiguous,
+                      orientation, estimator)
+
+
+def _second_pieces(
+    masked: np.ndarray, arg: np.ndarray, peak: np.ndarray, sel: np.ndarray, *,
+    threshold_fraction: float, min_peak: float, max_beam_width_px: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5's candidates: the lines of ``sel`` with a second, distinct beam piece.
+
+    Each line's peak ``arg`` +- ``max_beam_width_px`` is blanked (and restored after); the
+    brightest pixel left is a second piece if it counts (>= the threshold and ``min_peak``)
+    and a gap below the threshold separates it from the first (else it is the wide skirt or
+    plateau of the same beam). Returns those lines and their second peaks (slab indices).
+    """
+    half = int(math.floor(max_beam_width_px))
+    n_cut = masked.shape[1]
+    near = np.clip(arg[sel, None] + np.arange(-half, half + 1)[None, :], 0, n_cut - 1)
+    kept = masked[sel[:, None], near]
+    masked[sel[:, None], near] = 0
+    arg2 = np.argmax(masked[sel], axis=1)
+    rest = masked[sel, arg2].astype(np.float32)
+    masked[sel[:, None], near] = kept
+    is_cand = rest >= np.maximum(threshold_fraction * peak[sel], min_peak)
+    if not is_cand.any():
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    cand, arg2 = sel[is_cand], arg2[is_cand]
+    below = masked[cand] <= (threshold_fraction * peak[cand])[:, None]
+    prefix = np.zeros((len(cand), n_cut + 1), np.int32)
+    np.cumsum(below, axis=1, out=prefix[:, 1:])
+    a = np.minimum(arg[cand], arg2) + 1
+    b = np.maximum(arg[cand], arg2)
+    r = np.arange(len(cand))
+    distinct = prefix[r, b] - prefix[r, a] > _GAP_CLOSE_PX
+    return cand[distinct], arg2[distinct].astype(np.int64)
 
 
 def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarray:
@@ -576,6 +508,23 @@ def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarr
         gl = np.flatnonzero(have)
         mean[~have] = np.interp(np.flatnonzero(~have), gl, mean[gl])
     return mean
+
+
+def _checked_image(on: np.ndarray, off: np.ndarray | None, orientation: str, estimator: str,
+                   threshold_fraction: float) -> np.ndarray:
+    """``on`` as a C-contiguous grey image, after checking the arguments (ValueError)."""
+    _check_orientation(orientation)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown stripe estimator {estimator!r}; choose from "
+                         f"{', '.join(ESTIMATORS)}")
+    if not 0.0 < threshold_fraction < 1.0:
+        raise ValueError(f"threshold_fraction must be in (0, 1), got {threshold_fraction}")
+    on = np.ascontiguousarray(on)
+    if on.ndim != 2:
+        raise ValueError(f"expected a grey image, got shape {on.shape}")
+    if off is not None and np.shape(off) != on.shape:
+        raise ValueError(f"laser-on image is {on.shape}, laser-off image is {np.shape(off)}")
+    return on
 
 
 def extract_stripe(
@@ -604,7 +553,7 @@ def extract_stripe(
       :func:`band_from_line`. None searches the whole line.
     - ``threshold_fraction``: the beam is what lies above this fraction of each line's peak.
     - ``max_beam_width_px``: a second piece whose peak is further than this from the kept
-      piece's makes the line ``ambiguous``; it also sizes the profile window.
+      piece's makes the line ``ambiguous``; it also sizes the beam-section window.
     - ``estimator``: a name in :data:`ESTIMATORS`.
     - ``saturation_level``: grey level at which the laser-on image is saturated.
     - ``min_peak``: grey levels above background a line's peak needs to count as stripe (and a
@@ -618,107 +567,36 @@ def extract_stripe(
     and the brightest one apart from it are the candidates (pieces dimmer than the threshold
     or ``min_peak`` do not count).
     """
-    _check_orientation(orientation)
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"unknown stripe estimator {estimator!r}; choose from "
-                         f"{', '.join(ESTIMATORS)}")
-    if not 0.0 < threshold_fraction < 1.0:
-        raise ValueError(f"threshold_fraction must be in (0, 1), got {threshold_fraction}")
-    on = np.ascontiguousarray(on)
-    if on.ndim != 2:
-        raise ValueError(f"expected a grey image, got shape {on.shape}")
-    if off is not None and np.shape(off) != on.shape:
-        raise ValueError(f"laser-on image is {on.shape}, laser-off image is {np.shape(off)}")
-    n_lines, n_search = (on.shape[1], on.shape[0]) if orientation == "columns" else on.shape
-    limits = _band_limits(band, n_lines, n_search)
-    if limits is None:
-        lo = np.zeros(n_lines, np.int64)
-        hi = np.full(n_lines, n_search - 1, np.int64)
-    else:
-        lo, hi = limits
-    usable = lo <= hi
-    # work on the slab of the image that holds every line's band: s0 <= index < s1
-    s0 = int(lo[usable].min()) if usable.any() else 0
-    s1 = int(hi[usable].max()) + 1 if usable.any() else 1
-    cut = np.s_[s0:s1] if orientation == "columns" else np.s_[:, s0:s1]
-    on_s = on[cut]
-    if off is None:
-        off_s = estimate_background(on_s, orientation=orientation,
-                                    max_beam_width_px=max_beam_width_px)
-    else:
-        off_s = np.asarray(off)[cut]
-    lines_img = _lines_view(subtract_background(on_s, off_s), orientation)  # (n_lines, S)
-    limits = (lo - s0, hi - s0)
-    if band is None:
-        masked = lines_img.copy()  # the second-piece search below writes into it
-    else:
-        idx = np.arange(s1 - s0, dtype=np.int16)[None, :]
-        inband = (idx >= limits[0].astype(np.int16)[:, None])
-        inband &= idx <= limits[1].astype(np.int16)[:, None]
-        masked = np.where(inband, lines_img, lines_img.dtype.type(0))
-    # masked: the slab with 0 outside the band; its index i is full-image index s0 + i
-    arg = np.argmax(masked, axis=1)
-    peak = masked[np.arange(n_lines), arg].astype(np.float32)
-    has = peak >= min_peak
+    on = _checked_image(on, off, orientation, estimator, threshold_fraction)
+    slab = _search_slab(on, off, orientation, band, max_beam_width_px)
+    n_lines = slab.masked.shape[0]
+    arg = np.argmax(slab.masked, axis=1)
+    peak = slab.masked[np.arange(n_lines), arg].astype(np.float32)
+    found = _Found.empty(n_lines)
+    sel = np.flatnonzero(peak >= min_peak)
+    if sel.size == 0:
+        return found.stripe(orientation, estimator)
     radius = int(math.ceil(max_beam_width_px)) + 4
     if beam_sigma_px is not None:
         radius = max(radius, int(math.ceil(3.0 * beam_sigma_px)) + 2)
-
+    cut = partial(_beam_sections, slab, on, orientation, radius, threshold_fraction,
+                  saturation_level)
     fn = ESTIMATORS[estimator]
-    position = np.full(n_lines, np.nan)
-    width = np.zeros(n_lines, np.float32)
-    saturated = np.zeros(n_lines, bool)
-    ambiguous = np.zeros(n_lines, bool)
-    out_peak = np.zeros(n_lines, np.float32)
-    sel = np.flatnonzero(has)
-    if sel.size == 0:
-        return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
-
-    def profiles(lines: np.ndarray, centre: np.ndarray, sigma: float | None) -> Profiles:
-        return _profiles(lines_img, on, orientation, lines, centre, limits, s0, radius,
-                         threshold_fraction, saturation_level, sigma)
-
-    def fill(p: Profiles, lines: np.ndarray) -> None:
-        position[lines] = p.centre + fn(p)
-        width[lines] = p.run.sum(axis=1)
-        saturated[lines] = (p.saturated & p.run).any(axis=1)
-        out_peak[lines] = p.values[:, p.radius]
-
-    p = profiles(sel, arg[sel], beam_sigma_px)
-    fill(p, sel)
-
-    # second pieces: blank each line's peak +- max_beam_width_px; the brightest pixel left is
-    # a second piece if it counts (>= threshold and min_peak) and a gap below the threshold
-    # separates it from the first (else it is the wide skirt or plateau of the same beam)
-    half = int(math.floor(max_beam_width_px))
-    n_cut = masked.shape[1]
-    near = np.clip(arg[sel, None] + np.arange(-half, half + 1)[None, :], 0, n_cut - 1)
-    kept = masked[sel[:, None], near]
-    masked[sel[:, None], near] = 0
-    arg2 = np.argmax(masked[sel], axis=1)
-    rest = masked[sel, arg2].astype(np.float32)
-    masked[sel[:, None], near] = kept
-    is_cand = rest >= np.maximum(threshold_fraction * peak[sel], min_peak)
-    if is_cand.any():
-        cand, arg2 = sel[is_cand], arg2[is_cand]
-        below = masked[cand] <= (threshold_fraction * peak[cand])[:, None]
-        prefix = np.zeros((len(cand), n_cut + 1), np.int32)
-        np.cumsum(below, axis=1, out=prefix[:, 1:])
-        a = np.minimum(arg[cand], arg2) + 1
-        b = np.maximum(arg[cand], arg2)
-        r = np.arange(len(cand))
-        distinct = prefix[r, b] - prefix[r, a] > _GAP_CLOSE_PX
-        amb, second = cand[distinct], arg2[distinct].astype(np.int64)
-        if amb.size:
-            ambiguous[amb] = True
-            ref = _running_reference(position, np.isfinite(position) & ~ambiguous,
-                                     running_mean_lines)[amb]
-            # no reference to compare with (NaN): keep the brightest piece
-            swap = np.abs(second + s0 - ref) < np.abs(arg[amb] + s0 - ref)
-            moved = amb[swap]
-            if moved.size:
-                fill(profiles(moved, second[swap], float(p.sigma_px[0])), moved)
-    return Stripe(position, out_peak, width, saturated, ambiguous, orientation, estimator)
+    first = cut(sel, arg[sel], beam_sigma_px)
+    found.fill(first, sel, fn)
+    amb, second = _second_pieces(slab.masked, arg, peak, sel,
+                                 threshold_fraction=threshold_fraction, min_peak=min_peak,
+                                 max_beam_width_px=max_beam_width_px)
+    if amb.size:
+        found.ambiguous[amb] = True
+        ref = _running_reference(found.position, np.isfinite(found.position) & ~found.ambiguous,
+                                 running_mean_lines)[amb]
+        # no reference to compare with (NaN): keep the brightest piece
+        swap = np.abs(second + slab.s0 - ref) < np.abs(arg[amb] + slab.s0 - ref)
+        moved = amb[swap]
+        if moved.size:
+            found.fill(cut(moved, second[swap], float(first.sigma_px[0])), moved, fn)
+    return found.stripe(orientation, estimator)
 
 
 # --------------------------------------------------------------------------------------------
@@ -763,6 +641,81 @@ def _line_and_pos(points_uv: np.ndarray, orientation: str) -> tuple[np.ndarray, 
     return pts[:, 1], pts[:, 0]
 
 
+def _floor_points(
+    points_uv: np.ndarray | Stripe, floor: np.ndarray | tuple[float, float] | None,
+    orientation: str | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """The points of :func:`fit_reference_line`: (line index, position, on-floor mask,
+    orientation), one entry per point (a :class:`Stripe`'s unambiguous valid points)."""
+    if isinstance(points_uv, Stripe):
+        if orientation is not None and orientation != points_uv.orientation:
+            raise ValueError("orientation differs from the stripe's")
+        orientation = points_uv.orientation
+        keep = points_uv.valid & ~points_uv.ambiguous
+        lines = np.flatnonzero(keep).astype(np.float64)
+        pos = points_uv.position_px[keep].astype(np.float64)
+        per_line = len(points_uv)
+    else:
+        orientation = orientation or "columns"
+        _check_orientation(orientation)
+        lines, pos = _line_and_pos(points_uv, orientation)
+        keep = None
+        per_line = len(lines)
+    if floor is None:
+        on_floor = np.ones(len(lines), bool)
+    elif isinstance(floor, tuple):
+        lo, hi = float(floor[0]), float(floor[1])
+        on_floor = (lines >= min(lo, hi)) & (lines <= max(lo, hi))
+    else:
+        on_floor = np.asarray(floor, dtype=bool)
+        if on_floor.shape != (per_line,):
+            raise ValueError(f"floor mask has shape {on_floor.shape}, expected ({per_line},)")
+        if keep is not None:
+            on_floor = on_floor[keep]
+        on_floor = on_floor.copy()
+    on_floor &= np.isfinite(lines) & np.isfinite(pos)
+    return lines, pos, on_floor, orientation
+
+
+def _ransac_inliers(t: np.ndarray, y: np.ndarray, degree: int, inlier_px: float,
+                    iterations: int, seed: int) -> np.ndarray:
+    """RANSAC: the inliers (bool per point, residual <= ``inlier_px``) of the best of
+    ``iterations`` polynomials through ``degree + 1`` random points (all points if none)."""
+    m = len(t)
+    vander = np.vander(t, degree + 1)
+    rng = np.random.default_rng(seed)
+    samples = np.stack([rng.choice(m, degree + 1, replace=False) for _ in range(iterations)])
+    a = vander[samples]  # (iterations, d+1, d+1)
+    b = y[samples]
+    det = np.linalg.det(a)
+    okh = np.abs(det) > 1e-12
+    best = np.ones(m, bool)
+    if okh.any():
+        coefs = np.linalg.solve(a[okh], b[okh][..., None])[..., 0]  # (h, d+1)
+        res = np.abs(vander @ coefs.T - y[:, None])  # (m, h)
+        inl = res <= inlier_px
+        count = inl.sum(axis=0)
+        score = count - np.where(inl, res, 0).sum(axis=0) / (inlier_px * m + 1e-9)
+        best = inl[:, int(np.argmax(score))]
+    if best.sum() < degree + 1:
+        best = np.ones(m, bool)
+    return best
+
+
+def _refit_inliers(t: np.ndarray, y: np.ndarray, best: np.ndarray, degree: int,
+                   inlier_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on the inliers, re-selected up to 5 times: (coefficients, inliers)."""
+    coef = np.polyfit(t[best], y[best], degree)
+    for _ in range(5):
+        res = np.abs(np.polyval(coef, t) - y)
+        new = res <= inlier_px
+        if new.sum() < degree + 1 or np.array_equal(new, best):
+            break
+        best = new
+        coef = np.polyfit(t[best], y[best], degree)
+    return coef, best
+
+
 def fit_reference_line(
     points_uv: np.ndarray | Stripe,
     floor: np.ndarray | tuple[float, float] | None = None,
@@ -787,34 +740,7 @@ def fit_reference_line(
     Deterministic for a given ``seed``. Raises ValueError if fewer than ``degree + 2`` floor
     points remain.
     """
-    if isinstance(points_uv, Stripe):
-        if orientation is not None and orientation != points_uv.orientation:
-            raise ValueError("orientation differs from the stripe's")
-        orientation = points_uv.orientation
-        keep = points_uv.valid & ~points_uv.ambiguous
-        lines = np.flatnonzero(keep).astype(np.float64)
-        pos = points_uv.position_px[keep].astype(np.float64)
-        per_line = len(points_uv)
-    else:
-        orientation = orientation or "columns"
-        _check_orientation(orientation)
-        lines, pos = _line_and_pos(points_uv, orientation)
-        keep = None
-        per_line = len(lines)
-    n = len(lines)
-    if floor is None:
-        on_floor = np.ones(n, bool)
-    elif isinstance(floor, tuple):
-        lo, hi = float(floor[0]), float(floor[1])
-        on_floor = (lines >= min(lo, hi)) & (lines <= max(lo, hi))
-    else:
-        on_floor = np.asarray(floor, dtype=bool)
-        if on_floor.shape != (per_line,):
-            raise ValueError(f"floor mask has shape {on_floor.shape}, expected ({per_line},)")
-        if keep is not None:
-            on_floor = on_floor[keep]
-        on_floor = on_floor.copy()
-    on_floor &= np.isfinite(lines) & np.isfinite(pos)
+    lines, pos, on_floor, orientation = _floor_points(points_uv, floor, orientation)
     x_all, y_all = lines[on_floor], pos[on_floor]
     m = len(x_all)
     if m < degree + 2:
@@ -822,34 +748,10 @@ def fit_reference_line(
     centre = float(0.5 * (x_all.min() + x_all.max()))
     scale = float(max(0.5 * (x_all.max() - x_all.min()), 1.0))
     t = (x_all - centre) / scale
-    vander = np.vander(t, degree + 1)
-
-    rng = np.random.default_rng(seed)
-    samples = np.stack([rng.choice(m, degree + 1, replace=False) for _ in range(iterations)])
-    a = vander[samples]  # (iterations, d+1, d+1)
-    b = y_all[samples]
-    det = np.linalg.det(a)
-    okh = np.abs(det) > 1e-12
-    best = np.ones(m, bool)
-    if okh.any():
-        coefs = np.linalg.solve(a[okh], b[okh][..., None])[..., 0]  # (h, d+1)
-        res = np.abs(vander @ coefs.T - y_all[:, None])  # (m, h)
-        inl = res <= inlier_px
-        count = inl.sum(axis=0)
-        score = count - np.where(inl, res, 0).sum(axis=0) / (inlier_px * m + 1e-9)
-        best = inl[:, int(np.argmax(score))]
-    if best.sum() < degree + 1:
-        best = np.ones(m, bool)
-    coef = np.polyfit(t[best], y_all[best], degree)
-    for _ in range(5):
-        res = np.abs(np.polyval(coef, t) - y_all)
-        new = res <= inlier_px
-        if new.sum() < degree + 1 or np.array_equal(new, best):
-            break
-        best = new
-        coef = np.polyfit(t[best], y_all[best], degree)
+    best = _ransac_inliers(t, y_all, degree, inlier_px, iterations, seed)
+    coef, best = _refit_inliers(t, y_all, best, degree, inlier_px)
     r = np.polyval(coef, t[best]) - y_all[best]
-    inliers = np.zeros(n, bool)
+    inliers = np.zeros(len(lines), bool)
     inliers[np.flatnonzero(on_floor)[best]] = True
     return ReferenceLine(tuple(float(c) for c in coef), centre, scale, orientation,
                          float(np.sqrt(np.mean(r * r))), inliers, int(best.sum()))

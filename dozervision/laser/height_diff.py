@@ -1,0 +1,88 @@
+"""The material one bulldozing pass moved: two height-map files compared, with pictures.
+
+The engine of ``dozervision diff``: both maps are read (:func:`~dozervision.laser.
+heightmap_files.load_npz`), must lie on the same grid (no resampling), and are compared over
+the cells known in both (measured, or filled between two stripes unless ``measured_only``):
+:func:`~dozervision.laser.heightmap.volume_change` in cm^3. The pictures are ``diff.png``
+(post - pre per cell, :func:`~dozervision.laser.heightmap_files.save_difference_png`) and
+``diff_mean_height.png`` (the mean height along X before and after,
+:func:`~dozervision.laser.heightmap_files.plot_mean_height_along_x`). World frame, mm.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from dozervision.errors import UserError
+from dozervision.laser.heightmap import GridMismatchError, HeightMap, VolumeChange, volume_change
+
+__all__ = ["DIFF_MEAN_HEIGHT_NAME", "DIFF_NAME", "HeightDiff", "diff_height_maps"]
+
+DIFF_NAME = "diff.png"
+DIFF_MEAN_HEIGHT_NAME = "diff_mean_height.png"
+
+
+@dataclass(frozen=True, eq=False)
+class HeightDiff:
+    """Two height maps compared: the files, the maps, the volume change, whether only
+    measured cells were compared, and the pictures written."""
+
+    pre_path: Path
+    post_path: Path
+    pre: HeightMap
+    post: HeightMap
+    change: VolumeChange
+    measured_only: bool
+    pictures: tuple[Path, ...]
+
+    def as_dict(self) -> dict:
+        """The machine-readable summary (``diff --json``): fractions 0..1, cm^3, mm."""
+        return {
+            "pre": str(self.pre_path), "post": str(self.post_path),
+            "pre_measured_fraction": self.pre.coverage,
+            "post_measured_fraction": self.post.coverage,
+            "measured_only": self.measured_only,
+            "compared_filled_fraction": self.change.fraction_compared_filled,
+            **self.change.as_dict(), "pictures": [str(p) for p in self.pictures],
+        }
+
+
+def diff_height_maps(
+    pre_path: str | os.PathLike, post_path: str | os.PathLike, *, threshold_mm: float = 0.0,
+    measured_only: bool = False, picture_dir: str | os.PathLike | None = None,
+    pictures: bool = True,
+) -> HeightDiff:
+    """Compare the height maps of two ``.npz`` files, before and after a pass.
+
+    ``threshold_mm``: changes of at most this per cell are ignored in removed and added;
+    ``measured_only``: compare only cells measured in both (not filled ones); ``pictures``:
+    write ``diff.png`` and ``diff_mean_height.png`` into ``picture_dir`` (default: POST's
+    directory). Different grids and no cell known in both are one-line :class:`UserError` s.
+    """
+    from dozervision.laser.heightmap_files import load_npz
+
+    pre_path, post_path = Path(pre_path), Path(post_path)
+    pre, post = load_npz(pre_path), load_npz(post_path)
+    use_filled = not measured_only
+    try:
+        vc = volume_change(pre, post, threshold_mm, use_filled)
+    except GridMismatchError as exc:
+        raise UserError(f"{pre_path} and {post_path}: {exc}; grid both scans with the same "
+                        "cell size and task space (the rig config's heightmap.cell_size)") from None
+    if vc.cells_compared == 0:
+        raise UserError(f"{pre_path} and {post_path}: no cell is known in both height maps")
+    written: list[Path] = []
+    if pictures:
+        from dozervision.laser.heightmap_files import plot_mean_height_along_x, save_difference_png
+
+        out = Path(picture_dir) if picture_dir is not None else post_path.parent
+        title = (f"{pre_path.name} -> {post_path.name}: removed {vc.removed_cm3:.1f} cm^3, "
+                 f"added {vc.added_cm3:.1f} cm^3, net {vc.net_cm3:+.1f} cm^3")
+        written.append(save_difference_png(pre, post, out / DIFF_NAME, title, use_filled))
+        written.append(plot_mean_height_along_x(
+            [pre, post], out / DIFF_MEAN_HEIGHT_NAME,
+            labels=[f"pre ({pre_path.name})", f"post ({post_path.name})"],
+            title="mean height across Y, per X, before and after"))
+    return HeightDiff(pre_path, post_path, pre, post, vc, bool(measured_only), tuple(written))

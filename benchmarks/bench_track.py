@@ -30,10 +30,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dozervision.camera.files import save_camera
+from dozervision.camera.files import camera_from_json, save_camera
 from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
-from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.tracking import TrackingRenderer, make_scene, scenario, tracking_set
 from dozervision.tracking.tracker import TrackerModel, TrackerState, track_frame
 

@@ -1,4 +1,5 @@
-"""Tracker accuracy on the synthetic rig's scenes (the figures in the README; tests assert them).
+"""Tracker accuracy on the synthetic rig's scenes (the figures in docs/figures.md; tests assert
+them).
 
 Tracks every frame of each cached scene with the true camera (and the Table A.3 moves also
 with `make demo`'s calibration of it, calib/tracking_camera.yaml) and prints the errors against
@@ -15,6 +16,7 @@ import numpy as np
 from dozervision.camera.files import load_camera
 from dozervision.synth.evaluate import displacement_errors_pct, track_sequence, tracking_errors
 from dozervision.synth.tracking import tracking_set
+from dozervision.tracking.tracker import STATUSES
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,7 +27,7 @@ def main() -> dict:
     for name in ("path", "distractors", "leave"):
         results, truth = track_sequence(tracking_set(name))
         e = tracking_errors(results, truth).summary()
-        counts = {s: sum(r.status == s for r in results) for s in ("tracked", "reacquired", "lost")}
+        counts = {s: sum(r.status == s for r in results) for s in STATUSES}
         print(f"  {name:<12} centre {e['centre_px_median']:.4f} px median, "
               f"{e['centre_px_p95']:.4f} px p95; world {e['world_mm_median']:.3f} mm median; "
               f"heading {e['heading_deg_median']:.4f} deg median; false poses "

@@ -34,6 +34,25 @@ def floor_dir() -> Path:
     return floor_set(seed=1, n_images=2)
 
 
+@pytest.fixture(scope="session")
+def path_set() -> Path:
+    """The synthetic robot's path among the rig's floor texture (tracking scene ``path``)."""
+    from dozervision.synth.tracking import tracking_set
+
+    return tracking_set("path")
+
+
+@pytest.fixture(scope="session")
+def true_camera_file(path_set: Path, tmp_path_factory) -> Path:
+    """The true tracking camera of :func:`path_set` as a camera file."""
+    from dozervision.camera.files import camera_from_json, save_camera
+
+    meta = json.loads((path_set / "truth.json").read_text())
+    out = tmp_path_factory.mktemp("cam") / "tracking_camera.yaml"
+    save_camera(camera_from_json(meta["camera"]), out)
+    return out
+
+
 def real_set(name: str) -> Path:
     path = REAL_DATA / name
     if not path.is_dir():

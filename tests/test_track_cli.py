@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -17,24 +15,8 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 
 from dozervision.camera.files import save_camera
-from dozervision.synth.datasets import camera_from_json
 from dozervision.synth.rigs import tracking_camera
 from dozervision.tracking.poselog import COLUMNS, read_pose_log
-
-
-@pytest.fixture(scope="module")
-def path_set() -> Path:
-    from dozervision.synth.tracking import tracking_set
-
-    return tracking_set("path")
-
-
-@pytest.fixture(scope="module")
-def true_camera_file(path_set: Path, tmp_path_factory) -> Path:
-    meta = json.loads((path_set / "truth.json").read_text())
-    out = tmp_path_factory.mktemp("cam") / "tracking_camera.yaml"
-    save_camera(camera_from_json(meta["camera"]), out)
-    return out
 
 
 def test_track_a_png_sequence_writes_one_row_per_frame(path_set, true_camera_file, tmp_path):
@@ -54,11 +36,13 @@ def test_track_a_png_sequence_writes_one_row_per_frame(path_set, true_camera_fil
     truth = read_truth(path_set)
     for r, t in zip(rows, truth, strict=False):
         assert r.t_s == pytest.approx(t.t_s, abs=1e-6)  # 16 Hz, the rig's rate
-        assert math.hypot(r.x_c_mm - t.x_c_mm, r.y_c_mm - t.y_c_mm) < 0.3
-        assert abs(r.heading_deg - t.heading_deg) < 0.1
-        assert r.x_a_mm == pytest.approx(r.x_b_mm + 150 * math.cos(math.radians(r.heading_deg)),
+        p = r.pose
+        assert math.hypot(p.x_c_mm - t.x_c_mm, p.y_c_mm - t.y_c_mm) < 0.3
+        assert abs(p.heading_deg - t.heading_deg) < 0.1
+        assert p.x_a_mm == pytest.approx(p.x_b_mm + 150 * math.cos(math.radians(p.heading_deg)),
                                          abs=2e-3)
-    assert math.isnan(rows[0].v_b_mm_s) and all(math.isfinite(r.v_b_mm_s) for r in rows[1:])
+    assert math.isnan(rows[0].pose.v_b_mm_s)
+    assert all(math.isfinite(r.pose.v_b_mm_s) for r in rows[1:])
     pictures = sorted(preview.glob("preview_*.png"))
     assert len(pictures) == 40
     img = cv2.imread(str(pictures[10]))
@@ -122,3 +106,14 @@ def test_ctrl_c_keeps_every_row_and_prints_the_summary(tmp_path):
     n = int(out.split("frames ")[1].split(":")[0])
     assert len(rows) == n >= 10
     assert [r.frame for r in rows] == list(range(n))
+
+
+def test_track_help_starts_without_the_tracker_opencv_or_serial():
+    code = ("import sys\nfrom dozervision import cli\n"
+            "try:\n    cli.main(['track', '--help'])\nexcept SystemExit:\n    pass\n"
+            "heavy = ('dozervision.tracking', 'cv2', 'serial', 'numpy', 'scipy', 'matplotlib')\n"
+            "print(sorted(m for m in sys.modules if m.startswith(heavy)), file=sys.stderr)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert "--source" in proc.stdout
+    assert proc.stderr.strip() == "[]", proc.stderr

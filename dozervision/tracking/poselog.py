@@ -4,24 +4,26 @@ Columns (units in the names; world frame of the rig, mm; heading in degrees from
 +Y, A.17): ``t_s,frame,x_c_mm,y_c_mm,x_b_mm,y_b_mm,heading_deg,v_b_mm_s,x_a_mm,status``.
 A ``lost`` row has empty pose fields (never a stale pose); ``v_b_mm_s`` is empty on the first
 frame of a run of found frames (no backward difference).
+
+A row is a :class:`~dozervision.tracking.tracker.FrameResult`: :func:`format_row` writes one,
+:func:`read_pose_log` gives them back (with the :class:`~dozervision.tracking.tracker.Pose`
+of every found frame, without the target fits and search region the log does not hold).
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 from dozervision.errors import UserError
-from dozervision.tracking.tracker import FrameResult
+from dozervision.tracking.tracker import LOST, STATUSES, FrameResult, Pose
 
-COLUMNS = (
-    "t_s", "frame", "x_c_mm", "y_c_mm", "x_b_mm", "y_b_mm", "heading_deg", "v_b_mm_s", "x_a_mm",
-    "status",
-)
-STATUSES = ("tracked", "reacquired", "lost")
+#: the pose's columns and the decimals they are written with (mm to 1 um, heading to 1e-4 deg)
+POSE_COLUMNS = (("x_c_mm", 3), ("y_c_mm", 3), ("x_b_mm", 3), ("y_b_mm", 3), ("heading_deg", 4),
+                ("v_b_mm_s", 2), ("x_a_mm", 3))
+COLUMNS = ("t_s", "frame", *(name for name, _ in POSE_COLUMNS), "status")
 
 
 def _num(x: float, digits: int) -> str:
@@ -29,15 +31,13 @@ def _num(x: float, digits: int) -> str:
 
 
 def format_row(result: FrameResult) -> list[str]:
-    """The CSV fields of one frame (mm to 1 um, heading to 1e-4 deg, time to 1 us)."""
+    """The CSV fields of one frame (time to 1 us; the pose as :data:`POSE_COLUMNS` says)."""
     p = result.pose
     row = [f"{result.t_s:.6f}", str(result.frame)]
     if p is None:
-        return row + [""] * 7 + [result.status]
-    return row + [
-        _num(p.x_c_mm, 3), _num(p.y_c_mm, 3), _num(p.x_b_mm, 3), _num(p.y_b_mm, 3),
-        _num(p.heading_deg, 4), _num(p.v_b_mm_s, 2), _num(p.x_a_mm, 3), result.status,
-    ]
+        return row + [""] * len(POSE_COLUMNS) + [result.status]
+    return row + [_num(getattr(p, name), digits) for name, digits in POSE_COLUMNS] + [
+        result.status]
 
 
 class PoseLogWriter:
@@ -68,24 +68,11 @@ class PoseLogWriter:
         self.close()
 
 
-@dataclass(frozen=True)
-class LogRow:
-    """One parsed pose-log row; pose fields are NaN on a lost frame."""
+def read_pose_log(path: Path | str) -> list[FrameResult]:
+    """Read a pose log back, one :class:`FrameResult` per row (``pose`` None on a lost row).
 
-    t_s: float
-    frame: int
-    x_c_mm: float
-    y_c_mm: float
-    x_b_mm: float
-    y_b_mm: float
-    heading_deg: float
-    v_b_mm_s: float
-    x_a_mm: float
-    status: str
-
-
-def read_pose_log(path: Path | str) -> list[LogRow]:
-    """Read a pose log; a malformed file is a :class:`UserError` naming the file and line."""
+    A malformed file is a :class:`UserError` naming the file and line.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -95,16 +82,21 @@ def read_pose_log(path: Path | str) -> list[LogRow]:
     header = next(reader, None)
     if header is None or tuple(header) != COLUMNS:
         raise UserError(f"{path}: not a pose log (expected the header {','.join(COLUMNS)})")
-    rows = []
-    for line_no, fields in enumerate(reader, start=2):
-        if len(fields) != len(COLUMNS):
-            raise UserError(f"{path}:{line_no}: expected {len(COLUMNS)} fields, got {len(fields)}")
-        status = fields[-1]
-        if status not in STATUSES:
-            raise UserError(f"{path}:{line_no}: unknown status {status!r}")
-        try:
-            nums = [float(f) if f else math.nan for f in fields[2:9]]
-            rows.append(LogRow(float(fields[0]), int(fields[1]), *nums, status))
-        except ValueError:
-            raise UserError(f"{path}:{line_no}: a field is not a number") from None
-    return rows
+    return [_parse_row(path, line_no, fields) for line_no, fields in enumerate(reader, start=2)]
+
+
+def _parse_row(path: Path, line_no: int, fields: list[str]) -> FrameResult:
+    """One row; empty pose fields are NaN, and a lost row has no pose (whatever its fields)."""
+    if len(fields) != len(COLUMNS):
+        raise UserError(f"{path}:{line_no}: expected {len(COLUMNS)} fields, got {len(fields)}")
+    status = fields[-1]
+    if status not in STATUSES:
+        raise UserError(f"{path}:{line_no}: unknown status {status!r}")
+    try:
+        t_s, frame = float(fields[0]), int(fields[1])
+        values = {name: float(f) if f else math.nan
+                  for (name, _), f in zip(POSE_COLUMNS, fields[2:-1], strict=True)}
+    except ValueError:
+        raise UserError(f"{path}:{line_no}: a field is not a number") from None
+    pose = None if status == LOST else Pose(t_s, frame, **values)
+    return FrameResult(t_s, frame, status, pose)

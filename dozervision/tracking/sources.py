@@ -63,19 +63,20 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 
 from dozervision.errors import UserError
+
+if TYPE_CHECKING:
+    from concurrent.futures import Future, ThreadPoolExecutor
 
 DEFAULT_FPS = 16.0  # the reference rig's tracker rate, Hz
 SIDECAR_NAME = "timestamps.csv"
@@ -182,6 +183,8 @@ def native_stderr_captured() -> Iterator[list[str]]:
     them into one clear message instead. The captured lines are in the yielded list after the
     block. If fd 2 cannot be duplicated, nothing is captured.
     """
+    import tempfile  # here, not at start-up: only cameras and videos need it
+
     lines: list[str] = []
     sys.stderr.flush()
     try:
@@ -641,8 +644,12 @@ class ImageSequence(FrameSource):
         self._times = times
         self._i = 0
         self.read_ahead = max(0, int(read_ahead))
-        self._pool = (ThreadPoolExecutor(1, "dozervision-readahead") if self.read_ahead
-                      and len(files) > 1 else None)
+        self._pool: ThreadPoolExecutor | None = None
+        if self.read_ahead and len(files) > 1:
+            # imported when needed: concurrent.futures (logging with it) is ~4 ms of start-up
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, "dozervision-readahead")
         self._ahead: deque[Future] = deque()  # decodes of files _i .. _i + len - 1
         # the first decodable file gives the size before iteration (and proves the set usable)
         first = _decode(files[0])
@@ -793,56 +800,77 @@ def open_source(spec: str, *, fps: float | None = None, default_fps: float = DEF
     spec = spec.strip()
     if not spec:
         raise UserError(f"empty frame source; use {ACCEPTED_FORMS}")
-    path = Path(spec)
-    is_sequence = (glob.has_magic(spec) and not path.exists()) or path.is_dir() or (
-        path.suffix.lower() in IMAGE_SUFFIXES)
+    is_sequence = _names_a_sequence(spec)
     if timestamps is not None and not is_sequence:
         raise UserError(f"{timestamps}: a timestamps file applies to image sequences only,"
                         f" not to {spec}")
-
     if re.fullmatch(r"\d+", spec):
         index = int(spec)
         return CameraSource(camera_opener(index, fps), f"cam{index}",
                             reopen_timeout_s=reopen_timeout_s, description=f"camera {index}",
                             warn=warn)
-
     if spec == "synth" or spec.startswith("synth:"):
-        scene = spec.partition(":")[2] or "path"
-        try:
-            from dozervision.synth.tracking import live_frames
-        except ModuleNotFoundError as exc:
-            if exc.name != "dozervision.synth.tracking":
-                raise
-            raise UserError(f"{spec}: the synthetic tracking rig is not installed"
-                            " (dozervision.synth.tracking)") from exc
-        rate = fps or default_fps
-        return SynthSource(live_frames(scene, seed=seed, fps=rate, loop=loop), scene,
-                           fps=rate, realtime=True if realtime is None else realtime, warn=warn)
-
-    pace = bool(realtime)
+        paced = True if realtime is None else realtime
+        return _open_synth(spec, fps or default_fps, realtime=paced, seed=seed, loop=loop,
+                           warn=warn)
     if is_sequence:
-        files = sequence_files(spec)
-        if timestamps is not None and fps is not None:
-            raise UserError(f"{timestamps}: give either --fps or a timestamps file, not both")
-        sidecar = timestamps
-        if sidecar is None and fps is None:
-            auto = files[0].parent / SIDECAR_NAME
-            sidecar = auto if auto.is_file() else None
-        times = read_sidecar(Path(sidecar), files, warn) if sidecar is not None else None
-        rate = fps or default_fps
-        clock = f"times from {sidecar}" if sidecar is not None else f"{rate:g} fps"
-        return ImageSequence(files, times=times, fps=rate, read_ahead=read_ahead,
-                             bad_frames=bad_frames, realtime=pace,
-                             description=f"images {spec} ({len(files)} files, {clock})",
-                             warn=warn)
+        return _open_sequence(spec, fps, default_fps, timestamps, realtime=bool(realtime),
+                              read_ahead=read_ahead, bad_frames=bad_frames, warn=warn)
+    return _open_video(spec, fps, default_fps, realtime=bool(realtime), warn=warn)
 
-    if path.suffix.lower() in VIDEO_SUFFIXES or path.is_file():
-        if path.suffix.lower() not in VIDEO_SUFFIXES:
-            try:
-                return VideoSource(path, fps=fps, default_fps=default_fps, realtime=pace,
-                                   warn=warn)
-            except UserError:
-                raise UserError(f"{spec}: not a frame source; use {ACCEPTED_FORMS}") from None
-        return VideoSource(path, fps=fps, default_fps=default_fps, realtime=pace, warn=warn)
 
+def _names_a_sequence(spec: str) -> bool:
+    """A glob that names no existing file, a directory, or one image file."""
+    path = Path(spec)
+    return (glob.has_magic(spec) and not path.exists()) or path.is_dir() or (
+        path.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _open_synth(spec: str, fps: float, *, realtime: bool, seed: int, loop: bool,
+                warn: Warn | None) -> SynthSource:
+    """``synth[:SCENE]`` rendered at ``fps`` (Hz); the scene defaults to ``path``."""
+    scene = spec.partition(":")[2] or "path"
+    try:
+        from dozervision.synth.tracking import live_frames
+    except ModuleNotFoundError as exc:
+        if exc.name != "dozervision.synth.tracking":
+            raise
+        raise UserError(f"{spec}: the synthetic tracking rig is not installed"
+                        " (dozervision.synth.tracking)") from exc
+    return SynthSource(live_frames(scene, seed=seed, fps=fps, loop=loop), scene, fps=fps,
+                       realtime=realtime, warn=warn)
+
+
+def _open_sequence(spec: str, fps: float | None, default_fps: float, timestamps: Path | None,
+                   *, realtime: bool, read_ahead: int, bad_frames: BadFrames,
+                   warn: Warn | None) -> ImageSequence:
+    """An image glob, directory or file; times from ``timestamps``, the sidecar found next to
+    the frames (unless ``fps`` is given), or index / (``fps`` or ``default_fps``)."""
+    files = sequence_files(spec)
+    if timestamps is not None and fps is not None:
+        raise UserError(f"{timestamps}: give either --fps or a timestamps file, not both")
+    sidecar = timestamps
+    if sidecar is None and fps is None:
+        auto = files[0].parent / SIDECAR_NAME
+        sidecar = auto if auto.is_file() else None
+    times = read_sidecar(Path(sidecar), files, warn) if sidecar is not None else None
+    rate = fps or default_fps
+    clock = f"times from {sidecar}" if sidecar is not None else f"{rate:g} fps"
+    return ImageSequence(files, times=times, fps=rate, read_ahead=read_ahead,
+                         bad_frames=bad_frames, realtime=realtime,
+                         description=f"images {spec} ({len(files)} files, {clock})", warn=warn)
+
+
+def _open_video(spec: str, fps: float | None, default_fps: float, *, realtime: bool,
+                warn: Warn | None) -> VideoSource:
+    """A video file: by its suffix, or any other file the decoder can read."""
+    path = Path(spec)
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        return VideoSource(path, fps=fps, default_fps=default_fps, realtime=realtime, warn=warn)
+    if path.is_file():
+        try:
+            return VideoSource(path, fps=fps, default_fps=default_fps, realtime=realtime,
+                               warn=warn)
+        except UserError:
+            raise UserError(f"{spec}: not a frame source; use {ACCEPTED_FORMS}") from None
     raise UserError(f"{spec}: no such file, directory or device; use {ACCEPTED_FORMS}")

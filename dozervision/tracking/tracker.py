@@ -3,7 +3,11 @@
 A pure step function: ``track_frame(model, state, grey, t_s, frame) -> (result, new_state)``.
 :class:`TrackerModel` holds what is fixed for a run (camera, target geometry, limits);
 :class:`TrackerState` what one frame hands to the next (the ROI, the last pose). The live loop
-(:mod:`dozervision.commands.track`) is a thin shell around it.
+(:mod:`dozervision.tracking.session`) is a thin shell around it.
+
+:class:`Pose` and :class:`FrameResult` are the one in-memory form of a frame's pose: the tracker
+makes them, the pose log (:mod:`dozervision.tracking.poselog`) writes and reads them back, and
+:func:`dozervision.tracking.session.pose_message` turns them into the POSE message for PC1.
 
 ROI policy: the whole frame is searched until both targets are found; then a window centred on
 the midpoint of the two targets, of half-size half their separation plus the large target's
@@ -12,7 +16,7 @@ doubles the window about its centre, step by step, back to the full frame. Every
 exactly one result: ``tracked`` (found in the window that followed them), ``reacquired`` (found
 by a larger search after a lost frame, or first found), or ``lost`` (no pose; never a stale one).
 
-World frame and units: see README "Coordinate frames": mm, heading in degrees from +X towards +Y.
+World frame and units: see docs/coordinate-frames.md: mm, heading in degrees from +X towards +Y.
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ from dozervision.tracking.targets import (
 )
 
 __all__ = [
+    "LOST",
+    "REACQUIRED",
+    "STATUSES",
+    "TRACKED",
     "FrameResult",
     "Pose",
     "TrackerModel",
@@ -44,6 +52,7 @@ __all__ = [
 ]
 
 TRACKED, REACQUIRED, LOST = "tracked", "reacquired", "lost"
+STATUSES = (TRACKED, REACQUIRED, LOST)  #: every frame's result has exactly one of these
 
 
 @dataclass(frozen=True)
@@ -53,7 +62,8 @@ class Pose:
     ``x_c_mm, y_c_mm``: the large target (robot centre); ``x_b_mm, y_b_mm``: the small one (blade
     edge); ``heading_deg`` = atan2(y_b - y_c, x_b - x_c) (A.17); ``v_b_mm_s`` the backward
     difference of x_b over the previous frame's timestamp (NaN when the previous frame had no
-    pose); ``x_a_mm`` = x_b + delta_a cos(heading), where h_a is taken.
+    pose); ``x_a_mm`` = x_b + delta_a cos(heading), where h_a is taken. ``large`` and ``small``
+    are the target fits the pose was measured from; a pose read back from a pose log has none.
     """
 
     t_s: float
@@ -65,8 +75,8 @@ class Pose:
     heading_deg: float
     v_b_mm_s: float
     x_a_mm: float
-    large: TargetFit
-    small: TargetFit
+    large: TargetFit | None = None
+    small: TargetFit | None = None
 
     @property
     def separation_mm(self) -> float:
@@ -75,13 +85,16 @@ class Pose:
 
 @dataclass(frozen=True)
 class FrameResult:
-    """What the tracker made of one frame. ``roi`` = (u0, v0, u1, v1) px, the region searched."""
+    """What the tracker made of one frame: ``status`` one of :data:`STATUSES`, ``pose`` None
+    when lost. ``roi`` = (u0, v0, u1, v1) px, the region searched; a frame read back from a
+    pose log has no ``roi`` (None), ``candidates`` or ``fits``.
+    """
 
     t_s: float
     frame: int
     status: str
     pose: Pose | None
-    roi: tuple[int, int, int, int]
+    roi: tuple[int, int, int, int] | None = None
     candidates: tuple[Blob, ...] = ()
     fits: tuple[TargetFit, ...] = ()
 

@@ -1,0 +1,360 @@
+"""A live tracking session: frames from a source -> :func:`track_frame` -> outputs -> a summary.
+
+:func:`run_session` is what ``dozervision track`` does: it loads the rig and the tracking
+camera, opens the frame source and the outputs, tracks every frame and returns a
+:class:`SessionResult` (the counts and times of :class:`Summary`, and how the run ended).
+
+Every frame's result goes, in order, to a list of outputs, each an object with
+``write(arrived, result)`` and ``close()`` (:class:`Output`): the POSE message to PC1, the pose
+log, the summary, then the preview. A further per-frame output (the PROFILE message of the
+material variables) is one more object in that list. The summary takes a frame's processing
+time when its turn comes, so the time runs from the frame's arrival to its pose published and
+logged, and leaves out the preview's drawing.
+
+Clocks: ``time.perf_counter()`` for processing times; ``time.monotonic()`` for the link (a
+camera's ``t_s`` is on it too, so it is the POSE's capture time; a recorded frame's capture
+time is its arrival).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from dozervision.camera.files import load_camera
+from dozervision.camera.model import CameraModel
+from dozervision.config import RigConfig, load_rig
+from dozervision.errors import UserError
+from dozervision.tracking.sources import Frame, FrameSource, open_source
+from dozervision.tracking.tracker import (
+    LOST,
+    REACQUIRED,
+    STATUSES,
+    TRACKED,
+    FrameResult,
+    TrackerModel,
+    TrackerState,
+    track_frame,
+)
+
+if TYPE_CHECKING:
+    from dozervision.link import protocol
+    from dozervision.link.serial_link import Link
+
+__all__ = [
+    "Arrived",
+    "Output",
+    "SessionResult",
+    "Summary",
+    "load_tracking_camera",
+    "pose_message",
+    "run_session",
+]
+
+
+@dataclass(frozen=True)
+class Arrived:
+    """A frame as the session received it: ``perf_s`` = ``time.perf_counter()`` and
+    ``monotonic_s`` = ``time.monotonic()`` at its arrival (s); ``capture_s`` its capture time
+    on the ``time.monotonic()`` clock (a camera's ``t_s``, else the arrival)."""
+
+    frame: Frame
+    perf_s: float
+    monotonic_s: float
+    capture_s: float
+
+    @classmethod
+    def now(cls, frame: Frame, live: bool) -> Arrived:
+        """Stamp ``frame`` on arrival; ``live``: it is a camera's (``t_s`` is monotonic)."""
+        perf_s, monotonic_s = time.perf_counter(), time.monotonic()
+        return cls(frame, perf_s, monotonic_s, frame.t_s if live else monotonic_s)
+
+
+class Output(Protocol):
+    """Something every frame's result goes to, in the session's order."""
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class Summary:
+    """Counts and per-frame processing times (s) of a run; truth errors for the synthetic rig.
+
+    An :class:`Output`: :meth:`write` records a frame's time from its arrival until then.
+    """
+
+    frames: int = 0
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STATUSES, 0))
+    times_s: list[float] = field(default_factory=list)
+    read_errors: int = 0
+    wall_s: float = 0.0
+    centre_err_px: list[float] = field(default_factory=list)
+    world_err_mm: list[float] = field(default_factory=list)
+    false_poses: int = 0
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self.add(result, time.perf_counter() - arrived.perf_s)
+        if arrived.frame.error is not None:
+            self.read_errors += 1
+        if arrived.frame.truth is not None:
+            self.add_truth(result, arrived.frame.truth)
+
+    def close(self) -> None:
+        pass
+
+    def add(self, result: FrameResult, seconds: float) -> None:
+        self.frames += 1
+        self.counts[result.status] += 1
+        self.times_s.append(seconds)
+
+    def add_truth(self, result: FrameResult, truth: object) -> None:
+        """Compare with the synthetic rig's true state (a ``RobotState``)."""
+        if result.pose is None:
+            return
+        from dozervision.synth.evaluate import FALSE_POSE_MM, pose_errors
+
+        e_px, e_mm, _ = pose_errors(result.pose, truth)
+        self.world_err_mm += e_mm
+        self.centre_err_px += e_px
+        if max(e_mm) > FALSE_POSE_MM:
+            self.false_poses += 1
+
+    def lines(self) -> list[str]:
+        t = np.array(self.times_s or [math.nan]) * 1e3
+        fps = self.frames / self.wall_s if self.wall_s > 0 else math.nan
+        out = [
+            f"frames {self.frames}: tracked {self.counts[TRACKED]}, reacquired "
+            f"{self.counts[REACQUIRED]}, lost {self.counts[LOST]}"
+            + (f" ({self.read_errors} unreadable)" if self.read_errors else ""),
+            f"processing per frame: median {np.median(t):.2f} ms, 99th percentile "
+            f"{np.percentile(t, 99):.2f} ms; {fps:.1f} frames/s overall",
+        ]
+        if self.centre_err_px:
+            px, mm = np.array(self.centre_err_px), np.array(self.world_err_mm)
+            out.append(
+                f"against the synthetic truth: centre error median {np.median(px):.3f} px, "
+                f"95th percentile {np.percentile(px, 95):.3f} px; world error median "
+                f"{np.median(mm):.3f} mm; false poses {self.false_poses}")
+        return out
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """How a session ended: its :class:`Summary`; ``interrupted`` by Ctrl-C; ``failure`` why
+    the source gave up (a camera that stopped delivering; None otherwise); the pose log's path
+    and the link's counters line, if there were a log and a link."""
+
+    summary: Summary
+    interrupted: bool = False
+    failure: str | None = None
+    log_path: Path | None = None
+    link_report: str | None = None
+
+    def lines(self) -> list[str]:
+        """The report for the user, one line each."""
+        out = ["interrupted"] if self.interrupted else []
+        out += self.summary.lines()
+        if self.log_path is not None:
+            out.append(f"pose log: {self.log_path}")
+        if self.link_report is not None:
+            out.append(self.link_report)
+        return out
+
+
+def load_tracking_camera(path: Path) -> CameraModel:
+    """The tracking camera; without a floor pose it cannot map pixels to the world."""
+    camera = load_camera(path)
+    if not camera.has_floor_pose:
+        raise UserError(
+            f"{path}: the camera file has no floor pose; run `dozervision calibrate-floor` "
+            f"with an image of the board lying on the floor first")
+    return camera
+
+
+def pose_message(result: FrameResult, capture_s: float) -> protocol.Pose:
+    """The POSE message of one frame; ``capture_s`` on the time.monotonic() clock."""
+    from dozervision.link import protocol as p
+
+    capture_us = int(round(capture_s * 1e6))
+    pose = result.pose
+    if pose is None:
+        return p.Pose.lost(capture_us, 0, result.frame)
+    status = p.PoseStatus.TRACKED if result.status == TRACKED else p.PoseStatus.REACQUIRED
+    return p.Pose(capture_us, 0, result.frame, pose.x_c_mm, pose.y_c_mm, pose.x_b_mm,
+                  pose.y_b_mm, pose.heading_deg, pose.v_b_mm_s, pose.x_a_mm, status)
+
+
+def run_session(
+    source: str, *, camera_path: Path | None = None, rig_path: Path | None = None,
+    log_path: Path | None = None, preview_path: Path | None = None,
+    max_frames: int | None = None, fps: float | None = None, timestamps_path: Path | None = None,
+    realtime: bool | None = None, serial_port: str | None = None,
+    serial_log_path: Path | None = None,
+) -> SessionResult:
+    """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
+    options); Ctrl-C ends it too, with its result.
+
+    ``source``: the ``--source`` string (:func:`open_source`); ``camera_path``: tracking camera
+    file with a floor pose (None: the rig's ``tracking_camera.calibration``); ``rig_path``: rig
+    configuration (None: packaged); ``log_path``: pose log CSV; ``preview_path``: preview
+    directory or video file; ``max_frames``: stop after this many; ``fps`` (Hz),
+    ``timestamps_path``, ``realtime``: as for :func:`open_source`; ``serial_port``: publish
+    every POSE to PC1 there; ``serial_log_path``: JSON-lines log of the link. An output given
+    None is not made. Bad input (rig, camera, source, an output that cannot be written, a
+    frame of another size than the calibration) is a :class:`UserError`; everything opened is
+    closed either way.
+    """
+    rig = load_rig(rig_path)
+    camera = load_tracking_camera(camera_path or Path(rig.tracking_camera.calibration_path))
+    model = TrackerModel.from_rig(camera, rig)
+    frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
+                         timestamps=timestamps_path, realtime=realtime)
+    summary = Summary()
+    interrupted = False
+    with contextlib.ExitStack() as stack:
+        stack.callback(frames.close)
+        log = _open_log(log_path, stack)
+        link = _open_link(serial_port, serial_log_path, rig, stack)
+        outputs: list[Output] = [out for out in (link, log) if out is not None] + [summary]
+        open_preview = _preview_opener(
+            preview_path, fps or rig.tracking_camera.frame_rate_hz, stack)
+        start = time.perf_counter()
+        try:
+            _track_frames(model, frames, outputs, open_preview, max_frames)
+        except KeyboardInterrupt:
+            interrupted = True
+        summary.wall_s = time.perf_counter() - start
+    return SessionResult(
+        summary, interrupted, frames.end_reason if frames.failed else None, log_path,
+        None if link is None else f"serial link {serial_port}: {link.report()}")
+
+
+def _track_frames(
+    model: TrackerModel, source: FrameSource, outputs: list[Output],
+    open_preview: Callable[[tuple[int, int]], Output | None], max_frames: int | None,
+) -> None:
+    """The loop: each frame (up to ``max_frames``) tracked and handed to every output.
+
+    The first frame's size is checked against the calibration before it is tracked, and the
+    preview (which needs that size) opened then.
+    """
+    state = TrackerState()
+    for k, frame in enumerate(itertools.islice(source, max_frames)):
+        arrived = Arrived.now(frame, source.live)
+        if k == 0:
+            h, w = frame.image.shape[:2]
+            model.camera.check_image_size(w, h, f"frame {frame.name}")
+            preview = open_preview((w, h))
+            if preview is not None:
+                outputs = [*outputs, preview]
+        result, state = _track(model, state, frame)
+        for output in outputs:
+            output.write(arrived, result)
+
+
+def _track(
+    model: TrackerModel, state: TrackerState, frame: Frame
+) -> tuple[FrameResult, TrackerState]:
+    """One frame's result and the next state; an unreadable frame is lost in its place and
+    the next one is searched for afresh."""
+    if frame.error is not None:
+        return FrameResult(frame.t_s, frame.index, LOST, None, model.full_frame), TrackerState()
+    return track_frame(model, state, frame.image, frame.t_s, frame.index)
+
+
+# ---- the outputs ---------------------------------------------------------------------------
+
+
+class _LogOutput:
+    """The pose log (CSV), one row per frame."""
+
+    def __init__(self, path: Path) -> None:
+        from dozervision.tracking.poselog import PoseLogWriter
+
+        self._writer = PoseLogWriter(path)
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self._writer.write(result)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class _LinkOutput:
+    """Every frame's POSE to PC1 (a lost frame too, so PC1 knows the tracker is alive)."""
+
+    def __init__(self, link: Link) -> None:
+        self._link = link
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self._link.publish_pose(pose_message(result, arrived.capture_s),
+                                arrival_s=arrived.monotonic_s)
+
+    def close(self) -> None:
+        self._link.close()
+
+    def report(self) -> str:
+        """The link's counters (after :meth:`close`, complete)."""
+        return self._link.stats().summary()
+
+
+class _PreviewOutput:
+    """The preview picture of every frame (ROI, ellipses, heading), PNGs or a video."""
+
+    def __init__(self, target: Path, fps: float, size: tuple[int, int]) -> None:
+        from dozervision.tracking.preview import PreviewWriter, draw
+
+        self._draw = draw
+        self._writer = PreviewWriter(target, fps, size)
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self._writer.write(self._draw(arrived.frame.image, result), result.frame)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def _open_log(path: Path | None, stack: contextlib.ExitStack) -> _LogOutput | None:
+    return None if path is None else stack.enter_context(contextlib.closing(_LogOutput(path)))
+
+
+def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
+               stack: contextlib.ExitStack) -> _LinkOutput | None:
+    """The serial link to PC1, started, if a port is given; ``log_path``: its JSON-lines log."""
+    if port is None:
+        return None
+    from dozervision.link.serial_link import Link
+
+    # the link's reader and writer threads wait for the GIL while the session runs Python
+    # code; a 1 ms switch interval (default 5 ms) keeps the pose's way to the port short
+    # (benchmarks/bench_link.py: p99 26 ms -> 1.5 ms with a busy caller)
+    sys.setswitchinterval(0.001)
+    # a port that is not there yet (PC1 off, adapter unplugged) is waited for in the
+    # background: the tracker logs poses meanwhile
+    link = Link.from_config(rig.serial, port=port, log=log_path, wait_for_port=True).start()
+    return stack.enter_context(contextlib.closing(_LinkOutput(link)))
+
+
+def _preview_opener(
+    path: Path | None, fps: float, stack: contextlib.ExitStack
+) -> Callable[[tuple[int, int]], Output | None]:
+    """A function of the frame size (w, h) px that opens the preview at ``path`` (a video at
+    ``fps`` Hz), or gives None if there is none to make."""
+
+    def open_preview(size: tuple[int, int]) -> _PreviewOutput | None:
+        if path is None:
+            return None
+        return stack.enter_context(contextlib.closing(_PreviewOutput(path, fps, size)))
+
+    return open_preview

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 
 from dozervision.camera.calibration import calibrate_intrinsics
+from dozervision.camera.calibration_run import detect_views
 from dozervision.camera.files import save_camera
-from dozervision.commands.calibrate import detect_all
 from dozervision.synth.datasets import calibration_set
 
 
@@ -41,7 +41,7 @@ def plain_opencv(files: list[Path]) -> float:
 
 
 def ours(files: list[Path], out: Path, jobs: int = 2) -> float:
-    dets, size = detect_all(files, (9, 6), "classic", jobs, quiet=True)
+    dets, size = detect_views(files, (9, 6), "classic", jobs)
     res = calibrate_intrinsics([str(f) for f in files], dets, (9, 6), 30.0, size)
     save_camera(res.camera, out)
     return res.camera.fx

@@ -16,9 +16,18 @@ from dozervision.camera.calibration import (
     calibrate_intrinsics,
     leave_one_out_errors,
 )
+from dozervision.camera.calibration_run import (
+    calibrate_floor_images,
+    calibrate_images,
+    calibration_summary,
+    detect_views,
+    floor_summary,
+)
 from dozervision.camera.chessboard import board_points, detect_chessboard
+from dozervision.camera.files import camera_from_json, load_camera, save_camera
 from dozervision.camera.floor import calibrate_floor, floor_world_points
-from dozervision.synth.datasets import camera_from_json
+from dozervision.errors import UserError
+from dozervision.synth.evaluate import camera_errors
 from dozervision.synth.rigs import tracking_camera
 
 
@@ -119,8 +128,6 @@ def test_floor_pose_world_error(synth_result, floor_dir):
 
 
 def test_floor_board_moved_between_images_is_an_error(synth_result, floor_dir):
-    from dozervision.errors import UserError
-
     truth = json.loads((floor_dir / "truth.json").read_text())
     c = np.array(truth["corners_px"])
     with pytest.raises(UserError, match="board is .* px away"):
@@ -151,3 +158,72 @@ def test_bad_low_resolution_set_warns(side):
     assert res.rms_px < 0.3  # the fit looks fine ...
     assert any("undetermined" in w for w in res.warnings)  # ... the parameters are not
     assert any("fx and fy differ" in w for w in res.warnings)
+
+
+# --- runs over image files (the engines of `calibrate` and `calibrate-floor`) ---------------
+
+
+def test_detect_views_reads_in_order_and_checks_sizes(tmp_path, calib_set, calib_truth):
+    files = sorted(calib_set.glob("view_0*.png"))
+    dets, size = detect_views(files, (9, 6), jobs=3)
+    assert size == (640, 480) and len(dets) == len(files) == 10
+    for det, view in zip(dets, calib_truth["views"], strict=False):  # order kept across threads
+        assert np.abs(det.corners_px - np.array(view["corners_px"])).max() < 0.2
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((240, 320), np.uint8))
+    with pytest.raises(UserError, match="small.png: image is 320x240 px"):
+        detect_views([files[0], small], (9, 6))
+
+
+def test_calibrate_images_writes_the_camera_files_and_summary(tmp_path, calib_set, calib_truth):
+    out, ros = tmp_path / "cam" / "c.yaml", tmp_path / "ros.yaml"
+    res = calibrate_images([str(calib_set / "view_0*.png")], (9, 6), 30.0, out, ros=ros)
+    true = camera_from_json(calib_truth["camera"])
+    assert abs(res.camera.fx / true.fx - 1) < 0.002 and len(res.used) == 10
+    assert load_camera(out).fx == res.camera.fx and load_camera(ros).fx == res.camera.fx
+    summary = calibration_summary(res, out)
+    assert json.loads(json.dumps(summary)) == summary
+    assert summary["output"] == str(out) and summary["views_used"] == 10
+    assert [v["file"] for v in summary["views"]] == [
+        str(f) for f in sorted(calib_set.glob("view_0*.png"))]
+    with pytest.raises(UserError, match="no 10x7 chessboard found in any of the 10 image"):
+        calibrate_images([str(calib_set / "view_0*.png")], (10, 7), 30.0, tmp_path / "x.yaml")
+    assert not (tmp_path / "x.yaml").exists()
+
+
+def test_calibrate_floor_images_skips_boardless_images_and_says_so(
+        tmp_path, synth_result, floor_dir):
+    cam_file = tmp_path / "cam.yaml"
+    save_camera(synth_result[2].camera, cam_file)
+    truth = json.loads((floor_dir / "truth.json").read_text())
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640), 90, np.uint8))
+    warned = []
+    out = tmp_path / "floor.yaml"
+    res = calibrate_floor_images([str(floor_dir / truth["files"][0]), str(blank)], cam_file,
+                                 (7, 5), 150.0, out, warn=warned.append)
+    assert warned == [f"board not found in {blank}; skipped"]
+    assert res.images_used == 1 and load_camera(out).has_floor_pose
+    true = camera_from_json(truth["camera"])
+    assert np.linalg.norm(res.camera.centre_world_mm - true.centre_world_mm) < 3.0
+    summary = floor_summary(res, out)
+    assert summary["images_used"] == 1 and summary["output"] == str(out)
+    assert summary["world_error_mm"]["mean_abs_dx"] == res.error_mm[0]
+    np.testing.assert_allclose(summary["rotation_matrix"], res.camera.rotation)
+    with pytest.raises(UserError, match="no 7x5 chessboard found in any of the 1 image"):
+        calibrate_floor_images([str(blank)], cam_file, (7, 5), 150.0, out)
+
+
+def test_camera_errors_of_a_shifted_camera():
+    true = tracking_camera()
+    shift = np.array([10.0, -4.0, 0.0])  # camera centre moved, orientation kept
+    moved = true.with_floor_pose(true.rotation, true.translation_mm - true.rotation @ shift)
+    err = camera_errors(moved, true)
+    np.testing.assert_allclose(err.centre_mm, shift, atol=1e-9)
+    assert set(err.world_mm) == {0.0, 190.0}
+    for z in (0.0, 190.0):  # a pure shift moves every pixel's world point by the shift
+        assert err.world_mm[z].shape == (108,)
+        np.testing.assert_allclose(err.world_mm[z], np.linalg.norm(shift), rtol=1e-9)
+    assert [n for n, _t, _e in err.intrinsics] == ["fx (px)", "fy (px)", "cx (px)", "cy (px)"]
+    assert all(t == e for _n, t, e in err.intrinsics + err.distortion)
+    assert camera_errors(true, true).world_mm[0.0].max() == 0.0

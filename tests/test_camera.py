@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
 
-from dozervision.camera.files import load_camera, save_camera, save_ros_camera_info
+from dozervision.camera.files import (
+    camera_from_json,
+    camera_to_json,
+    load_camera,
+    save_camera,
+    save_ros_camera_info,
+)
 from dozervision.camera.model import CameraModel, distort_normalized, undistort_normalized
 from dozervision.errors import UserError
 from dozervision.synth.rigs import tracking_camera
@@ -197,3 +205,29 @@ def test_reads_files_written_by_opencvs_calibration_sample():
     assert (cam.fx, cam.fy, cam.cx, cam.cy) == (533.0, 533.1, 342.0, 234.0)
     assert cam.dist_coeffs[0] == -0.28 and cam.info.rms_px == 0.19
     assert cam.info.views_used == 12 and cam.info.pattern == (9, 6)
+
+
+def test_camera_json_entry_round_trip_with_and_without_floor_pose():
+    for cam in (tracking_camera(), tracking_camera(with_floor_pose=False)):
+        entry = camera_to_json(cam)
+        assert json.loads(json.dumps(entry)) == entry  # plain JSON values
+        back = camera_from_json(entry)
+        np.testing.assert_array_equal(back.camera_matrix, cam.camera_matrix)
+        np.testing.assert_array_equal(back.dist_coeffs, cam.dist_coeffs)
+        assert back.image_size == cam.image_size and back.has_floor_pose == cam.has_floor_pose
+        if cam.has_floor_pose:
+            np.testing.assert_array_equal(back.centre_world_mm, cam.centre_world_mm)
+    assert "rotation" not in camera_to_json(tracking_camera(with_floor_pose=False))
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda e: e.pop("dist_coeffs"), "no key 'dist_coeffs'"),
+    (lambda e: e.update(dist_coeffs=[0.1, 0.2]), "malformed camera entry"),
+    (lambda e: e.pop("translation_mm"), "malformed camera entry"),
+])
+def test_malformed_camera_json_entry_names_its_source(change, needle):
+    entry = camera_to_json(tracking_camera())
+    change(entry)
+    with pytest.raises(UserError, match=needle) as info:
+        camera_from_json(entry, "set/truth.json")
+    assert str(info.value).startswith("set/truth.json: ")

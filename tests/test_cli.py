@@ -9,8 +9,7 @@ import cv2
 import numpy as np
 from conftest import assert_one_line_error, run_cli
 
-from dozervision.camera.files import load_camera
-from dozervision.synth.datasets import camera_from_json
+from dozervision.camera.files import camera_from_json, load_camera
 
 
 def test_calibrate_then_floor_end_to_end(tmp_path, calib_set, calib_truth, floor_dir):

@@ -10,12 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
+from dozervision.camera.files import camera_from_json
 from dozervision.camera.model import CameraModel
-from dozervision.synth.datasets import camera_from_json
-from dozervision.synth.render import SensorModel
+from dozervision.synth.render import Lighting, SensorModel
 from dozervision.synth.rigs import floor_pose
 from dozervision.synth.tracking import (
-    Lighting,
     Occluder,
     TrackingRenderer,
     TrackingScene,

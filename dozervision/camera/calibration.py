@@ -18,7 +18,9 @@ Beyond OpenCV's calibrateCamera this module:
 from __future__ import annotations
 
 import datetime as _dt
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -89,7 +91,22 @@ class CalibrationResult:
         return [v for v in self.views if v.used]
 
 
-def _calibrate(obj, img, size, flags, k0=None, d0=None, release_object=False, fixed_point=-1):
+class _Fit(NamedTuple):
+    """One OpenCV calibration: RMS px, K, distortion, per-view poses, sd of the intrinsics,
+    per-view RMS px and (calibrateCameraRO only) the refined board points."""
+
+    rms: float
+    k: np.ndarray
+    d: np.ndarray
+    rvecs: tuple
+    tvecs: tuple
+    std_i: np.ndarray
+    per_view: np.ndarray
+    new_obj: np.ndarray | None
+
+
+def _calibrate(obj, img, size, flags, k0=None, d0=None, release_object=False,
+               fixed_point=-1) -> _Fit:
     if k0 is not None:
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
         k0, d0 = k0.copy(), d0.copy()
@@ -102,7 +119,7 @@ def _calibrate(obj, img, size, flags, k0=None, d0=None, release_object=False, fi
         out = cv2.calibrateCameraExtended(obj, img, size, k0, d0, flags=flags, criteria=_CRITERIA)
         rms, k, d, rvecs, tvecs, std_i, _std_e, per_view = out
         new_obj = None
-    return rms, k, d.ravel(), rvecs, tvecs, std_i.ravel(), np.ravel(per_view), new_obj
+    return _Fit(rms, k, d.ravel(), rvecs, tvecs, std_i.ravel(), np.ravel(per_view), new_obj)
 
 
 def _view_rms(obj, img, k, d, rvec, tvec) -> float:
@@ -132,7 +149,10 @@ def calibrate_intrinsics(
 ) -> CalibrationResult:
     """Calibrate from detections (one :class:`~dozervision.camera.chessboard.Detection` per image).
 
-    Raises UserError when fewer than 3 views are usable.
+    Fits all views, drops outlier views (:func:`_fit_without_outliers`), predicts every used
+    view from a calibration without it (:func:`leave_one_out_errors`) and collects the
+    warnings a user needs (:func:`_warnings`). Raises UserError when fewer than 3 views are
+    usable.
     """
     opts = options or CalibrationOptions()
     found = [i for i, det in enumerate(detections) if det.found]
@@ -144,47 +164,84 @@ def calibrate_intrinsics(
     obj_one = board_points(pattern, square_mm).astype(np.float32)
     img_all = {i: detections[i].corners_px.astype(np.float32).reshape(-1, 1, 2) for i in found}
     fixed_point = pattern[0] - 1  # top-right inner corner, as OpenCV's sample does
-    used = list(found)
-    dropped: dict[int, str] = {}
-    warnings: list[str] = []
 
-    def fit(idx, k0=None, d0=None):
+    def fit(idx: list[int], k0=None, d0=None) -> _Fit:
         return _calibrate(
             [obj_one] * len(idx), [img_all[i] for i in idx], image_size, opts.cv_flags, k0, d0,
             opts.release_object, fixed_point,
         )
 
-    rms, k, d, rvecs, tvecs, std_i, per_view, new_obj = fit(used)
-    max_drops = max(0, len(used) // 4)
-    while opts.reject_outliers and max_drops > 0 and len(used) > 3:
-        med = float(np.median(per_view))
-        worst = int(np.argmax(per_view))
-        if per_view[worst] <= max(OUTLIER_FACTOR * med, med + OUTLIER_MIN_EXCESS_PX):
-            break
-        dropped[used[worst]] = (
-            f"outlier: RMS {per_view[worst]:.3f} px vs median {med:.3f} px of the views"
-        )
-        used.pop(worst)
-        max_drops -= 1
-        rms, k, d, rvecs, tvecs, std_i, per_view, new_obj = fit(used, k, d)
-
+    res, used, dropped = _fit_without_outliers(fit, found, opts.reject_outliers)
     loo: dict[int, float] = {}
     if opts.leave_one_out and len(used) > 3:
-        obj_pred = obj_one if new_obj is None else np.asarray(new_obj, np.float32).reshape(-1, 3)
+        obj_pred = obj_one if res.new_obj is None else (
+            np.asarray(res.new_obj, np.float32).reshape(-1, 3))
         loo_errors = leave_one_out_errors(
-            obj_pred, [img_all[i] for i in used], k, d, rvecs, tvecs, _free_intrinsics(opts, d)
+            obj_pred, [img_all[i] for i in used], res.k, res.d, res.rvecs, res.tvecs,
+            _free_intrinsics(opts, res.d),
         )
         loo = dict(zip(used, loo_errors, strict=True))
     loo_rms = (
         float(np.sqrt(np.mean([v**2 for v in loo.values()]))) if loo else float("nan")
     )  # every view has the same number of points, so this is the RMS over all points
 
-    names_i = INTRINSIC_NAMES[: 4 + d.size]
-    std = {n: float(s) for n, s in zip(names_i, std_i[: len(names_i)], strict=False)}
+    names_i = INTRINSIC_NAMES[: 4 + res.d.size]
+    std = {n: float(s) for n, s in zip(names_i, res.std_i[: len(names_i)], strict=False)}
     coverage = coverage_grid([img_all[i] for i in used], image_size)
+    warnings = _warnings(res, std, loo_rms if loo else None, coverage, image_size, opts)
+    warnings += _unstable_warning([names[i] for i in used if detections[i].unstable])
 
-    # --- warnings -----------------------------------------------------------------------
-    if loo and loo_rms > LOO_WARN_FACTOR * rms and loo_rms - rms > 0.05:
+    views = _view_reports(names, detections, dict(zip(used, res.per_view, strict=True)), loo,
+                          dropped)
+    info = CalibrationInfo(
+        date=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        rms_px=float(res.rms), views_used=len(used), pattern=tuple(pattern),
+        square_mm=float(square_mm), std_intrinsics=std,
+        per_view_rms_px=tuple(float(v) for v in res.per_view), flags=opts.describe(),
+    )
+    camera = CameraModel(image_size, res.k, res.d, info=info)
+    return CalibrationResult(camera, views, float(res.rms), std, loo_rms, coverage,
+                             tuple(warnings))
+
+
+def _fit_without_outliers(
+    fit: Callable[..., _Fit], found: list[int], reject: bool
+) -> tuple[_Fit, list[int], dict[int, str]]:
+    """Fit the views ``found``, then (with ``reject``) drop the worst view while it is an outlier.
+
+    A view is an outlier when its RMS exceeds both OUTLIER_FACTOR x the median view RMS and the
+    median plus OUTLIER_MIN_EXCESS_PX; at most a quarter of the views are dropped and at least
+    3 kept, each refit starting from the previous solution. Returns the last fit, the indices
+    of the views it used and why each dropped view was dropped.
+    """
+    used = list(found)
+    dropped: dict[int, str] = {}
+    res = fit(used)
+    max_drops = max(0, len(used) // 4)
+    while reject and max_drops > 0 and len(used) > 3:
+        med = float(np.median(res.per_view))
+        worst = int(np.argmax(res.per_view))
+        if res.per_view[worst] <= max(OUTLIER_FACTOR * med, med + OUTLIER_MIN_EXCESS_PX):
+            break
+        dropped[used[worst]] = (
+            f"outlier: RMS {res.per_view[worst]:.3f} px vs median {med:.3f} px of the views"
+        )
+        used.pop(worst)
+        max_drops -= 1
+        res = fit(used, res.k, res.d)
+    return res, used, dropped
+
+
+def _warnings(
+    res: _Fit, std: dict[str, float], loo_rms: float | None, coverage: np.ndarray,
+    image_size: tuple[int, int], opts: CalibrationOptions,
+) -> list[str]:
+    """What makes the parameters of ``res`` untrustworthy: over-fitting (held-out RMS
+    ``loo_rms`` px, None when not computed), poorly determined focal lengths, principal point
+    or distortion terms (from their sd ``std``), and image corners the board never reached."""
+    k, d, rms = res.k, res.d, res.rms
+    warnings = []
+    if loo_rms is not None and loo_rms > LOO_WARN_FACTOR * rms and loo_rms - rms > 0.05:
         warnings.append(
             f"held-out views are predicted with {loo_rms:.3f} px RMS against {rms:.3f} px for "
             "the fit: the parameters are over-fitted to these views; take more views, "
@@ -223,33 +280,35 @@ def calibrate_intrinsics(
             "corners never reached the image corner(s) " + ", ".join(missing)
             + ", where distortion is largest: the distortion there is extrapolated"
         )
-    unstable = [names[i] for i in used if detections[i].unstable]
-    if unstable:
-        warnings.append(
-            f"corners moved > 1 px between two sub-pixel window sizes in {len(unstable)} "
-            f"view(s) ({', '.join(unstable[:5])}{'...' if len(unstable) > 5 else ''}): "
-            "blurred, or the board is small in the image"
-        )
+    return warnings
 
-    per_view_map = dict(zip(used, per_view, strict=True))
+
+def _unstable_warning(unstable: list[str]) -> list[str]:
+    """The warning about the used views whose corners moved between two sub-pixel windows."""
+    if not unstable:
+        return []
+    return [
+        f"corners moved > 1 px between two sub-pixel window sizes in {len(unstable)} "
+        f"view(s) ({', '.join(unstable[:5])}{'...' if len(unstable) > 5 else ''}): "
+        "blurred, or the board is small in the image"
+    ]
+
+
+def _view_reports(
+    names: list[str], detections: list, per_view: dict[int, float], loo: dict[int, float],
+    dropped: dict[int, str],
+) -> tuple[ViewReport, ...]:
+    """One report per input view; ``per_view`` and ``loo`` are RMS px by view index."""
     views = []
     for i, (name, det) in enumerate(zip(names, detections, strict=True)):
         views.append(ViewReport(
-            name=name, found=det.found, used=i in per_view_map,
-            rms_px=float(per_view_map.get(i, np.nan)), loo_rms_px=float(loo.get(i, np.nan)),
+            name=name, found=det.found, used=i in per_view,
+            rms_px=float(per_view.get(i, np.nan)), loo_rms_px=float(loo.get(i, np.nan)),
             dropped=dropped.get(i, "" if det.found else "board not found"),
             unstable=det.unstable if det.found else False,
             subpix_shift_px=det.subpix_shift_px, window_px=det.window_px,
         ))
-    info = CalibrationInfo(
-        date=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        rms_px=float(rms), views_used=len(used), pattern=tuple(pattern),
-        square_mm=float(square_mm), std_intrinsics=std,
-        per_view_rms_px=tuple(float(v) for v in per_view), flags=opts.describe(),
-    )
-    camera = CameraModel(image_size, k, d, info=info)
-    return CalibrationResult(camera, tuple(views), float(rms), std, loo_rms, coverage,
-                             tuple(warnings))
+    return tuple(views)
 
 
 def _free_intrinsics(opts: CalibrationOptions, dist: np.ndarray) -> np.ndarray:

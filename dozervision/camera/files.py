@@ -1,9 +1,17 @@
-"""Camera files: OpenCV FileStorage YAML (the project's format) and ROS ``camera_info`` YAML.
+"""Camera files: OpenCV FileStorage YAML (the project's format), ROS ``camera_info`` YAML, and
+the JSON entry of a camera inside another JSON document.
 
 The OpenCV file uses the keys OpenCV's own calibration sample writes (``image_width``,
 ``image_height``, ``camera_matrix``, ``distortion_coefficients``, ``avg_reprojection_error``)
 plus the floor pose (``rotation_matrix``, ``translation_vector`` in mm, world -> camera) and
-the calibration's provenance. See the README's "Calibration file" table.
+the calibration's provenance. See docs/calibration.md.
+
+The JSON entry (:func:`camera_to_json`, :func:`camera_from_json`) is the camera model alone,
+without the calibration's provenance, as plain JSON values: ``image_size`` [width, height] px,
+``camera_matrix`` 3x3 px (rows), ``dist_coeffs`` (OpenCV order, 4-14 values) and, when the
+floor pose is known, ``rotation`` 3x3 and ``translation_mm`` 3 (world -> camera,
+``p_cam = R p_world + t``). The synthetic data sets keep their true cameras in this form in
+their ``truth.json``, and key their caches on it.
 """
 
 from __future__ import annotations
@@ -19,6 +27,39 @@ from dozervision.errors import UserError
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
                    "s1", "s2", "s3", "s4", "tx", "ty")
+
+
+def camera_to_json(cam: CameraModel) -> dict:
+    """The JSON entry of ``cam`` (see the module docstring): lists of floats, no provenance."""
+    out = {
+        "image_size": list(cam.image_size),
+        "camera_matrix": np.asarray(cam.camera_matrix).tolist(),
+        "dist_coeffs": np.asarray(cam.dist_coeffs).tolist(),
+    }
+    if cam.rotation is not None:
+        out["rotation"] = np.asarray(cam.rotation).tolist()
+        out["translation_mm"] = np.asarray(cam.translation_mm).tolist()
+    return out
+
+
+def camera_from_json(entry: dict, source: str = "camera entry") -> CameraModel:
+    """The camera of a JSON entry made by :func:`camera_to_json`.
+
+    A missing key or a malformed value is a :class:`UserError` naming ``source`` (the file
+    holding the entry).
+    """
+    try:
+        return CameraModel(
+            tuple(entry["image_size"]), np.array(entry["camera_matrix"], dtype=np.float64),
+            np.array(entry["dist_coeffs"], dtype=np.float64),
+            np.array(entry["rotation"], dtype=np.float64) if "rotation" in entry else None,
+            np.array(entry["translation_mm"], dtype=np.float64)
+            if "translation_mm" in entry else None,
+        )
+    except KeyError as exc:
+        raise UserError(f"{source}: camera entry has no key {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{source}: malformed camera entry ({exc})") from None
 
 
 def _is_ros_text(text: str) -> bool:

@@ -5,24 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from dozervision.camera.calibration import (
-    CalibrationOptions,
-    CalibrationResult,
-    calibrate_intrinsics,
+from dozervision.camera.calibration import CalibrationOptions, CalibrationResult
+from dozervision.camera.calibration_run import (
+    calibrate_floor_images,
+    calibrate_images,
+    calibration_summary,
+    floor_summary,
 )
-from dozervision.camera.chessboard import DETECTORS, Detection, detect_chessboard
-from dozervision.camera.files import load_camera, save_camera, save_ros_camera_info
-from dozervision.camera.floor import calibrate_floor
+from dozervision.camera.chessboard import DETECTORS
 from dozervision.commands.argtypes import number
-from dozervision.errors import UserError
-from dozervision.images import check_same_size, expand_images, read_grey
-
-PROGRESS_MIN_IMAGES = 10
 
 
 def parse_pattern(text: str) -> tuple[int, int]:
@@ -83,61 +78,16 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     f.set_defaults(func=run_calibrate_floor)
 
 
-def detect_all(
-    paths: list[Path], pattern: tuple[int, int], detector: str, jobs: int, quiet: bool
-) -> tuple[list[Detection], tuple[int, int]]:
-    """Read and detect every image in parallel threads (OpenCV releases the GIL)."""
-
-    def one(path: Path) -> tuple[Detection, tuple[int, int]]:
-        grey = read_grey(path)
-        return detect_chessboard(grey, pattern, detector), (grey.shape[1], grey.shape[0])
-
-    results: list = [None] * len(paths)
-    bar = None
-    if len(paths) >= PROGRESS_MIN_IMAGES and not quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(paths), desc="detecting", unit="img", file=sys.stderr, leave=False,
-                   disable=None)  # None: only on a terminal
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        futures = [pool.submit(one, p) for p in paths]
-        for k, fut in enumerate(futures):
-            results[k] = fut.result()
-            if bar:
-                bar.update(1)
-    if bar:
-        bar.close()
-    sizes = [r[1] for r in results]
-    check_same_size(paths, sizes)
-    return [r[0] for r in results], sizes[0]
-
-
-def _no_board_error(pattern: tuple[int, int], n: int) -> UserError:
-    return UserError(
-        f"no {pattern[0]}x{pattern[1]} chessboard found in any of the {n} image(s): "
-        "check that --pattern counts inner corners (squares minus one), columns x rows"
-    )
-
-
 def run_calibrate(args: argparse.Namespace) -> int:
-    paths = expand_images(args.images)
-    dets, size = detect_all(paths, args.pattern, args.detector, args.jobs, args.json)
-    if not any(d.found for d in dets):
-        raise _no_board_error(args.pattern, len(paths))
     opts = CalibrationOptions(
         rational=args.rational, fix_k3=args.fix_k3, zero_tangent=args.zero_tangent,
         release_object=args.release_object, reject_outliers=not args.keep_outliers,
     )
-    result = calibrate_intrinsics(
-        [str(p) for p in paths], dets, args.pattern, args.square, size, opts
+    result = calibrate_images(
+        args.images, args.pattern, args.square, args.output, options=opts,
+        detector=args.detector, ros=args.ros, report=args.report, jobs=args.jobs,
+        progress=not args.json,
     )
-    save_camera(result.camera, args.output)
-    if args.ros:
-        save_ros_camera_info(result.camera, args.ros, name=args.output.stem)
-    if args.report:
-        from dozervision.camera.report import write_calibration_report
-
-        write_calibration_report(args.report, paths, dets, result, args.pattern)
     if args.json:
         print(json.dumps(calibration_summary(result, args.output), indent=2))
     else:
@@ -145,33 +95,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         for w in result.warnings:
             print(f"warning: {w}", file=sys.stderr)
     return 0
-
-
-def calibration_summary(result: CalibrationResult, output: Path) -> dict:
-    cam = result.camera
-    return {
-        "output": str(output),
-        "image_size": list(cam.image_size),
-        "statistic": "RMS of the 2-D per-point reprojection error, px",
-        "rms_px": result.rms_px,
-        "leave_one_out_rms_px": result.loo_rms_px,
-        "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-        "distortion": [float(v) for v in cam.dist_coeffs],
-        "std": result.std_intrinsics,
-        "views_used": len(result.used),
-        "views": [
-            {"file": v.name, "found": v.found, "used": v.used, "rms_px": _num(v.rms_px),
-             "loo_rms_px": _num(v.loo_rms_px), "dropped": v.dropped or None,
-             "unstable": v.unstable, "subpix_window_px": v.window_px}
-            for v in result.views
-        ],
-        "coverage": result.coverage.tolist(),
-        "warnings": list(result.warnings),
-    }
-
-
-def _num(v: float) -> float | None:
-    return None if not np.isfinite(v) else float(v)
 
 
 def print_calibration(result: CalibrationResult, output: Path) -> None:
@@ -201,34 +124,17 @@ def print_calibration(result: CalibrationResult, output: Path) -> None:
     print(f"wrote {output}")
 
 
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def run_calibrate_floor(args: argparse.Namespace) -> int:
-    paths = expand_images(args.images)
-    camera = load_camera(args.camera)
-    dets, size = detect_all(paths, args.pattern, args.detector, 2, True)
-    camera.check_image_size(*size, source=str(paths[0]))
-    missing = [str(p) for p, d in zip(paths, dets, strict=True) if not d.found]
-    if len(missing) == len(paths):
-        raise _no_board_error(args.pattern, len(paths))
-    if missing:
-        print(f"warning: board not found in {', '.join(missing)}; skipped", file=sys.stderr)
-    used = [(p, d) for p, d in zip(paths, dets, strict=True) if d.found]
-    res = calibrate_floor(
-        camera, [d.corners_px for _, d in used], args.pattern, args.square,
-        [str(p) for p, _ in used],
-    )
-    save_camera(res.camera, args.output)
-    mx, sx, my, sy = res.error_mm
+    res = calibrate_floor_images(args.images, args.camera, args.pattern, args.square,
+                                 args.output, detector=args.detector, warn=_warn)
     if args.json:
-        print(json.dumps({
-            "output": str(args.output), "images_used": res.images_used, "rms_px": res.rms_px,
-            "world_error_mm": {"mean_abs_dx": mx, "sd_abs_dx": sx, "mean_abs_dy": my,
-                               "sd_abs_dy": sy},
-            "resolution_mm_per_px": res.resolution_mm_per_px,
-            "camera_height_mm": res.camera_height_mm,
-            "rotation_matrix": np.asarray(res.camera.rotation).tolist(),
-            "translation_vector_mm": np.asarray(res.camera.translation_mm).tolist(),
-        }, indent=2))
+        print(json.dumps(floor_summary(res, args.output), indent=2))
         return 0
+    mx, sx, my, sy = res.error_mm
     print(f"floor pose from {res.images_used} image(s); reprojection RMS {res.rms_px:.4f} px")
     print(f"board corners back-projected to Z = 0: |dX| mean {mx:.3f} mm (sd {sx:.3f}), "
           f"|dY| mean {my:.3f} mm (sd {sy:.3f})")

@@ -1,81 +1,28 @@
-"""Seeded synthetic image sets with ground truth, written to disk and cached.
+"""Seeded synthetic chessboard image sets with ground truth, written to disk and cached.
 
-A data set is a directory of PNG images plus ``truth.json`` (the true camera, the true pose of
-every view and the true pixel position of every inner corner). Sets are keyed by a hash of
-everything that defines them, so a second request with the same seed and parameters reuses
-the files: the cache lives in ``$DOZERVISION_CACHE`` (default ``~/.cache/dozervision``).
+A data set is a directory of PNG images plus ``truth.json`` (the true camera as a JSON entry
+of :func:`dozervision.camera.files.camera_to_json`, the true pose of every view and the true
+pixel position of every inner corner). Sets are cached by :func:`.store.cached`: a second
+request with the same seed and parameters reuses the files. The tracking sequences are
+:func:`dozervision.synth.tracking.tracking_set`, the laser scans
+:func:`dozervision.synth.scan.scan_set`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import shutil
-import tempfile
-from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from dozervision.camera.files import camera_to_json
 from dozervision.camera.model import CameraModel
 from dozervision.synth.planar import Chessboard, render_chessboard
 from dozervision.synth.render import SensorModel, sensor
 from dozervision.synth.rigs import tracking_camera
-
-DATASET_VERSION = 2  # bump when the renderer changes what it draws
-
-
-def cache_root() -> Path:
-    return Path(os.environ.get("DOZERVISION_CACHE", Path.home() / ".cache" / "dozervision"))
-
-
-def cached(kind: str, params: dict, build: Callable[[Path], None]) -> Path:
-    """Return the cached directory for (kind, params), building it with ``build`` if absent.
-
-    The directory is built under a temporary name and renamed into place, so an interrupted
-    build never leaves a half-written set behind.
-    """
-    key = hashlib.sha256(
-        json.dumps({"kind": kind, "v": DATASET_VERSION, **params}, sort_keys=True).encode()
-    ).hexdigest()[:16]
-    final = cache_root() / f"{kind}-{key}"
-    if (final / "truth.json").exists():
-        return final
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{kind}-", dir=final.parent))
-    try:
-        build(tmp)
-        try:
-            tmp.rename(final)
-        except OSError:  # built concurrently by someone else: keep theirs
-            shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
-
-
-def camera_to_json(cam: CameraModel) -> dict:
-    out = {
-        "image_size": list(cam.image_size),
-        "camera_matrix": np.asarray(cam.camera_matrix).tolist(),
-        "dist_coeffs": np.asarray(cam.dist_coeffs).tolist(),
-    }
-    if cam.rotation is not None:
-        out["rotation"] = np.asarray(cam.rotation).tolist()
-        out["translation_mm"] = np.asarray(cam.translation_mm).tolist()
-    return out
-
-
-def camera_from_json(d: dict) -> CameraModel:
-    return CameraModel(
-        tuple(d["image_size"]), np.array(d["camera_matrix"]), np.array(d["dist_coeffs"]),
-        np.array(d["rotation"]) if "rotation" in d else None,
-        np.array(d["translation_mm"]) if "translation_mm" in d else None,
-    )
+from dozervision.synth.store import cached, write_png
 
 
 def _rot_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -139,9 +86,15 @@ def _background(camera: CameraModel, rng: np.random.Generator, level: float) -> 
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def _write_png(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"cannot write {path}")
+def _board_set_params(
+    seed: int, n: int, pattern: tuple[int, int], square_mm: float, camera: CameraModel,
+    sensor_model: SensorModel,
+) -> dict:
+    """What defines a chessboard set (its cache key)."""
+    return {
+        "seed": seed, "n": n, "pattern": list(pattern), "square": square_mm,
+        "camera": camera_to_json(camera), "sensor": asdict(sensor_model),
+    }
 
 
 def calibration_set(
@@ -160,10 +113,7 @@ def calibration_set(
     """
     camera = camera or tracking_camera(with_floor_pose=False)
     sensor_model = sensor_model or SensorModel()
-    params = {
-        "seed": seed, "n": n_views, "pattern": list(pattern), "square": square_mm,
-        "camera": camera_to_json(camera), "sensor": asdict(sensor_model),
-    }
+    params = _board_set_params(seed, n_views, pattern, square_mm, camera, sensor_model)
 
     def build(out: Path) -> None:
         rng = np.random.default_rng(seed)
@@ -171,15 +121,15 @@ def calibration_set(
         views = []
         for k, (r, t) in enumerate(random_board_poses(camera, board, n_views, rng)):
             ideal = render_chessboard(camera, board, r, t, _background(camera, rng, 90.0))
-            _write_png(out / f"view_{k:02d}.png", sensor(ideal, sensor_model, rng))
+            write_png(out / f"view_{k:02d}.png", sensor(ideal, sensor_model, rng))
             corners = camera.camera_to_pixel(board.object_points() @ r.T + t)
             views.append({
                 "file": f"view_{k:02d}.png", "rotation": r.tolist(),
                 "translation_mm": t.tolist(), "corners_px": corners.tolist(),
             })
-        truth = {"camera": camera_to_json(camera.__class__(
-            camera.image_size, camera.camera_matrix, camera.dist_coeffs)),
-            "pattern": list(pattern), "square_mm": square_mm, "views": views}
+        intrinsics = CameraModel(camera.image_size, camera.camera_matrix, camera.dist_coeffs)
+        truth = {"camera": camera_to_json(intrinsics), "pattern": list(pattern),
+                 "square_mm": square_mm, "views": views}
         (out / "truth.json").write_text(json.dumps(truth))
 
     return cached("calib", params, build)
@@ -200,10 +150,7 @@ def floor_set(
     """
     camera = camera or tracking_camera(with_floor_pose=True)
     sensor_model = sensor_model or SensorModel()
-    params = {
-        "seed": seed, "n": n_images, "pattern": list(pattern), "square": square_mm,
-        "camera": camera_to_json(camera), "sensor": asdict(sensor_model),
-    }
+    params = _board_set_params(seed, n_images, pattern, square_mm, camera, sensor_model)
 
     def build(out: Path) -> None:
         rng = np.random.default_rng(seed)
@@ -216,7 +163,7 @@ def floor_set(
         for k in range(n_images):
             bg = _background(camera, rng, 70.0)
             ideal = render_chessboard(camera, board, r_board, t_board, bg)
-            _write_png(out / f"floor_{k}.png", sensor(ideal, sensor_model, rng))
+            write_png(out / f"floor_{k}.png", sensor(ideal, sensor_model, rng))
             files.append(f"floor_{k}.png")
         world = board.object_points() @ flip.T
         truth = {"camera": camera_to_json(camera), "pattern": list(pattern),
@@ -226,13 +173,3 @@ def floor_set(
         (out / "truth.json").write_text(json.dumps(truth))
 
     return cached("floor", params, build)
-
-
-def tracking_set(
-    name: str, *, seed: int = 0, n_frames: int | None = None, fps: float = 16.0
-) -> Path:
-    """A rendered tracking scenario with ground truth (cached): see
-    :func:`dozervision.synth.tracking.tracking_set`."""
-    from dozervision.synth.tracking import tracking_set as build_tracking_set
-
-    return build_tracking_set(name, seed=seed, n_frames=n_frames, fps=fps)

@@ -1,5 +1,6 @@
 """Measurements against the synthetic rig's ground truth, shared by the tests and `make bench`.
 
+* a calibrated camera: :func:`camera_errors`;
 * the tracker: :func:`track_sequence`, :func:`tracking_errors`, :func:`displacement_errors_pct`;
 * a scan's height map: :func:`heightmap_errors`.
 """
@@ -14,12 +15,57 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dozervision.camera.files import camera_from_json
 from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig, default_rig
-from dozervision.synth.datasets import camera_from_json
 from dozervision.tracking.tracker import FrameResult, TrackerModel, TrackerState, track_frame
 
 FALSE_POSE_MM = 3.0  # a target reported this far from the truth is a false pose
+
+
+# --------------------------------------------------------------------------------------------
+# Cameras
+
+
+@dataclass(frozen=True)
+class CameraErrors:
+    """A calibrated camera against the true one.
+
+    ``intrinsics``: (name, true, recovered) of fx, fy, cx, cy in px; ``distortion``: the same
+    of k1, k2, p1, p2, k3. ``centre_mm``: recovered minus true camera centre (world frame, mm).
+    ``world_mm``: per plane height Z (mm), the distance (mm) between where the recovered and
+    the true camera put the pixels of a grid over the image on that plane.
+    """
+
+    intrinsics: tuple[tuple[str, float, float], ...]
+    distortion: tuple[tuple[str, float, float], ...]
+    centre_mm: np.ndarray
+    world_mm: dict[float, np.ndarray]
+
+
+def camera_errors(
+    recovered: CameraModel, true: CameraModel, heights_mm: tuple[float, ...] = (0.0, 190.0),
+    grid: tuple[int, int] = (12, 9), margin_px: float = 20.0,
+) -> CameraErrors:
+    """Compare two cameras with floor poses (see :class:`CameraErrors`).
+
+    What matters downstream is where a pixel lands on the floor and at the target height: the
+    pixels compared are a ``grid`` (columns, rows) spanning the image ``margin_px`` in from its
+    edges, mapped to world on each plane Z = ``heights_mm`` (exact ray-plane intersection).
+    """
+    intrinsics = tuple((name, getattr(true, attr), getattr(recovered, attr)) for name, attr in (
+        ("fx (px)", "fx"), ("fy (px)", "fy"), ("cx (px)", "cx"), ("cy (px)", "cy")))
+    distortion = tuple((n, float(true.dist_coeffs[k]), float(recovered.dist_coeffs[k]))
+                       for k, n in enumerate(("k1", "k2", "p1", "p2", "k3")))
+    w, h = true.image_size
+    u, v = np.meshgrid(np.linspace(margin_px, w - 1 - margin_px, grid[0]),
+                       np.linspace(margin_px, h - 1 - margin_px, grid[1]))
+    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    world = {float(z): np.linalg.norm(recovered.pixel_to_world(uv, z)
+                                      - true.pixel_to_world(uv, z), axis=-1)
+             for z in heights_mm}
+    return CameraErrors(intrinsics, distortion,
+                        recovered.centre_world_mm - true.centre_world_mm, world)
 
 
 def track_sequence(
@@ -33,7 +79,8 @@ def track_sequence(
     from dozervision.synth.tracking import read_truth
 
     meta = json.loads((directory / "truth.json").read_text())
-    cam = camera_from_json(meta["camera"]) if camera is None else camera
+    cam = camera_from_json(meta["camera"], str(directory / "truth.json")) if camera is None \
+        else camera
     model = TrackerModel.from_rig(cam, rig or default_rig())
     truth = read_truth(directory)
     state = TrackerState()

@@ -1,13 +1,15 @@
-"""Ray generation and the sensor model of the synthetic rig.
+"""Ray generation, lighting and the sensor model of the synthetic rig.
 
 Each output pixel is the mean of ``S x S`` sub-pixel samples. For every sample the exact
 undistorted ray is computed once per camera (distortion inverted exactly, so the image is what
 the lens model predicts, not an approximation of it) and cached. Scenes turn rays into
-radiance (grey levels 0-255 as floats); :func:`sensor` then applies what a real camera adds.
+radiance (grey levels 0-255 as floats), lit unevenly by a :class:`Lighting`; :func:`sensor`
+then applies what a real camera adds.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -25,6 +27,29 @@ class SensorModel:
     vignetting: float = 0.25  # relative fall-off at the image corner (cos^4-like, quadratic)
     noise_sd: float = 2.0  # additive Gaussian read/shot noise, grey levels
     gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Uneven illumination of the scene: a lamp above ``centre_xy_mm`` (world, mm).
+
+    The light falls off as ``1 / (1 + r^2 / falloff_mm^2)`` with the horizontal distance ``r``
+    from the lamp (1.0 under it); with the defaults it loses ~30 % across the task space and
+    ~40 % at the far corner of the view, on top of the sensor's vignetting.
+    ``falloff_mm = inf`` is uniform light.
+    """
+
+    centre_xy_mm: tuple[float, float] = (80.0, -40.0)
+    falloff_mm: float = 1900.0
+
+    def factor(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
+        """Relative illumination (0..1] at world points (X, Y) mm."""
+        x_mm, y_mm = np.asarray(x_mm), np.asarray(y_mm)
+        if not math.isfinite(self.falloff_mm):
+            return np.ones(np.broadcast(x_mm, y_mm).shape, dtype=np.float32)
+        dx = x_mm - self.centre_xy_mm[0]
+        dy = y_mm - self.centre_xy_mm[1]
+        return (1.0 / (1.0 + (dx * dx + dy * dy) / self.falloff_mm**2)).astype(np.float32)
 
 
 @lru_cache(maxsize=4)
@@ -66,6 +91,18 @@ def downsample(radiance: np.ndarray, supersample: int) -> np.ndarray:
     return radiance.reshape(h, s, w, s).mean(axis=(1, 3))
 
 
+def radial_r2(size: tuple[int, int]) -> np.ndarray:
+    """Squared distance (H, W) float64 of every pixel from the image centre, 1 at the corners.
+
+    ``size`` is (width, height) px; the vignetting of :class:`SensorModel` is
+    ``1 - vignetting * radial_r2``.
+    """
+    w, h = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    hw, hh = (w - 1) / 2, (h - 1) / 2
+    return ((xx - hw) ** 2 + (yy - hh) ** 2) / (hw**2 + hh**2)
+
+
 def sensor(ideal: np.ndarray, model: SensorModel, rng: np.random.Generator) -> np.ndarray:
     """Ideal radiance (H, W) float grey levels -> an 8-bit camera image."""
     img = ideal.astype(np.float64) * model.gain
@@ -73,10 +110,7 @@ def sensor(ideal: np.ndarray, model: SensorModel, rng: np.random.Generator) -> n
         img = cv2.GaussianBlur(img, (0, 0), model.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
     if model.vignetting:
         h, w = img.shape
-        yy, xx = np.mgrid[0:h, 0:w]
-        hw, hh = (w - 1) / 2, (h - 1) / 2
-        r2 = ((xx - hw) ** 2 + (yy - hh) ** 2) / (hw**2 + hh**2)
-        img *= 1.0 - model.vignetting * r2
+        img *= 1.0 - model.vignetting * radial_r2((w, h))
     if model.noise_sd > 0:
         img = img + rng.normal(0.0, model.noise_sd, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)

@@ -57,14 +57,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dozervision.camera.files import camera_from_json, camera_to_json, save_camera
 from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
 from dozervision.laser.plane import LaserGeometry, stripe_orientation
-from dozervision.laser.scandir import frame_name, rig_metadata, write_manifest
-from dozervision.synth.datasets import cached, camera_from_json, camera_to_json
-from dozervision.synth.render import SensorModel, sample_rays
+from dozervision.laser.scandir import frame_name, rig_metadata, scan_id_from_text, write_manifest
+from dozervision.synth.render import Lighting, SensorModel, radial_r2, sample_rays
 from dozervision.synth.rigs import scan_camera
-from dozervision.synth.tracking import Lighting
+from dozervision.synth.store import cached, write_png
 
 __all__ = [
     "BEAM_HEIGHTS_MM",
@@ -398,28 +398,99 @@ def make_pile(
     """
     rng = np.random.default_rng([seed, 0x911E])
     floor = floor or FloorTexture(seed)
-    gx0, gx1 = _TASK_X[0] - 12.0, _TASK_X[1] + 12.0
-    gy0, gy1 = _TASK_Y[0] - 12.0, _TASK_Y[1] + 12.0
-    nx = int(round((gx1 - gx0) / cell)) + 1
-    ny = int(round((gy1 - gy0) / cell)) + 1
-    xs = gx0 + np.arange(nx) * cell
-    ys = gy0 + np.arange(ny) * cell
-
-    # the mound: smooth footprint edges plus a gentle undulation (+-1.5 mm)
-    ex = np.minimum(xs - x_range[0], x_range[1] - xs) / slope_mm
-    ey = np.minimum(ys - y_range[0], y_range[1] - ys) / slope_mm
-    edge = _smoothstep(ey)[:, None] * _smoothstep(ex)[None, :]
-    und = cv2.resize(rng.uniform(-1, 1, (5, 12)).astype(np.float32), (nx, ny),
-                     interpolation=cv2.INTER_CUBIC)
+    grid = _PileGrid.over_task_space(cell)
     a_min, a_max = stone_mm[0] / 2, stone_mm[1] / 2
     mean_c = 0.5 * (a_min + a_max) * 0.8 * 0.675
-    plateau = height_mm - 0.55 * mean_c
-    mound = (edge * (plateau + 1.5 * und)).astype(np.float32)
+    mound = _mound(grid, x_range, y_range, slope_mm, height_mm - 0.55 * mean_c, rng)
     heights = np.where(mound > 0.05, np.maximum(mound - 2.5, 0.0), 0.0).astype(np.float32)
     albedos = np.where(mound > 0.05, 0.22, -1.0).astype(np.float32)  # under-layer; -1: floor
 
-    # stone centres: two jittered grids over the footprint, plus loose stones on the floor
     spacing = 0.5 * (stone_mm[0] + stone_mm[1]) * 0.92
+    pile = _pile_centres(grid, mound, x_range, y_range, spacing, rng)
+    loose = _loose_centres(grid, mound, loose_stones, rng)
+    stones = _Stones.draw(np.concatenate([pile, loose]), len(pile), (a_min, a_max), rng)
+    _rasterise_stones(grid, stones, a_max, heights, albedos)
+    heights[[0, -1], :] = 0.0
+    heights[:, [0, -1]] = 0.0
+    desc = {"seed": seed, "height_mm": height_mm, "x_range": list(x_range),
+            "y_range": list(y_range), "stone_mm": list(stone_mm), "slope_mm": slope_mm,
+            "loose_stones": loose_stones, "cell": cell, "n_stones": int(len(stones.a))}
+    return GridField(heights=heights, albedos=albedos, x0=grid.x0, y0=grid.y0, cell=cell,
+                     floor=floor, name="pile", description=desc)
+
+
+@dataclass(frozen=True)
+class _PileGrid:
+    """The pile's raster: nodes (i, j) at (x0 + i cell, y0 + j cell) mm, (ny, nx) nodes."""
+
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+
+    @classmethod
+    def over_task_space(cls, cell: float) -> _PileGrid:
+        """The task space with a 12 mm margin all round."""
+        gx0, gx1 = _TASK_X[0] - 12.0, _TASK_X[1] + 12.0
+        gy0, gy1 = _TASK_Y[0] - 12.0, _TASK_Y[1] + 12.0
+        return cls(gx0, gy0, cell, int(round((gx1 - gx0) / cell)) + 1,
+                   int(round((gy1 - gy0) / cell)) + 1)
+
+    def at(self, grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear value of a raster ``grid`` at world (X, Y) mm, 0 outside."""
+        return _bilinear(grid, self.x0, self.y0, self.cell, x, y)
+
+
+@dataclass(frozen=True)
+class _Stones:
+    """Ellipsoidal stones, one per row: centre (X, Y) mm, semi-axes a >= b (horizontal) and c
+    (vertical) mm, angle of a from X (rad), height zc of the centre mm, albedo (0..1)."""
+
+    xy: np.ndarray  # (n, 2)
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    angle: np.ndarray
+    zc: np.ndarray
+    albedo: np.ndarray
+
+    @classmethod
+    def draw(cls, centres: np.ndarray, n_pile: int, a_range: tuple[float, float],
+             rng: np.random.Generator) -> _Stones:
+        """Random shapes for stones at ``centres`` (n, 3: X, Y, mound height), the first
+        ``n_pile`` of them on the pile (partly buried), the rest resting on the floor."""
+        n = len(centres)
+        a = rng.uniform(a_range[0], a_range[1], n)
+        b = a * rng.uniform(0.6, 1.0, n)
+        c = b * rng.uniform(0.5, 0.85, n)
+        ang = rng.uniform(0, np.pi, n)
+        base = centres[:, 2]
+        bury = np.where(np.arange(n) < n_pile, rng.uniform(-0.15, 0.45, n), 0.0)
+        zc = np.maximum(base + c * bury - 0.2 * c, c * 0.92)  # resting stones: bottom near Z = 0
+        alb = rng.uniform(0.35, 0.85, n).astype(np.float32)
+        return cls(centres[:, :2], a, b, c, ang, zc, alb)
+
+
+def _mound(grid: _PileGrid, x_range: tuple[float, float], y_range: tuple[float, float],
+           slope_mm: float, plateau_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """The mound under the stones (ny, nx) float32 mm: smooth footprint edges rising over
+    ``slope_mm`` to ``plateau_mm``, plus a gentle undulation (+-1.5 mm)."""
+    xs = grid.x0 + np.arange(grid.nx) * grid.cell
+    ys = grid.y0 + np.arange(grid.ny) * grid.cell
+    ex = np.minimum(xs - x_range[0], x_range[1] - xs) / slope_mm
+    ey = np.minimum(ys - y_range[0], y_range[1] - ys) / slope_mm
+    edge = _smoothstep(ey)[:, None] * _smoothstep(ex)[None, :]
+    und = cv2.resize(rng.uniform(-1, 1, (5, 12)).astype(np.float32), (grid.nx, grid.ny),
+                     interpolation=cv2.INTER_CUBIC)
+    return (edge * (plateau_mm + 1.5 * und)).astype(np.float32)
+
+
+def _pile_centres(grid: _PileGrid, mound: np.ndarray, x_range: tuple[float, float],
+                  y_range: tuple[float, float], spacing: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Stone centres (n, 3: X, Y, mound height) on two jittered grids over the footprint,
+    kept where the mound is higher than 0.3 mm."""
     centres = []
     for off in (0.0, 0.5):
         gxs = np.arange(x_range[0] + off * spacing, x_range[1], spacing)
@@ -427,62 +498,57 @@ def make_pile(
         cx, cy = np.meshgrid(gxs, gys)
         cx = cx.ravel() + rng.uniform(-0.35, 0.35, cx.size) * spacing
         cy = cy.ravel() + rng.uniform(-0.35, 0.35, cy.size) * spacing
-        m = _bilinear(mound, gx0, gy0, cell, cx, cy)
+        m = grid.at(mound, cx, cy)
         keep = m > 0.3
         centres.append(np.stack([cx[keep], cy[keep], m[keep]], axis=1))
-    pile = np.concatenate(centres)
-    n_pile = len(pile)
+    return np.concatenate(centres)
+
+
+def _loose_centres(grid: _PileGrid, mound: np.ndarray, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``n`` stone centres (n, 3) on the bare floor of the task space (off the mound)."""
     loose = []
-    while len(loose) < loose_stones:
+    while len(loose) < n:
         x = rng.uniform(_TASK_X[0] + 6, _TASK_X[1] - 6)
         y = rng.uniform(_TASK_Y[0] + 6, _TASK_Y[1] - 6)
-        if float(_bilinear(mound, gx0, gy0, cell, np.array([x]), np.array([y]))[0]) < 0.01:
+        if float(grid.at(mound, np.array([x]), np.array([y]))[0]) < 0.01:
             loose.append((x, y, 0.0))
-    stones = np.concatenate([pile, np.array(loose).reshape(-1, 3)])
-    n = len(stones)
-    a = rng.uniform(a_min, a_max, n)
-    b = a * rng.uniform(0.6, 1.0, n)
-    c = b * rng.uniform(0.5, 0.85, n)
-    ang = rng.uniform(0, np.pi, n)
-    base = stones[:, 2]
-    bury = np.where(np.arange(n) < n_pile, rng.uniform(-0.15, 0.45, n), 0.0)
-    zc = np.maximum(base + c * bury - 0.2 * c, c * 0.92)  # resting stones: bottom near Z = 0
-    alb = rng.uniform(0.35, 0.85, n).astype(np.float32)
+    return np.array(loose).reshape(-1, 3)
 
-    # rasterise every stone's top surface z = zc + c sqrt(1 - q) over its bounding patch
+
+def _rasterise_stones(grid: _PileGrid, stones: _Stones, a_max: float, heights: np.ndarray,
+                      albedos: np.ndarray) -> None:
+    """Raise ``heights`` (in place) to every stone's top surface z = zc + c sqrt(1 - q) over
+    its bounding patch, and give ``albedos`` the stone's albedo where it is the top."""
+    cell, nx, ny = grid.cell, grid.nx, grid.ny
     half = int(math.ceil(a_max / cell)) + 1
     off = np.arange(-half, half + 1)
     oi, oj = np.meshgrid(off, off)
     oi, oj = oi.ravel(), oj.ravel()
     flat_h = heights.ravel()
     flat_a = albedos.ravel()
+    sx, sy = stones.xy[:, 0], stones.xy[:, 1]
+    n = len(stones.a)
     for s0 in range(0, n, 2000):
         sl = slice(s0, min(n, s0 + 2000))
-        ci = np.rint((stones[sl, 0] - gx0) / cell).astype(np.intp)
-        cj = np.rint((stones[sl, 1] - gy0) / cell).astype(np.intp)
+        ci = np.rint((sx[sl] - grid.x0) / cell).astype(np.intp)
+        cj = np.rint((sy[sl] - grid.y0) / cell).astype(np.intp)
         ii = ci[:, None] + oi[None, :]
         jj = cj[:, None] + oj[None, :]
-        dx = gx0 + ii * cell - stones[sl, 0][:, None]
-        dy = gy0 + jj * cell - stones[sl, 1][:, None]
-        ca, sa = np.cos(ang[sl])[:, None], np.sin(ang[sl])[:, None]
-        u = (dx * ca + dy * sa) / a[sl, None]
-        v = (-dx * sa + dy * ca) / b[sl, None]
+        dx = grid.x0 + ii * cell - sx[sl][:, None]
+        dy = grid.y0 + jj * cell - sy[sl][:, None]
+        ca, sa = np.cos(stones.angle[sl])[:, None], np.sin(stones.angle[sl])[:, None]
+        u = (dx * ca + dy * sa) / stones.a[sl, None]
+        v = (-dx * sa + dy * ca) / stones.b[sl, None]
         q = u * u + v * v
         inside = (q < 1.0) & (ii > 0) & (ii < nx - 1) & (jj > 0) & (jj < ny - 1)
-        z = zc[sl, None] + c[sl, None] * np.sqrt(np.clip(1.0 - q, 0.0, None))
+        z = stones.zc[sl, None] + stones.c[sl, None] * np.sqrt(np.clip(1.0 - q, 0.0, None))
         z = np.where(inside, z, 0.0).astype(np.float32)
         k = (np.clip(jj, 0, ny - 1) * nx + np.clip(ii, 0, nx - 1))[inside]
         zs = z[inside]
         np.maximum.at(flat_h, k, zs)
         top = zs >= flat_h[k]
-        flat_a[k[top]] = np.broadcast_to(alb[sl, None], z.shape)[inside][top]
-    heights[[0, -1], :] = 0.0
-    heights[:, [0, -1]] = 0.0
-    desc = {"seed": seed, "height_mm": height_mm, "x_range": list(x_range),
-            "y_range": list(y_range), "stone_mm": list(stone_mm), "slope_mm": slope_mm,
-            "loose_stones": loose_stones, "cell": cell, "n_stones": int(n)}
-    return GridField(heights=heights, albedos=albedos, x0=gx0, y0=gy0, cell=cell, floor=floor,
-                     name="pile", description=desc)
+        flat_a[k[top]] = np.broadcast_to(stones.albedo[sl, None], z.shape)[inside][top]
 
 
 def make_beams(floor: FloorTexture | None = None) -> BoxesField:
@@ -945,11 +1011,7 @@ class ScanRenderer:
         self._vignette = self._vignette_map(scene.sensor.vignetting)
 
     def _vignette_map(self, amount: float) -> np.ndarray:
-        w, h = self.size
-        hh, ww = np.mgrid[0:h, 0:w]
-        hw, hhh = (w - 1) / 2, (h - 1) / 2
-        r2 = ((ww - hw) ** 2 + (hh - hhh) ** 2) / (hw**2 + hhh**2)
-        return (1.0 - amount * r2).astype(np.float32)
+        return (1.0 - amount * radial_r2(self.size)).astype(np.float32)
 
     def _speckle(self, keep: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """Fixed lognormal speckle (mean 1, sd/mean ~ contrast) of the kept samples."""
@@ -1026,32 +1088,29 @@ class ScanRenderer:
         return self._pixel_hits
 
     def truth(self, microsteps: Sequence[int]) -> StripeTruth:
-        """Stripe truth of the frames at ``microsteps`` (see :class:`StripeTruth`)."""
+        """Stripe truth of the frames at ``microsteps`` (see :class:`StripeTruth`).
+
+        Along every image line, the plane distance of the surface seen through neighbouring
+        pixel centres changes sign where the stripe crosses: each bracket is refined with
+        exact rays (Illinois), the crossings are checked for laser shadows, and the first lit
+        crossing of every (frame, line) is its truth.
+        """
         sc = self.scene
-        cam, laser, fld = sc.camera, sc.laser, sc.field
         orient = sc.orientation
         ms = np.asarray(microsteps, dtype=np.int64)
-        f_n = ms.size
         hits = self.pixel_hits()
         if orient == "columns":
             hits = hits.transpose(1, 0, 2)  # lines = columns
-        n_lines, n_pos = hits.shape[:2]
-        r, phi = laser.polar(hits)
-        theta = np.radians(laser.angle_deg(ms))
-        order = np.argsort(theta)
-        th_sorted = theta[order]
-        a, b = phi[:, :-1], phi[:, 1:]
-        k0 = np.searchsorted(th_sorted, np.minimum(a, b), side="left")
-        k1 = np.searchsorted(th_sorted, np.maximum(a, b), side="right")
-        cnt = (k1 - k0).ravel()
-        pair = np.repeat(np.arange(cnt.size), cnt)
-        first = np.repeat(np.cumsum(cnt) - cnt, cnt)
-        kk = order[np.repeat(k0.ravel(), cnt) + (np.arange(pair.size) - first)]
-        line, pos = np.divmod(pair, n_pos - 1)
-        g_a = r[line, pos] * np.sin(phi[line, pos] - theta[kk])
-        g_b = r[line, pos + 1] * np.sin(phi[line, pos + 1] - theta[kk])
-        ok = (g_a * g_b <= 0) & ~((g_a == 0) & (g_b == 0))
-        line, pos, kk, g_a, g_b = line[ok], pos[ok], kk[ok], g_a[ok], g_b[ok]
+        line, pos, kk, g_a, g_b = _brackets(hits, sc.laser, ms)
+        kf, ln, xs, pts, lit = self._refine_crossings(line, pos, kk, g_a, g_b, ms, orient)
+        return _stripe_truth(orient, ms, hits.shape[0], kf, ln, xs, pts, lit, sc.field)
+
+    def _refine_crossings(self, line: np.ndarray, pos: np.ndarray, kk: np.ndarray,
+                          g_a: np.ndarray, g_b: np.ndarray, ms: np.ndarray, orient: str):
+        """Sub-pixel crossings of the brackets (line, pixel pos..pos+1, frame kk, plane
+        distances g_a, g_b mm at the two ends): (frame, line, position px, world point mm,
+        lit by the laser), sorted by frame, line and position, each crossing once."""
+        cam, laser, fld = self.scene.camera, self.scene.laser, self.scene.field
 
         def uv_of(idx: np.ndarray, x: np.ndarray) -> np.ndarray:
             ln = line[idx].astype(np.float64)
@@ -1077,31 +1136,65 @@ class ScanRenderer:
         # drop duplicates of one crossing found from two neighbouring pairs (an exact node hit)
         dup = np.zeros(kf.size, bool)
         dup[1:] = (kf[1:] == kf[:-1]) & (ln[1:] == ln[:-1]) & (np.abs(xs[1:] - xs[:-1]) < 1e-6)
-        kf, ln, xs, pts, lit = kf[~dup], ln[~dup], xs[~dup], pts[~dup], lit[~dup]
-        pos_px = np.full((f_n, n_lines), np.nan)
-        xyz = np.full((f_n, n_lines, 3), np.nan)
-        n_lit = np.zeros((f_n, n_lines), np.int16)
-        n_dark = np.zeros((f_n, n_lines), np.int16)
-        np.add.at(n_lit, (kf[lit], ln[lit]), 1)
-        np.add.at(n_dark, (kf[~lit], ln[~lit]), 1)
-        li = np.flatnonzero(lit)
-        key = kf[li] * n_lines + ln[li]
-        _, first_i = np.unique(key, return_index=True)
-        sel = li[first_i]
-        pos_px[kf[sel], ln[sel]] = xs[sel]
-        xyz[kf[sel], ln[sel]] = pts[sel]
-        steep = np.ones((f_n, n_lines), bool)
-        steep[kf[sel], ln[sel]] = fld.normal(pts[sel])[:, 2] < 0.5
-        single = (n_lit == 1) & (n_dark == 0) & ~steep
-        clean = single.copy()
-        for sgn in (-1, 1):
-            other = np.roll(single, -sgn, axis=1)
-            jump = np.abs(np.roll(pos_px, -sgn, axis=1) - pos_px)
-            with np.errstate(invalid="ignore"):
-                clean &= other & (jump <= 1.5)
-        clean[:, [0, -1]] = False
-        return StripeTruth(orient, ms, pos_px, xyz, n_lit, n_dark, clean, kf.astype(np.int32),
-                           ln.astype(np.int32), xs, pts, lit)
+        return kf[~dup], ln[~dup], xs[~dup], pts[~dup], lit[~dup]
+
+
+def _brackets(hits: np.ndarray, laser: LaserGeometry, ms: np.ndarray):
+    """Neighbouring pixel centres of a line between which the laser plane of a frame passes.
+
+    ``hits`` (lines, positions, 3) are the surface points seen through the pixel centres,
+    ``ms`` the frames' microsteps. Returns (line, pos, frame index, g_a, g_b): the plane
+    distances (mm) at pixel ``pos`` and ``pos + 1`` have opposite signs (or one is zero).
+    """
+    n_pos = hits.shape[1]
+    r, phi = laser.polar(hits)
+    theta = np.radians(laser.angle_deg(ms))
+    order = np.argsort(theta)
+    th_sorted = theta[order]
+    a, b = phi[:, :-1], phi[:, 1:]
+    k0 = np.searchsorted(th_sorted, np.minimum(a, b), side="left")
+    k1 = np.searchsorted(th_sorted, np.maximum(a, b), side="right")
+    cnt = (k1 - k0).ravel()
+    pair = np.repeat(np.arange(cnt.size), cnt)
+    first = np.repeat(np.cumsum(cnt) - cnt, cnt)
+    kk = order[np.repeat(k0.ravel(), cnt) + (np.arange(pair.size) - first)]
+    line, pos = np.divmod(pair, n_pos - 1)
+    g_a = r[line, pos] * np.sin(phi[line, pos] - theta[kk])
+    g_b = r[line, pos + 1] * np.sin(phi[line, pos + 1] - theta[kk])
+    ok = (g_a * g_b <= 0) & ~((g_a == 0) & (g_b == 0))
+    return line[ok], pos[ok], kk[ok], g_a[ok], g_b[ok]
+
+
+def _stripe_truth(orient: str, ms: np.ndarray, n_lines: int, kf: np.ndarray, ln: np.ndarray,
+                  xs: np.ndarray, pts: np.ndarray, lit: np.ndarray,
+                  fld: HeightField) -> StripeTruth:
+    """The :class:`StripeTruth` of the crossings (frame kf, line ln, position xs px, world
+    point pts mm, lit flag), sorted by frame, line and position."""
+    f_n = ms.size
+    pos_px = np.full((f_n, n_lines), np.nan)
+    xyz = np.full((f_n, n_lines, 3), np.nan)
+    n_lit = np.zeros((f_n, n_lines), np.int16)
+    n_dark = np.zeros((f_n, n_lines), np.int16)
+    np.add.at(n_lit, (kf[lit], ln[lit]), 1)
+    np.add.at(n_dark, (kf[~lit], ln[~lit]), 1)
+    li = np.flatnonzero(lit)
+    key = kf[li] * n_lines + ln[li]
+    _, first_i = np.unique(key, return_index=True)
+    sel = li[first_i]
+    pos_px[kf[sel], ln[sel]] = xs[sel]
+    xyz[kf[sel], ln[sel]] = pts[sel]
+    steep = np.ones((f_n, n_lines), bool)
+    steep[kf[sel], ln[sel]] = fld.normal(pts[sel])[:, 2] < 0.5
+    single = (n_lit == 1) & (n_dark == 0) & ~steep
+    clean = single.copy()
+    for sgn in (-1, 1):
+        other = np.roll(single, -sgn, axis=1)
+        jump = np.abs(np.roll(pos_px, -sgn, axis=1) - pos_px)
+        with np.errstate(invalid="ignore"):
+            clean &= other & (jump <= 1.5)
+    clean[:, [0, -1]] = False
+    return StripeTruth(orient, ms, pos_px, xyz, n_lit, n_dark, clean, kf.astype(np.int32),
+                       ln.astype(np.int32), xs, pts, lit)
 
 
 def scan_renderer(
@@ -1151,9 +1244,10 @@ def scan_set(
     ``frame_0000.png`` ..., ``manifest.json`` with the rig's values, ``camera: null``, capture
     times 0.1 s apart, a fixed start time) plus the ground truth:
 
-    * ``truth.json``: scene name, seed, orientation ("rows"), the camera (``camera_to_json``),
-      the laser geometry (``LaserGeometry.to_json``), the height field's parameters (for
-      ``beams`` the bars' extents and heights), the file names below;
+    * ``truth.json``: scene name, seed, orientation ("rows"), the camera (a JSON entry of
+      :func:`dozervision.camera.files.camera_to_json`), the laser geometry
+      (``LaserGeometry.to_json``), the height field's parameters (for ``beams`` the bars'
+      extents and heights), the file names below;
     * ``truth/height.npz``: ``x_mm`` (nx,), ``y_mm`` (ny,), ``height_mm`` (ny, nx) float32, the
       true heights at the nodes of a 0.5 mm grid over the task space (X 0..1200, Y -500..0);
     * ``truth/camera.json`` and ``truth/scan_camera.yaml`` (the true camera, also as a camera
@@ -1171,49 +1265,52 @@ def scan_set(
               "sv": SCAN_SET_VERSION}
 
     def build(out: Path) -> None:
-        from dozervision.camera.files import save_camera
-
         renderer = scan_renderer(name, seed=seed, supersample=supersample, saturated=saturated,
                                  noise=noise, speckle=speckle)
-        scene = renderer.scene
-        png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-        if not cv2.imwrite(str(out / "laser_off.png"), renderer.laser_off(), png):
-            raise OSError(f"cannot write {out / 'laser_off.png'}")
-        rows = []
-        for i, m in enumerate(chosen):
-            fname = frame_name(i)
-            if not cv2.imwrite(str(out / fname), renderer.frame(m, i), png):
-                raise OSError(f"cannot write {out / fname}")
-            rows.append({"file": fname, "microstep": m, "t_s": round(0.25 + 0.1 * i, 6)})
-        rig = default_rig()
-        write_manifest(
-            out, rows, scan_id=f"synth-{name}-s{seed}-{len(chosen)}f", start_time=SYNTH_START_TIME,
-            complete=True, camera=None, rig=rig_metadata(rig),
-            image_size=scene.camera.image_size, extra={"source": "synthetic (dozervision.synth"
-                                                                 ".scan)"},
-        )
-        tdir = out / "truth"
-        tdir.mkdir()
-        xs, ys, hgt = scene.field.truth_grid()
-        np.savez_compressed(tdir / "height.npz", x_mm=xs, y_mm=ys, height_mm=hgt)
-        (tdir / "camera.json").write_text(json.dumps(camera_to_json(scene.camera), indent=1))
-        save_camera(scene.camera, tdir / "scan_camera.yaml")
-        (tdir / "laser.json").write_text(json.dumps(scene.laser.to_json(), indent=1))
-        scene_json = scene.to_json()
-        (tdir / "scene.json").write_text(json.dumps(scene_json, indent=1))
-        renderer.truth(chosen).save(tdir / "stripes.npz")
-        truth = {
-            "scene": name, "seed": seed, "orientation": scene.orientation,
-            "camera": camera_to_json(scene.camera), "laser": scene.laser.to_json(),
-            "field": scene.field.params(), "n_frames": len(chosen),
-            "beam_sigma_mm": scene.look.beam_sigma_mm,
-            "files": {"height": "truth/height.npz", "stripes": "truth/stripes.npz",
-                      "camera": "truth/camera.json", "camera_file": "truth/scan_camera.yaml",
-                      "laser": "truth/laser.json", "scene": "truth/scene.json"},
-        }
-        (out / "truth.json").write_text(json.dumps(truth, indent=1))
+        scan_id = scan_id_from_text(f"synth-{name}-s{seed}-{len(chosen)}f")
+        _write_scan(out, renderer, chosen, scan_id=scan_id)
+        _write_truth(out, renderer, chosen)
 
     return cached(f"scan-{name}", params, build)
+
+
+def _write_scan(out: Path, renderer: ScanRenderer, microsteps: list[int], scan_id: int) -> None:
+    """The scan itself, in the :mod:`dozervision.laser.scandir` format (see :func:`scan_set`)."""
+    write_png(out / "laser_off.png", renderer.laser_off(), compression=1)
+    rows = []
+    for i, m in enumerate(microsteps):
+        fname = frame_name(i)
+        write_png(out / fname, renderer.frame(m, i), compression=1)
+        rows.append({"file": fname, "microstep": m, "t_s": round(0.25 + 0.1 * i, 6)})
+    write_manifest(
+        out, rows, scan_id=scan_id, start_time=SYNTH_START_TIME, complete=True, camera=None,
+        rig=rig_metadata(default_rig()), image_size=renderer.scene.camera.image_size,
+        extra={"source": "synthetic (dozervision.synth.scan)"},
+    )
+
+
+def _write_truth(out: Path, renderer: ScanRenderer, microsteps: list[int]) -> None:
+    """The ground truth of a scan: ``truth.json`` and ``truth/`` (see :func:`scan_set`)."""
+    scene = renderer.scene
+    tdir = out / "truth"
+    tdir.mkdir()
+    xs, ys, hgt = scene.field.truth_grid()
+    np.savez_compressed(tdir / "height.npz", x_mm=xs, y_mm=ys, height_mm=hgt)
+    (tdir / "camera.json").write_text(json.dumps(camera_to_json(scene.camera), indent=1))
+    save_camera(scene.camera, tdir / "scan_camera.yaml")
+    (tdir / "laser.json").write_text(json.dumps(scene.laser.to_json(), indent=1))
+    (tdir / "scene.json").write_text(json.dumps(scene.to_json(), indent=1))
+    renderer.truth(microsteps).save(tdir / "stripes.npz")
+    truth = {
+        "scene": scene.name, "seed": scene.seed, "orientation": scene.orientation,
+        "camera": camera_to_json(scene.camera), "laser": scene.laser.to_json(),
+        "field": scene.field.params(), "n_frames": len(microsteps),
+        "beam_sigma_mm": scene.look.beam_sigma_mm,
+        "files": {"height": "truth/height.npz", "stripes": "truth/stripes.npz",
+                  "camera": "truth/camera.json", "camera_file": "truth/scan_camera.yaml",
+                  "laser": "truth/laser.json", "scene": "truth/scene.json"},
+    }
+    (out / "truth.json").write_text(json.dumps(truth, indent=1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -1246,7 +1343,7 @@ def read_scan_truth(directory: str | Path) -> ScanTruth:
         xs, ys, hgt = z["x_mm"], z["y_mm"], z["height_mm"]
     return ScanTruth(
         scene=meta["scene"], seed=meta["seed"], orientation=meta["orientation"],
-        camera=camera_from_json(meta["camera"]),
+        camera=camera_from_json(meta["camera"], str(d / "truth.json")),
         laser=LaserGeometry.from_json(meta["laser"], str(d / "truth.json")),
         x_mm=xs, y_mm=ys, height_mm=hgt,
         stripes=StripeTruth.load(d / meta["files"]["stripes"]), field_params=meta["field"],

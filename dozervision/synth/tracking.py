@@ -42,18 +42,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dozervision.camera.files import camera_from_json, camera_to_json
 from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
-from dozervision.synth.datasets import cached, camera_from_json, camera_to_json
-from dozervision.synth.render import SensorModel, downsample, sample_rays
+from dozervision.synth.render import Lighting, SensorModel, downsample, radial_r2, sample_rays
 from dozervision.synth.rigs import tracking_camera
+from dozervision.synth.store import cached, write_png
 
 __all__ = [
     "SCENARIOS",
     "Cable",
     "FloorDisc",
     "FloorLook",
-    "Lighting",
     "Occluder",
     "Pebble",
     "Ring",
@@ -76,29 +76,6 @@ SCENARIOS = ("path", "distractors", "leave", "moves", "still")
 # ---------------------------------------------------------------------------------------------
 # Scene description
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Lighting:
-    """Uneven illumination of the scene: a lamp above ``centre_xy_mm`` (world, mm).
-
-    The light falls off as ``1 / (1 + r^2 / falloff_mm^2)`` with the horizontal distance ``r``
-    from the lamp (1.0 under it); with the defaults it loses ~30 % across the task space and
-    ~40 % at the far corner of the view, on top of the sensor's vignetting.
-    ``falloff_mm = inf`` is uniform light.
-    """
-
-    centre_xy_mm: tuple[float, float] = (80.0, -40.0)
-    falloff_mm: float = 1900.0
-
-    def factor(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
-        """Relative illumination (0..1] at world points (X, Y) mm."""
-        x_mm, y_mm = np.asarray(x_mm), np.asarray(y_mm)
-        if not math.isfinite(self.falloff_mm):
-            return np.ones(np.broadcast(x_mm, y_mm).shape, dtype=np.float32)
-        dx = x_mm - self.centre_xy_mm[0]
-        dy = y_mm - self.centre_xy_mm[1]
-        return (1.0 / (1.0 + (dx * dx + dy * dy) / self.falloff_mm**2)).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -865,11 +842,8 @@ class _FastSensor:
 
     def __init__(self, model: SensorModel, size: tuple[int, int]):
         self.model = model
-        w, h = size
-        yy, xx = np.mgrid[0:h, 0:w]
-        hw, hh = (w - 1) / 2, (h - 1) / 2
-        r2 = ((xx - hw) ** 2 + (yy - hh) ** 2) / (hw**2 + hh**2)
-        self.vignette = (model.gain * (1.0 - model.vignetting * r2)).astype(np.float32)
+        self.vignette = (model.gain * (1.0 - model.vignetting * radial_r2(size))).astype(
+            np.float32)
 
     def __call__(self, ideal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         img = ideal.astype(np.float32)
@@ -944,21 +918,33 @@ class TrackingRenderer:
         and the occluder are lit by the light at their centre (the light varies by < 1 % over
         them); the target plates sample the light at every sample.
         """
-        sc, look, geom = self.scene, self.scene.robot, self.geom
-        s = sc.supersample
-        cam = sc.camera
+        s = self.scene.supersample
         val = self.background_ss[box[0] * s:box[1] * s, box[2] * s:box[3] * s].copy()
-        light = sc.lighting
+        self._paint_robot(val, box, state)
+        self._paint_targets(val, box, state)
+        if state.occluder is not None:
+            self._paint_occluder(val, box, state.occluder)
+        return val
 
-        def part(pts: np.ndarray, pad: int = 2):
-            """(slice into val, slice into the full sample grid) of the image of ``pts``."""
-            sub = _intersect(_pixel_box(cam, pts, pad), box)
-            if sub is None:
-                return None
-            rel = (slice((sub[0] - box[0]) * s, (sub[1] - box[0]) * s),
-                   slice((sub[2] - box[2]) * s, (sub[3] - box[2]) * s))
-            return rel, (slice(sub[0] * s, sub[1] * s), slice(sub[2] * s, sub[3] * s))
+    def _part(self, box: tuple[int, int, int, int], pts: np.ndarray, pad: int = 2):
+        """(slice into the samples of ``box``, slice into the full sample grid) of the image
+        of world points ``pts`` (mm), or None when it misses the box."""
+        s = self.scene.supersample
+        sub = _intersect(_pixel_box(self.scene.camera, pts, pad), box)
+        if sub is None:
+            return None
+        rel = (slice((sub[0] - box[0]) * s, (sub[1] - box[0]) * s),
+               slice((sub[2] - box[2]) * s, (sub[3] - box[2]) * s))
+        return rel, (slice(sub[0] * s, sub[1] * s), slice(sub[2] * s, sub[3] * s))
 
+    def _paint_robot(self, val: np.ndarray, box: tuple[int, int, int, int],
+                     state: RobotState) -> None:
+        """Paint the robot's body and blade boxes (lids and walls) into ``val`` in place.
+
+        A ray is inside a box between the heights where it crosses the box's slabs along the
+        robot's x and y axes; where it enters through the lid it sees the lid.
+        """
+        look, geom, light = self.scene.robot, self.geom, self.scene.lighting
         th = math.radians(state.heading_deg)
         ch, sh = math.cos(th), math.sin(th)
         cz = geom.c[2]
@@ -971,7 +957,7 @@ class TrackingRenderer:
                                        look.blade_grey)):
             corners = np.array([[state.x_c_mm + a * ch - b * sh, state.y_c_mm + a * sh + b * ch, z]
                                 for a in bx for b in by for z in (0.0, top)])
-            p = part(corners)
+            p = self._part(box, corners)
             if p is None:
                 continue
             rel, ab = p
@@ -994,12 +980,16 @@ class TrackingRenderer:
             grey = np.where(lid, np.float32(lid_grey * lit), np.float32(look.wall_grey * lit))
             v = val[rel]
             v[inside] = grey[inside]
-        # targets on their plates, at the target height
+
+    def _paint_targets(self, val: np.ndarray, box: tuple[int, int, int, int],
+                       state: RobotState) -> None:
+        """Composite the two targets on their plates (at the target height) into ``val``."""
+        sc, look, geom = self.scene, self.scene.robot, self.geom
         h = sc.target_height_mm
         for cx, cy, r in ((state.x_c_mm, state.y_c_mm, sc.large_radius_mm),
                           (state.x_b_mm, state.y_b_mm, sc.small_radius_mm)):
             rp = r + look.plate_margin_mm
-            p = part(_circle_pts(cx, cy, rp, h))
+            p = self._part(box, _circle_pts(cx, cy, rp, h))
             if p is None:
                 continue
             rel, ab = p
@@ -1011,38 +1001,43 @@ class TrackingRenderer:
             c_plate = _coverage(rho - rp, w)
             c_target = _coverage(rho - r, w)
             surface = (look.plate_grey + (look.target_grey - look.plate_grey) * c_target)
-            surface *= light.factor(px, py)
+            surface *= sc.lighting.factor(px, py)
             v = val[rel]
             v += (c_plate * (surface - v)).astype(np.float32)
-        occ = state.occluder
-        if occ is not None:
-            ca, sa = math.cos(math.radians(occ.angle_deg)), math.sin(math.radians(occ.angle_deg))
-            p = part(_outline(occ), pad=3)
-            if p is not None:
-                rel, ab = p
-                # board-frame coordinates: a along its length, b across; the coverage of the
-                # rectangle is the product of the box-filtered coverages of its two slabs
-                f = occ.z_mm - cz
-                cov = None
-                for ea, eb, half in ((ca, sa, occ.half_length_mm), (-sa, ca, occ.half_width_mm)):
-                    off = (geom.c[0] - occ.x_mm) * ea + (geom.c[1] - occ.y_mm) * eb
-                    e32, f32 = np.float32(ea), np.float32(eb)
-                    t = geom.qx32[ab] * np.float32(f * ea)
-                    t += geom.qy32[ab] * np.float32(f * eb)
-                    t += np.float32(off)
-                    w = np.abs(geom.dqx_u[ab] * e32 + geom.dqy_u[ab] * f32)
-                    w += np.abs(geom.dqx_v[ab] * e32 + geom.dqy_v[ab] * f32)
-                    w *= np.float32(abs(f))
-                    np.abs(t, out=t)
-                    t -= np.float32(half)
-                    t /= w
-                    np.subtract(np.float32(0.5), t, out=t)
-                    np.clip(t, 0.0, 1.0, out=t)
-                    cov = t if cov is None else cov * t
-                lit = float(light.factor(np.array(occ.x_mm), np.array(occ.y_mm)))
-                v = val[rel]
-                v += (cov * (occ.grey * lit - v)).astype(np.float32)
-        return val
+
+    def _paint_occluder(self, val: np.ndarray, box: tuple[int, int, int, int],
+                        occ: Occluder) -> None:
+        """Composite the occluding board into ``val``.
+
+        Board-frame coordinates: a along its length, b across; the coverage of the rectangle
+        is the product of the box-filtered coverages of its two slabs.
+        """
+        geom = self.geom
+        p = self._part(box, _outline(occ), pad=3)
+        if p is None:
+            return
+        rel, ab = p
+        ca, sa = math.cos(math.radians(occ.angle_deg)), math.sin(math.radians(occ.angle_deg))
+        f = occ.z_mm - geom.c[2]
+        cov = None
+        for ea, eb, half in ((ca, sa, occ.half_length_mm), (-sa, ca, occ.half_width_mm)):
+            off = (geom.c[0] - occ.x_mm) * ea + (geom.c[1] - occ.y_mm) * eb
+            e32, f32 = np.float32(ea), np.float32(eb)
+            t = geom.qx32[ab] * np.float32(f * ea)
+            t += geom.qy32[ab] * np.float32(f * eb)
+            t += np.float32(off)
+            w = np.abs(geom.dqx_u[ab] * e32 + geom.dqy_u[ab] * f32)
+            w += np.abs(geom.dqx_v[ab] * e32 + geom.dqy_v[ab] * f32)
+            w *= np.float32(abs(f))
+            np.abs(t, out=t)
+            t -= np.float32(half)
+            t /= w
+            np.subtract(np.float32(0.5), t, out=t)
+            np.clip(t, 0.0, 1.0, out=t)
+            cov = t if cov is None else cov * t
+        lit = float(self.scene.lighting.factor(np.array(occ.x_mm), np.array(occ.y_mm)))
+        v = val[rel]
+        v += (cov * (occ.grey * lit - v)).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1110,9 +1105,7 @@ def tracking_set(
         files = []
         for st in states:
             fname = f"frame_{st.frame:05d}.png"
-            if not cv2.imwrite(str(out / fname), renderer.render(st),
-                               [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-                raise OSError(f"cannot write {out / fname}")
+            write_png(out / fname, renderer.render(st), compression=1)
             files.append(fname)
         with open(out / "truth.csv", "w", newline="") as fh:
             wr = csv.writer(fh)

@@ -1,0 +1,104 @@
+"""The demo of ``dozervision demo``: the main job on the built-in synthetic rig, each step run
+as its command would run it, with the truth beside the results."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["run_demo", "scan_demo"]
+
+
+def run_demo(out: Path, *, seed: int = 1, views: int = 20, track_frames: int = 320,
+             scan: bool = True) -> int:
+    """The demo: render the synthetic rig, run the commands on it (as ``dozervision.cli.main``
+    would, printing as they do), print each result against the truth. Returns the exit code of
+    the first command that fails, else 0. Outputs in ``out``."""
+    from dozervision.camera.files import load_camera
+    from dozervision.cli import main
+    from dozervision.synth.datasets import calibration_set, floor_set
+    from dozervision.synth.evaluate import camera_errors
+    from dozervision.synth.rigs import tracking_camera
+
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"== rendering the synthetic rig (seed {seed}; cached after the first run)")
+    calib_dir = calibration_set(seed=seed, n_views=views)
+    floor_dir = floor_set(seed=seed)
+    print(f"   calibration views: {calib_dir}\n   floor board:       {floor_dir}")
+    cam_file = out / "tracking_camera.yaml"
+    print("\n== dozervision calibrate --pattern 9x6 --square 30")
+    rc = main(["calibrate", "--pattern", "9x6", "--square", "30", "-o", str(cam_file),
+               "--report", str(out / "report"), str(calib_dir / "*.png")])
+    if rc:
+        return rc
+    print("\n== dozervision calibrate-floor --pattern 7x5 --square 150")
+    floor_truth = json.loads((floor_dir / "truth.json").read_text())
+    rc = main(["calibrate-floor", "--camera", str(cam_file), "--pattern", "7x5",
+               "--square", "150", "-o", str(cam_file), str(floor_dir / floor_truth["files"][0])])
+    if rc:
+        return rc
+
+    errors = camera_errors(load_camera(cam_file), tracking_camera())
+    print("\n== recovered against true")
+    print(f"{'parameter':<12} {'true':>12} {'recovered':>12} {'error':>10}")
+    for name, t, e in errors.intrinsics:
+        print(f"{name:<12} {t:12.3f} {e:12.3f} {e - t:+10.3f}")
+    for name, t, e in errors.distortion:
+        print(f"{name:<12} {t:12.5f} {e:12.5f} {e - t:+10.5f}")
+    dc = errors.centre_mm
+    print(f"camera centre error (world, mm): dX {dc[0]:+.2f} dY {dc[1]:+.2f} dZ {dc[2]:+.2f}")
+    for z, err in errors.world_mm.items():
+        print(f"pixel -> world at Z = {z:5.1f} mm over the image: mean error {err.mean():.3f} mm,"
+              f" max {err.max():.3f} mm")
+    print(f"\nreport figures in {out / 'report'}")
+
+    print(f"\n== dozervision track --source synth:distractors (the robot on its path, pebbles, a "
+          f"cable, a ring, an occlusion), {track_frames} frames, with the camera above")
+    rc = main(["track", "--source", "synth:distractors", "--camera", str(cam_file),
+               "--max-frames", str(track_frames), "--no-realtime",
+               "--log", str(out / "poses.csv"), "--preview", str(out / "track.mp4")])
+    if rc:
+        return rc
+    print(f"preview video: {out / 'track.mp4'}")
+    return scan_demo(out) if scan else 0
+
+
+def scan_demo(out: Path) -> int:
+    """The laser-scan half: calibrate the laser, reprocess a pile and a floor scan, diff."""
+    from dozervision.cli import main
+    from dozervision.laser.heightmap_files import load_npz
+    from dozervision.synth.evaluate import heightmap_errors, true_volume_cm3
+    from dozervision.synth.scan import read_scan_truth, scan_set
+
+    print("\n== rendering synthetic laser scans (scan camera 1024x768; cached after the first "
+          "run)")
+    floor60 = scan_set("floor", frames=60)
+    pile, floor = scan_set("pile"), scan_set("floor")
+    print(f"   bare floor, 60 frames: {floor60}\n   stone pile, 275 frames: {pile}\n"
+          f"   bare floor, 275 frames: {floor}")
+    cam = str(floor60 / "truth" / "scan_camera.yaml")  # the scan camera's true calibration
+    laser = out / "laser.yaml"
+    print("\n== dozervision calibrate-laser (bare floor, from the rig's nominal geometry)")
+    rc = main(["calibrate-laser", str(floor60), "--camera", cam, "-o", str(laser)])
+    if rc:
+        return rc
+    print("\n== dozervision reprocess: the pile (before a pass) and the bare floor (after)")
+    rc = main(["reprocess", str(pile), str(floor), "-o", str(out / "scans"), "--camera", cam,
+               "--laser", str(laser), "--force"])
+    if rc:
+        return rc
+    pre, post = (out / "scans" / d.name / "heightmap.npz" for d in (pile, floor))
+    truth = read_scan_truth(pile)
+    pre_map = load_npz(pre)
+    e = heightmap_errors(pre_map, truth)
+    print(f"pile against the true height field: {100 * e.measured:.1f} % of the scanned area "
+          f"measured, {100 * e.known:.1f} % known; mean absolute error {e.mae_all_mm:.3f} mm "
+          f"(smooth cells {e.mae_smooth_mm:.3f} mm, cells between stripes "
+          f"{e.mae_filled_mm:.3f} mm)")
+    print("\n== dozervision diff: the material 'removed' from pile to floor")
+    rc = main(["diff", str(pre), str(post), "-o", str(out / "scans")])
+    if rc:
+        return rc
+    true_cm3 = true_volume_cm3(truth, pre_map, pre_map.known & load_npz(post).known)
+    print(f"true volume of the pile over the compared cells: {true_cm3:.1f} cm^3")
+    return 0

@@ -1,7 +1,9 @@
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -76,3 +78,63 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> N
     assert "Traceback" not in proc.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
+
+
+def _mount_tmpfs(target: Path, options: str) -> bool:
+    target.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(target)],
+                          capture_output=True, text=True)
+    return proc.returncode == 0
+
+
+@pytest.fixture
+def small_fs(tmp_path: Path):
+    """A real, nearly full file system: a 256 KiB tmpfs (needs root and mount; skipped
+    otherwise). Yields its mount point; fill it further with :func:`fill_fs`."""
+    mnt = tmp_path / "small_fs"
+    if os.geteuid() != 0 or not _mount_tmpfs(mnt, "size=256k"):
+        pytest.skip("a small tmpfs needs root and mount(8)")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def fill_fs(mnt: Path, leave_bytes: int = 0) -> None:
+    """Fill the file system of ``mnt`` until at most ``leave_bytes`` are free."""
+    st = os.statvfs(mnt)
+    free = st.f_bavail * st.f_frsize
+    with open(mnt / ".filler", "wb") as fh:
+        with contextlib.suppress(OSError):
+            fh.write(b"\0" * max(0, free - leave_bytes))
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+@pytest.fixture
+def readonly_dir(tmp_path: Path):
+    """A real read-only directory (a tmpfs remounted read-only, so that root cannot write it
+    either). Yields (path, populate) where ``populate(name, data)`` puts a file there first."""
+    mnt = tmp_path / "ro_fs"
+    if os.geteuid() != 0 or not _mount_tmpfs(mnt, "size=1m"):
+        pytest.skip("a read-only tmpfs needs root and mount(8)")
+
+    def make_readonly() -> None:
+        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True, capture_output=True)
+
+    try:
+        yield mnt, make_readonly
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.fixture
+def char_device(tmp_path: Path) -> Path:
+    """A character device node (like /dev/null: major 1, minor 3) made with mknod in a
+    temporary directory (needs root; skipped otherwise)."""
+    dev = tmp_path / "null"
+    try:
+        os.mknod(dev, 0o666 | stat.S_IFCHR, os.makedev(1, 3))
+    except (PermissionError, OSError) as exc:
+        pytest.skip(f"mknod: {exc}")
+    return dev

@@ -12,7 +12,9 @@
 (b) 100 Hz POSE + heartbeats both ways over a clean pty for ``--duration`` s (default 60):
     losses as counted by the receiving side (sim-pc1's sequence gaps and frame errors, and
     the POSE count), and the same on PC2's side for PC1's heartbeats.
-(c) Decoder throughput on a clean stream of random valid frames (required >= 2 MB/s).
+(c) Decoder throughput on a clean stream of random valid frames, median of 5 (required
+    >= 1.5 MB/s, on a busy machine too: benchmarks/bench_protocol.py measures it with every
+    core busy).
 
     python benchmarks/bench_link.py                  # 60 s soak
     python benchmarks/bench_link.py --duration 10 --busy-duration 5
@@ -167,8 +169,8 @@ def main(duration_s: float = 60.0, busy_s: float = 10.0) -> dict:
                   f"median {b['transit_median_ms']} ms, p99 {b['transit_p99_ms']} ms")
             out[f"busy_p99_ms_si_{'default' if si is None else '1ms'}"] = b["p99_ms"]
     tp = throughput(50_000)
-    print("(c) decoder throughput, clean stream of random valid frames (best of 3; "
-          "need >= 2 MB/s):")
+    print("(c) decoder throughput, clean stream of random valid frames (median of 5; "
+          "need >= 1.5 MB/s):")
     for k, v in tp.items():
         print(f"    {k:<26} {v:6.2f} MB/s")
     out["throughput_mb_s"] = tp

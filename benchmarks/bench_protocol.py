@@ -7,34 +7,42 @@ accepted is a *false accept*. Every false accept of the plain decoder is also ch
 the field validation (:func:`dozervision.link.protocol.field_error`, what ``Decoder(validate=True)``
 adds, used by the link and sim-pc1) and against the direction the receiving side expects.
 
-Classes (``body`` = the CRC-protected msg_id..crc16 before COBS; ``wire`` = the COBS bytes
+Classes (``body`` = the CRC-protected msg_id..crc32 before COBS; ``wire`` = the COBS bytes
 between the delimiters, code bytes included):
 
 =============  =================================================================  ==========
-class          corruption                                                         CRC-16
+class          corruption                                                         CRC-32C
 =============  =================================================================  ==========
-body-bit1..3   1, 2 or 3 flipped bits in the body                                 always
-body-burst16   one burst of 2..16 bits (first and last flipped) in the body       always
+body-bit1..5   1 to 5 flipped bits in the body (Hamming distance 6)               always
+body-burst32   one burst of 2..32 bits (first and last flipped) in the body       always
 wire-bit1..3   1, 2 or 3 flipped bits on the wire (a COBS code byte moves zeros)  usually
-wire-burst16   one burst of 2..16 bits on the wire                                usually
+wire-burst32   one burst of 2..32 bits on the wire                                usually
 drop / insert  one byte deleted / one random byte inserted (delimiters included)  usually
-garbage        a frame-shaped random body: known id, right length, random rest    2**-16
+garbage        a frame-shaped random body: known id, right length, random rest    2**-32
 noise          random non-zero bytes of random length 1..60                       usually
 mixed          1 (80 %) or 2-4 substitutions / bit flips / insertions / deletions  usually
 =============  =================================================================  ==========
 
-    python benchmarks/bench_protocol.py              # 10**6 mixed + 10**6 garbage + 10**5 x 10
-    python benchmarks/bench_protocol.py --scale 0.1  # a tenth of that
+Then the line's budget (POSE + PROFILE per tracker frame) and the decoder's throughput on a
+clean stream (median of 5, as the machine is, and with every other core kept busy by another
+process).
 
+    python benchmarks/bench_protocol.py                     # 10**6 trials in all (make bench)
+    python benchmarks/bench_protocol.py --trials 10000000   # the full 10**7 (about 4 minutes)
+
+The trials are split over the classes in proportion 10 (mixed, garbage) to 1 (each other).
 tests/test_protocol.py runs :func:`run` (the mixed class) with 10**5 trials;
-benchmarks/bench_link.py reports the decoder's throughput (:func:`throughput`).
+benchmarks/bench_link.py reports the decoder's throughput too (:func:`throughput`).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import multiprocessing
+import os
 import random
+import statistics
 import struct
 import sys
 import time
@@ -67,19 +75,9 @@ def random_message(rng: random.Random) -> p.Message:
             rng.randrange(-1, 400) if pc1 else -1,
         )
     if k == 1:
-        if rng.random() < 0.1:
-            return p.Pose.lost(rng.getrandbits(48), rng.getrandbits(16), rng.getrandbits(20))
-        return p.Pose(
-            rng.getrandbits(48), rng.getrandbits(16), rng.getrandbits(20), f(0, 1200),
-            f(0, 500), f(0, 1200), f(0, 500), f(-180, 180), f(-300, 300), f(0, 1400),
-            rng.choice([p.PoseStatus.TRACKED, p.PoseStatus.REACQUIRED]),
-        )
+        return _random_pose(rng)
     if k == 2:
-        heights = {
-            name: (f(-5, 40) if rng.random() < 0.9 else None)
-            for name in ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm")
-        }
-        return p.Profile.from_heights(rng.getrandbits(20), rng.getrandbits(48), **heights)
+        return _random_profile(rng)
     if k == 3:
         return p.StepReq(rng.getrandbits(16), rng.randrange(276), rng.randrange(-4000, 4000))
     if k == 4:
@@ -88,9 +86,50 @@ def random_message(rng: random.Random) -> p.Message:
             rng.randrange(-4000, 4000),
         )
     if k == 5:
-        return p.ScanCtrl(rng.getrandbits(16), rng.choice(list(p.ScanCommand)))
+        if rng.random() < 0.5:
+            return p.ScanCtrl(rng.getrandbits(16), rng.choice(list(p.ScanCommand)))
+        frames = rng.randrange(1, 400)
+        return p.ScanCtrl.hw_trigger_start(
+            rng.getrandbits(16), start_position_usteps=rng.randrange(-4000, 4000),
+            dark_frames=rng.randrange(3), frames=frames, coarse_frames=rng.randrange(frames + 1),
+            coarse_step_usteps=rng.randrange(1, 5), fine_step_usteps=rng.randrange(1, 3),
+            frame_period_ms=rng.randrange(20, 200), exposure_us=rng.randrange(100, 20000))
     return p.Nack(rng.choice(sorted(p.MESSAGES)), rng.getrandbits(16),
                   rng.choice(list(p.NackReason)))
+
+
+def _random_pose(rng: random.Random) -> p.Pose:
+    """A tracked, reacquired (v_b NaN) or lost POSE; half of the tracked ones with heights."""
+    if rng.random() < 0.1:
+        return p.Pose.lost(rng.getrandbits(48), rng.getrandbits(16), rng.getrandbits(20))
+    status = rng.choice([p.PoseStatus.TRACKED, p.PoseStatus.REACQUIRED])
+    heights: tuple[float, float, float, p.HeightStatus] = (
+        math.nan, math.nan, math.nan, p.HeightStatus.UNKNOWN)
+    if rng.random() < 0.5:
+        heights = (rng.uniform(185, 195), rng.uniform(185, 195), rng.uniform(-5, 5),
+                   rng.choice([p.HeightStatus.ASSUMED, p.HeightStatus.MEASURED]))
+    v_b = math.nan if status == p.PoseStatus.REACQUIRED else rng.uniform(-300, 300)
+    return p.Pose(
+        rng.getrandbits(48), rng.getrandbits(16), rng.getrandbits(20), rng.uniform(0, 1200),
+        rng.uniform(0, 500), rng.uniform(0, 1200), rng.uniform(0, 500), rng.uniform(-180, 180),
+        v_b, rng.uniform(0, 1400), status, *heights,
+    )
+
+
+def _random_profile(rng: random.Random) -> p.Profile:
+    """A PROFILE with 90 % of its variables known, the others sparse, past the edge or
+    without a reason."""
+    heights, sparse, edge = {}, [], []
+    for name in p.PROFILE_VARIABLES:
+        r = rng.random()
+        if r < 0.9:
+            heights[name] = rng.uniform(-5, 40)
+        elif r < 0.94:
+            sparse.append(name)
+        elif r < 0.97:
+            edge.append(name)
+    return p.Profile.from_heights(rng.getrandbits(20), rng.getrandbits(48), sparse=sparse,
+                                  past_edge=edge, **heights)
 
 
 # ---- corruptions ---------------------------------------------------------------------------
@@ -122,13 +161,6 @@ def _flip_bits(data: bytes, positions: list[int]) -> bytes:
 
 def _bits(rng: random.Random, n_bits: int, k: int) -> list[int]:
     return rng.sample(range(n_bits), k)
-
-
-def _burst(rng: random.Random, n_bits: int) -> list[int]:
-    length = rng.randint(2, 16)
-    start = rng.randrange(n_bits - length + 1)
-    inner = [start + i for i in range(1, length - 1) if rng.random() < 0.5]
-    return [start, start + length - 1, *inner]
 
 
 def _on_body(pick: Callable[[random.Random, int], list[int]]) -> Callable:
@@ -169,22 +201,31 @@ def _noise(frame: bytes, rng: random.Random) -> bytes:
     return bytes(rng.randrange(1, 256) for _ in range(rng.randint(1, 60)))
 
 
-#: name -> (corruptor, guaranteed detected by CRC-16 alone)
+def _burst32(rng: random.Random, n_bits: int) -> list[int]:
+    length = rng.randint(2, 32)
+    start = rng.randrange(n_bits - length + 1)
+    inner = [start + i for i in range(1, length - 1) if rng.random() < 0.5]
+    return [start, start + length - 1, *inner]
+
+
+def _k_bits(k: int) -> Callable[[random.Random, int], list[int]]:
+    return lambda r, n: _bits(r, n, k)
+
+
+#: name -> (corruptor, guaranteed detected by CRC-32C alone)
 CORRUPTIONS: dict[str, tuple[Callable[[bytes, random.Random], bytes], bool]] = {
-    "body-bit1": (_on_body(lambda r, n: _bits(r, n, 1)), True),
-    "body-bit2": (_on_body(lambda r, n: _bits(r, n, 2)), True),
-    "body-bit3": (_on_body(lambda r, n: _bits(r, n, 3)), True),
-    "body-burst16": (_on_body(_burst), True),
-    "wire-bit1": (_on_wire(lambda r, n: _bits(r, n, 1)), False),
-    "wire-bit2": (_on_wire(lambda r, n: _bits(r, n, 2)), False),
-    "wire-bit3": (_on_wire(lambda r, n: _bits(r, n, 3)), False),
-    "wire-burst16": (_on_wire(_burst), False),
+    **{f"body-bit{k}": (_on_body(_k_bits(k)), True) for k in range(1, 6)},
+    "body-burst32": (_on_body(_burst32), True),
+    **{f"wire-bit{k}": (_on_wire(_k_bits(k)), False) for k in range(1, 4)},
+    "wire-burst32": (_on_wire(_burst32), False),
     "drop": (_drop, False),
     "insert": (_insert, False),
     "garbage": (_garbage, False),
     "noise": (_noise, False),
     "mixed": (corrupt, False),
 }
+#: share of the trials of each class (out of their sum)
+WEIGHTS = {kind: 10 if kind in ("mixed", "garbage") else 1 for kind in CORRUPTIONS}
 
 
 def same(a: p.Message, b: p.Message) -> bool:
@@ -256,65 +297,135 @@ def run(trials: int, seed: int = 1, pool_size: int = 1000, kind: str = "mixed") 
     )
 
 
-def throughput(n_frames: int = 100_000, seed: int = 2) -> dict[str, float]:
-    """Decoder speed on a clean stream of random valid frames, MB/s, by read size and mode."""
+def throughput(n_frames: int = 100_000, seed: int = 2, repeats: int = 5) -> dict[str, float]:
+    """Decoder speed on a clean stream of random valid frames, MB/s, by read size and mode:
+    the median of ``repeats`` runs."""
     rng = random.Random(seed)
     enc = p.Encoder()
     stream = b"".join(enc.encode(random_message(rng)) for _ in range(n_frames))
     out = {}
     for validate in (False, True):
         for chunk in (4096, 64):
-            best = math.inf
-            for _ in range(3):
+            times = []
+            for _ in range(repeats):
                 d = p.Decoder(validate=validate)
                 t0 = time.perf_counter()
                 n = 0
                 for i in range(0, len(stream), chunk):
                     n += len(d.feed_frames(stream[i:i + chunk]))
-                best = min(best, time.perf_counter() - t0)
+                times.append(time.perf_counter() - t0)
                 assert n == n_frames
             out[f"{'validating' if validate else 'plain'} {chunk} B reads"] = (
-                len(stream) / best / 1e6)
+                len(stream) / statistics.median(times) / 1e6)
     return out
+
+
+def _spin(seconds: float) -> None:
+    t_end = time.monotonic() + seconds
+    x = 0
+    while time.monotonic() < t_end:
+        for i in range(10000):
+            x += i * i
+
+
+def throughput_busy(n_frames: int = 50_000) -> dict[str, float]:
+    """:func:`throughput` while every other core is kept busy by a process running pure Python
+    (one on a 2-core machine), on top of whatever else the machine runs."""
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_spin, args=(120.0,), daemon=True)
+             for _ in range(max(1, (os.cpu_count() or 1) - 1))]
+    for pr in procs:
+        pr.start()
+    try:
+        time.sleep(0.5)
+        return throughput(n_frames)
+    finally:
+        for pr in procs:
+            pr.terminate()
+            pr.join()
+
+
+def line_budget(rate_hz: float = 16.0) -> dict[str, float]:
+    """Share of the 115200-baud line taken by one POSE and one PROFILE per tracker frame at
+    ``rate_hz``, alone and with PC2's heartbeats (worst-case frame sizes)."""
+    line = p.BAUD / p.BITS_PER_BYTE_8N1
+    pp = (p.frame_size(p.Pose) + p.frame_size(p.Profile)) * rate_hz
+    hb = p.frame_size(p.Heartbeat) * p.HEARTBEAT_HZ
+    return {"pose_profile": pp / line, "with_heartbeats": (pp + hb) / line,
+            "bytes_per_s": pp, "line_bytes_per_s": line}
+
+
+def _counts(total: int) -> dict[str, int]:
+    """``total`` trials split over the classes by :data:`WEIGHTS` (the rest to "mixed")."""
+    parts = sum(WEIGHTS.values())
+    counts = {kind: max(1, total * w // parts) for kind, w in WEIGHTS.items()}
+    counts["mixed"] += max(0, total - sum(counts.values()))
+    return counts
+
+
+def _print_false_accepts(results: dict[str, FuzzResult]) -> None:
+    for kind, r in results.items():
+        if r.false_accepts:
+            print(f"  {kind}: {r.false_accepts} plain FA (crc errors {r.stats.crc_errors}, "
+                  f"x 2**-32 = {r.stats.crc_errors / 2**32:.2g}); validated FA by message: "
+                  f"{r.fa_by_id or 'none'}")
+            for sent, bad, fr in r.examples[:2]:
+                print(f"    sent {sent.hex()}\n    got  {bad.hex()}\n    -> {fr.msg.NAME} "
+                      f"seq {fr.seq}: {p.field_error(fr.msg) or 'fields valid'}")
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scale", type=float, default=1.0,
-                    help="multiply the trial counts (1: 10**6 mixed and garbage, 10**5 others)")
+    ap.add_argument("--trials", type=int, default=10**6,
+                    help="corrupted frames in all classes together (default 10**6; "
+                         "10**7 for the full run)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-busy", action="store_true",
+                    help="skip the throughput with the other cores busy")
     args, _ = ap.parse_known_args(argv)
+    t_start = time.perf_counter()
     print("corrupted frame + clean frame per trial; FA = corrupted frame accepted as a frame "
           "never sent")
     print(f"{'class':<13} {'trials':>8} {'rejected':>8} {'harmless':>8} {'clean lost':>10} "
           f"{'FA plain':>8} {'FA valid.':>9} {'->PC1':>6} {'->PC2':>6} {'crc err':>8} "
           f"{'CRC only':>8}")
     results = {}
-    for kind, (_, guaranteed) in CORRUPTIONS.items():
-        n = int((10**6 if kind in ("mixed", "garbage") else 10**5) * args.scale)
-        r = run(max(n, 1), seed=args.seed, kind=kind)
+    for kind, n in _counts(args.trials).items():
+        r = run(n, seed=args.seed, kind=kind)
         results[kind] = r
         s = r.stats
         print(f"{kind:<13} {r.trials:>8} {r.corrupted_rejected:>8} {r.corrupted_harmless:>8} "
               f"{r.clean_lost:>10} {r.false_accepts:>8} {r.false_accepts_validated:>9} "
               f"{r.false_accepts_to_pc1:>6} {r.false_accepts_to_pc2:>6} {s.crc_errors:>8} "
-              f"{'always' if guaranteed else '':>8}")
-    print()
-    print("FA plain: accepted by the CRC alone; FA valid.: also passing the field validation "
-          "(Decoder(validate=True)); ->PC1 / ->PC2: of those, a message the receiving side "
-          "accepts (its direction).")
-    print("Expected CRC-16 passes for corruptions the CRC does not catch for certain: "
-          "(frames reaching the CRC check) x 2**-16.")
-    for kind, r in results.items():
-        if r.false_accepts:
-            exp = r.stats.crc_errors / 65536
-            print(f"  {kind}: {r.false_accepts} plain FA (crc errors {r.stats.crc_errors}, "
-                  f"x 2**-16 = {exp:.1f}); validated FA by message: "
-                  f"{r.fa_by_id or 'none'}")
-            for sent, bad, fr in r.examples[:2]:
-                print(f"    sent {sent.hex()}\n    got  {bad.hex()}\n    -> {fr.msg.NAME} "
-                      f"seq {fr.seq}: {p.field_error(fr.msg) or 'fields valid'}")
-    return {"classes": {k: {"trials": r.trials, "false_accepts": r.false_accepts,
+              f"{'always' if CORRUPTIONS[kind][1] else '':>8}")
+    total = sum(r.trials for r in results.values())
+    fa = sum(r.false_accepts for r in results.values())
+    fa_valid = sum(r.false_accepts_validated for r in results.values())
+    lost = sum(r.clean_lost for r in results.values())
+    crc_checked = sum(r.stats.crc_errors for r in results.values())
+    print(f"{'all':<13} {total:>8}  => {fa} corrupted frames accepted by the CRC alone, "
+          f"{fa_valid} with the field checks, {lost} clean frames lost "
+          f"({time.perf_counter() - t_start:.0f} s)")
+    print(f"FA plain: accepted by the CRC alone; FA valid.: also passing the field validation "
+          f"(Decoder(validate=True)); ->PC1 / ->PC2: of those, a message the receiving side "
+          f"accepts (its direction). {crc_checked} corrupted frames reached the CRC check: "
+          f"expected CRC-32C passes {crc_checked / 2**32:.2g} (x 2**-32).")
+    _print_false_accepts(results)
+    budget = line_budget()
+    print(f"line budget at 16 Hz: POSE {p.frame_size(p.Pose)} B + PROFILE "
+          f"{p.frame_size(p.Profile)} B per frame = {budget['bytes_per_s']:.0f} B/s, "
+          f"{budget['pose_profile']:.1%} of the line (need < 20 %); with PC2's heartbeats "
+          f"{budget['with_heartbeats']:.1%}")
+    tp = {"as is": throughput(50_000)}
+    if not args.no_busy:
+        tp["busy"] = throughput_busy(50_000)
+    print("decoder throughput, clean stream of random valid frames, median of 5 (need "
+          ">= 1.5 MB/s):")
+    for where, d in tp.items():
+        print(f"  {where + ':':<7} " + ", ".join(f"{k} {v:.2f} MB/s" for k, v in d.items()))
+    return {"trials": total, "false_accepts": fa, "false_accepts_validated": fa_valid,
+            "clean_lost": lost, "line_budget": budget, "throughput_mb_s": tp,
+            "classes": {k: {"trials": r.trials, "false_accepts": r.false_accepts,
                             "false_accepts_validated": r.false_accepts_validated,
                             "clean_lost": r.clean_lost}
                         for k, r in results.items()}}

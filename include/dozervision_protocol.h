@@ -4,11 +4,12 @@
  *   python -c "from dozervision.link.protocol_docs import c_header; print(c_header(), end='')" \
  *     > include/dozervision_protocol.h
  *
- * Frame on the wire: 0x00 | COBS(msg_id u8 | seq u16 | payload | crc16) | 0x00.
- * Little-endian, packed. crc16 = CRC-16/MCRF4XX over msg_id, seq and payload, then over
- * the message's schema byte DV_<NAME>_SCHEMA (a peer with another layout fails the CRC).
+ * Frame on the wire: 0x00 | COBS(msg_id u8 | seq u16 | payload | crc32) | 0x00.
+ * Little-endian, packed. crc32 = CRC-32C over the message's schema byte DV_<NAME>_SCHEMA
+ * (not sent), then msg_id, seq and payload: a peer with another layout fails the CRC.
  * seq counts frames per message id (mod 2^16). Payload lengths are fixed per id.
  * The structs are the payloads; they match the wire on little-endian CPUs only.
+ * The rules (heartbeats, steps, scans, versions) are in docs/wire-protocol.md.
  */
 #ifndef DOZERVISION_PROTOCOL_H
 #define DOZERVISION_PROTOCOL_H
@@ -21,52 +22,55 @@
 #error "dozervision_protocol.h: the packed structs assume a little-endian CPU"
 #endif
 
-#define DV_PROTOCOL_VERSION 1
+#define DV_PROTOCOL_VERSION 2
 #define DV_BAUD 115200
 #define DV_FRAME_DELIMITER 0x00
 #define DV_HEADER_SIZE 3 /* msg_id u8 + seq u16 */
-#define DV_CRC_SIZE 2
-#define DV_CRC_INIT 0xFFFFu
-#define DV_MAX_BODY_SIZE 50 /* longest msg_id..crc16 */
-#define DV_MAX_ENCODED_SIZE 51 /* longest COBS body, no delimiters */
-#define DV_MAX_WIRE_SIZE 53 /* longest frame with delimiters */
+#define DV_CRC_SIZE 4 /* CRC-32C, little-endian */
+#define DV_CRC32C_CHECK 0xE3069283u /* CRC-32C of "123456789" */
+#define DV_MAX_BODY_SIZE 65 /* longest msg_id..crc32 */
+#define DV_MAX_ENCODED_SIZE 66 /* longest COBS body, no delimiters */
+#define DV_MAX_WIRE_SIZE 68 /* longest frame with delimiters */
+#define DV_HEARTBEAT_PERIOD_MS 200 /* each side's heartbeat period, at most */
+#define DV_LINK_LOST_MS 600 /* silence after which a peer counts as lost (PC2: [serial] pc1_lost_after) */
 
 #define DV_OK 0
 #define DV_ERR_COBS (-1)
 #define DV_ERR_LENGTH (-2)
 #define DV_ERR_UNKNOWN_ID (-3)
 #define DV_ERR_CRC (-4)
+#define DV_ERR_FIELD (-5) /* passed the CRC, but breaks a field check */
 
 /* Message ids, payload sizes (bytes), wire sizes (bytes, worst case with delimiters),
  * schema bytes. */
 #define DV_MSG_HEARTBEAT 0x01u /* both */
 #define DV_HEARTBEAT_PAYLOAD_SIZE 27
-#define DV_HEARTBEAT_WIRE_SIZE 35
-#define DV_HEARTBEAT_SCHEMA 0x56u
+#define DV_HEARTBEAT_WIRE_SIZE 37
+#define DV_HEARTBEAT_SCHEMA 0xF3u
 #define DV_MSG_POSE 0x02u /* PC2->PC1 */
-#define DV_POSE_PAYLOAD_SIZE 45
-#define DV_POSE_WIRE_SIZE 53
-#define DV_POSE_SCHEMA 0x80u
+#define DV_POSE_PAYLOAD_SIZE 58
+#define DV_POSE_WIRE_SIZE 68
+#define DV_POSE_SCHEMA 0x04u
 #define DV_MSG_PROFILE 0x03u /* PC2->PC1 */
-#define DV_PROFILE_PAYLOAD_SIZE 41
-#define DV_PROFILE_WIRE_SIZE 49
-#define DV_PROFILE_SCHEMA 0x9Fu
+#define DV_PROFILE_PAYLOAD_SIZE 44
+#define DV_PROFILE_WIRE_SIZE 54
+#define DV_PROFILE_SCHEMA 0x69u
 #define DV_MSG_STEP_REQ 0x04u /* PC2->PC1 */
 #define DV_STEP_REQ_PAYLOAD_SIZE 8
-#define DV_STEP_REQ_WIRE_SIZE 16
-#define DV_STEP_REQ_SCHEMA 0x80u
+#define DV_STEP_REQ_WIRE_SIZE 18
+#define DV_STEP_REQ_SCHEMA 0xD9u
 #define DV_MSG_STEP_DONE 0x05u /* PC1->PC2 */
 #define DV_STEP_DONE_PAYLOAD_SIZE 9
-#define DV_STEP_DONE_WIRE_SIZE 17
-#define DV_STEP_DONE_SCHEMA 0xFCu
+#define DV_STEP_DONE_WIRE_SIZE 19
+#define DV_STEP_DONE_SCHEMA 0xD4u
 #define DV_MSG_SCAN_CTRL 0x06u /* PC2->PC1 */
-#define DV_SCAN_CTRL_PAYLOAD_SIZE 3
-#define DV_SCAN_CTRL_WIRE_SIZE 11
-#define DV_SCAN_CTRL_SCHEMA 0xA8u
+#define DV_SCAN_CTRL_PAYLOAD_SIZE 21
+#define DV_SCAN_CTRL_WIRE_SIZE 31
+#define DV_SCAN_CTRL_SCHEMA 0x5Au
 #define DV_MSG_NACK 0x07u /* both */
 #define DV_NACK_PAYLOAD_SIZE 4
-#define DV_NACK_WIRE_SIZE 12
-#define DV_NACK_SCHEMA 0xEFu
+#define DV_NACK_WIRE_SIZE 14
+#define DV_NACK_SCHEMA 0x83u
 
 /* Node: Who sent a HEARTBEAT. */
 #define DV_NODE_PC1 1
@@ -83,6 +87,11 @@
 #define DV_POSE_STATUS_REACQUIRED 1
 #define DV_POSE_STATUS_LOST 2
 
+/* HeightStatus: Where a POSE's target heights (``z_c_mm``, ``z_b_mm``) and ``pitch_deg`` come from. */
+#define DV_HEIGHT_STATUS_UNKNOWN 0
+#define DV_HEIGHT_STATUS_ASSUMED 1
+#define DV_HEIGHT_STATUS_MEASURED 2
+
 /* StepStatus: PC1's answer to a STEP_REQ, in STEP_DONE. */
 #define DV_STEP_STATUS_OK 0
 #define DV_STEP_STATUS_DUPLICATE 1
@@ -96,34 +105,57 @@
 #define DV_SCAN_COMMAND_LASER_ON 4
 #define DV_SCAN_COMMAND_LASER_OFF 5
 
+/* ScanMode: How a scan's frames are stepped and triggered (SCAN_CTRL START). */
+#define DV_SCAN_MODE_STEPPED 0
+#define DV_SCAN_MODE_HW_TRIGGER 1
+
 /* NackReason: Why a message was refused, in NACK. */
 #define DV_NACK_REASON_BAD_STATE 1
 #define DV_NACK_REASON_OUT_OF_RANGE 2
 #define DV_NACK_REASON_BUSY 3
 #define DV_NACK_REASON_UNSUPPORTED 4
 
-/* ProfileValid: Bits of PROFILE.valid_mask: set when the variable is known (otherwise its value is NaN). */
-#define DV_PROFILE_VALID_H_A 1
-#define DV_PROFILE_VALID_H_B 2
-#define DV_PROFILE_VALID_H_C 4
-#define DV_PROFILE_VALID_H_R_L 8
-#define DV_PROFILE_VALID_H_R_R 16
-#define DV_PROFILE_VALID_H_R 32
-#define DV_PROFILE_VALID_H_DR 64
+/* ProfileValid: Bits of PROFILE.valid_mask: per variable, known, or why it is unknown (at most one of the */
+#define DV_PROFILE_VALID_H_A 0x000001u
+#define DV_PROFILE_VALID_H_B 0x000002u
+#define DV_PROFILE_VALID_H_C 0x000004u
+#define DV_PROFILE_VALID_H_R_L 0x000008u
+#define DV_PROFILE_VALID_H_R_R 0x000010u
+#define DV_PROFILE_VALID_H_R 0x000020u
+#define DV_PROFILE_VALID_H_DR 0x000040u
+#define DV_PROFILE_VALID_H_A_SPARSE 0x000100u
+#define DV_PROFILE_VALID_H_B_SPARSE 0x000200u
+#define DV_PROFILE_VALID_H_C_SPARSE 0x000400u
+#define DV_PROFILE_VALID_H_R_L_SPARSE 0x000800u
+#define DV_PROFILE_VALID_H_R_R_SPARSE 0x001000u
+#define DV_PROFILE_VALID_H_R_SPARSE 0x002000u
+#define DV_PROFILE_VALID_H_DR_SPARSE 0x004000u
+#define DV_PROFILE_VALID_H_A_PAST_EDGE 0x010000u
+#define DV_PROFILE_VALID_H_B_PAST_EDGE 0x020000u
+#define DV_PROFILE_VALID_H_C_PAST_EDGE 0x040000u
+#define DV_PROFILE_VALID_H_R_L_PAST_EDGE 0x080000u
+#define DV_PROFILE_VALID_H_R_R_PAST_EDGE 0x100000u
+#define DV_PROFILE_VALID_H_R_PAST_EDGE 0x200000u
+#define DV_PROFILE_VALID_H_DR_PAST_EDGE 0x400000u
+
+#define DV_PROFILE_VALID_ALL 0x7F7F7Fu /* every ProfileValid bit */
+#define DV_PROFILE_KNOWN_BITS 0x7Fu /* the known bits; one per variable */
+#define DV_PROFILE_SPARSE_SHIFT 8
+#define DV_PROFILE_PAST_EDGE_SHIFT 16
 
 #pragma pack(push, 1)
 
-/* HEARTBEAT (0x01, both): Liveness and link health, sent by both computers (e.g. at 2-10 Hz). */
+/* HEARTBEAT (0x01, both): Liveness and link health, sent by both computers at 5 Hz (at least every 200 ms). */
 typedef struct {
     uint8_t protocol_version; /* @0 PROTOCOL_VERSION of the sender */
-    uint8_t sender; /* @1 who sends: 1 = PC1, 2 = PC2 (DV_NODE_*) */
+    uint8_t sender; /* @1 who sends (DV_NODE_*) */
     uint8_t state; /* @2 state of the sender (DV_RIG_STATE_*) */
     uint32_t uptime_ms; /* @3 [ms] time since the sender started, mod 2**32 */
     uint32_t rx_crc_errors; /* @7 frames received with a bad CRC, mod 2**32 */
     uint32_t rx_seq_gaps; /* @11 missing sequence numbers received, mod 2**32 */
     uint32_t rx_frames_ok; /* @15 valid frames received, mod 2**32 */
     int32_t stepper_position_usteps; /* @19 [usteps] PC1: stepper position; PC2: 0 */
-    int32_t last_scan_frame; /* @23 PC1: frame_index of the last completed step, -1 = none; PC2: -1 */
+    int32_t last_scan_frame; /* @23 PC1: frame_index of the last completed step or trigger, -1 = none; PC2: -1 */
 } dv_heartbeat_t;
 
 /* POSE (0x02, PC2->PC1): Robot pose from the tracking camera, one per tracker frame (world frame, mm). */
@@ -135,10 +167,14 @@ typedef struct {
     float y_c_mm; /* @20 [mm] robot centre (large target) Y */
     float x_b_mm; /* @24 [mm] blade edge (small target) X */
     float y_b_mm; /* @28 [mm] blade edge (small target) Y */
-    float heading_deg; /* @32 [deg] atan2(y_b - y_c, x_b - x_c) (A.17), (-180, 180] */
+    float heading_deg; /* @32 [deg] atan2(y_b - y_c, x_b - x_c) (A.17), from +X towards +Y */
     float v_b_mm_s; /* @36 [mm/s] velocity of x_b, backward difference */
     float x_a_mm; /* @40 [mm] x_b + delta_a along the heading */
-    uint8_t status; /* @44 0 tracked, 1 reacquired, 2 lost (DV_POSE_STATUS_*) */
+    uint8_t status; /* @44 how the pose was found (DV_POSE_STATUS_*) */
+    float z_c_mm; /* @45 [mm] height of the large target above the floor */
+    float z_b_mm; /* @49 [mm] height of the small target above the floor */
+    float pitch_deg; /* @53 [deg] atan2(z_b - z_c, horizontal distance c->b): positive = blade end up */
+    uint8_t height_status; /* @57 where z_c_mm, z_b_mm and pitch_deg come from (DV_HEIGHT_STATUS_*) */
 } dv_pose_t;
 
 /* PROFILE (0x03, PC2->PC1): Material profile variables at the robot pose (A.31-A.41, Eq. 3.9), heights in mm. */
@@ -152,7 +188,7 @@ typedef struct {
     float h_r_r_mm; /* @28 [mm] mean height of the right ridge strip */
     float h_r_mm; /* @32 [mm] (h_r_l + h_r_r) / 2 */
     float h_dr_mm; /* @36 [mm] h_r - h_b */
-    uint8_t valid_mask; /* @40 one bit per variable, set = known (DV_PROFILE_VALID_*) */
+    uint32_t valid_mask; /* @40 per variable: known, too little known area, or past the removal edge (DV_PROFILE_VALID_*) */
 } dv_profile_t;
 
 /* STEP_REQ (0x04, PC2->PC1): Ask PC1 to move the scan stepper to an absolute position (answered by STEP_DONE). */
@@ -162,21 +198,30 @@ typedef struct {
     int32_t target_position_usteps; /* @4 [usteps] absolute target position */
 } dv_step_req_t;
 
-/* STEP_DONE (0x05, PC1->PC2): PC1's acknowledgement of a STEP_REQ, sent when the stepper has settled (or failed). */
+/* STEP_DONE (0x05, PC1->PC2): PC1's answer to a STEP_REQ once the stepper has settled, or a HW_TRIGGER frame's report. */
 typedef struct {
-    uint16_t scan_id; /* @0 scan_id of the request */
-    uint16_t frame_index; /* @2 frame_index of the request */
-    uint8_t status; /* @4 0 OK, 1 DUPLICATE, 2 OUT_OF_SEQ, 3 FAULT (DV_STEP_STATUS_*) */
+    uint16_t scan_id; /* @0 scan_id of the request (or of the HW_TRIGGER scan) */
+    uint16_t frame_index; /* @2 frame_index of the request (or of the frame triggered) */
+    uint8_t status; /* @4 PC1's answer (DV_STEP_STATUS_*) */
     int32_t actual_position_usteps; /* @5 [usteps] position reached */
 } dv_step_done_t;
 
-/* SCAN_CTRL (0x06, PC2->PC1): Start, end or abort a scan; switch the laser. */
+/* SCAN_CTRL (0x06, PC2->PC1): Start, end or abort a scan; switch the laser. A START says how the scan is stepped. */
 typedef struct {
     uint16_t scan_id; /* @0 scan the command applies to */
-    uint8_t command; /* @2 1 START, 2 END, 3 ABORT, 4 LASER_ON, 5 LASER_OFF (DV_SCAN_COMMAND_*) */
+    uint8_t command; /* @2 what to do (DV_SCAN_COMMAND_*) */
+    uint8_t mode; /* @3 START: how the scan is stepped (DV_SCAN_MODE_*) */
+    int32_t start_position_usteps; /* @4 [usteps] HW_TRIGGER: absolute stepper position of the first frames */
+    uint8_t dark_frames; /* @8 HW_TRIGGER: laser-off frames first, at the start position */
+    uint16_t frames; /* @9 HW_TRIGGER: laser-on frames */
+    uint16_t coarse_frames; /* @11 HW_TRIGGER: laser-on frames followed by a coarse step */
+    uint8_t coarse_step_usteps; /* @13 [usteps] HW_TRIGGER: step after each of the first coarse_frames frames */
+    uint8_t fine_step_usteps; /* @14 [usteps] HW_TRIGGER: step after each later frame */
+    uint16_t frame_period_ms; /* @15 [ms] HW_TRIGGER: shortest time from one trigger to the next */
+    uint32_t exposure_us; /* @17 [us] HW_TRIGGER: the camera's exposure; the stepper holds still for it */
 } dv_scan_ctrl_t;
 
-/* NACK (0x07, both): Refusal of a valid, received message (e.g. a STEP_REQ while not scanning). */
+/* NACK (0x07, both): Refusal of a valid, received message (e.g. a STEP_REQ during a HW_TRIGGER scan). */
 typedef struct {
     uint8_t refused_msg_id; /* @0 msg_id of the refused message */
     uint16_t refused_seq; /* @1 seq of the refused message */
@@ -207,6 +252,10 @@ _Static_assert(offsetof(dv_pose_t, heading_deg) == 32, "dv_pose_t.heading_deg");
 _Static_assert(offsetof(dv_pose_t, v_b_mm_s) == 36, "dv_pose_t.v_b_mm_s");
 _Static_assert(offsetof(dv_pose_t, x_a_mm) == 40, "dv_pose_t.x_a_mm");
 _Static_assert(offsetof(dv_pose_t, status) == 44, "dv_pose_t.status");
+_Static_assert(offsetof(dv_pose_t, z_c_mm) == 45, "dv_pose_t.z_c_mm");
+_Static_assert(offsetof(dv_pose_t, z_b_mm) == 49, "dv_pose_t.z_b_mm");
+_Static_assert(offsetof(dv_pose_t, pitch_deg) == 53, "dv_pose_t.pitch_deg");
+_Static_assert(offsetof(dv_pose_t, height_status) == 57, "dv_pose_t.height_status");
 _Static_assert(sizeof(dv_profile_t) == DV_PROFILE_PAYLOAD_SIZE, "dv_profile_t size");
 _Static_assert(offsetof(dv_profile_t, frame) == 0, "dv_profile_t.frame");
 _Static_assert(offsetof(dv_profile_t, capture_time_us) == 4, "dv_profile_t.capture_time_us");
@@ -230,6 +279,15 @@ _Static_assert(offsetof(dv_step_done_t, actual_position_usteps) == 5, "dv_step_d
 _Static_assert(sizeof(dv_scan_ctrl_t) == DV_SCAN_CTRL_PAYLOAD_SIZE, "dv_scan_ctrl_t size");
 _Static_assert(offsetof(dv_scan_ctrl_t, scan_id) == 0, "dv_scan_ctrl_t.scan_id");
 _Static_assert(offsetof(dv_scan_ctrl_t, command) == 2, "dv_scan_ctrl_t.command");
+_Static_assert(offsetof(dv_scan_ctrl_t, mode) == 3, "dv_scan_ctrl_t.mode");
+_Static_assert(offsetof(dv_scan_ctrl_t, start_position_usteps) == 4, "dv_scan_ctrl_t.start_position_usteps");
+_Static_assert(offsetof(dv_scan_ctrl_t, dark_frames) == 8, "dv_scan_ctrl_t.dark_frames");
+_Static_assert(offsetof(dv_scan_ctrl_t, frames) == 9, "dv_scan_ctrl_t.frames");
+_Static_assert(offsetof(dv_scan_ctrl_t, coarse_frames) == 11, "dv_scan_ctrl_t.coarse_frames");
+_Static_assert(offsetof(dv_scan_ctrl_t, coarse_step_usteps) == 13, "dv_scan_ctrl_t.coarse_step_usteps");
+_Static_assert(offsetof(dv_scan_ctrl_t, fine_step_usteps) == 14, "dv_scan_ctrl_t.fine_step_usteps");
+_Static_assert(offsetof(dv_scan_ctrl_t, frame_period_ms) == 15, "dv_scan_ctrl_t.frame_period_ms");
+_Static_assert(offsetof(dv_scan_ctrl_t, exposure_us) == 17, "dv_scan_ctrl_t.exposure_us");
 _Static_assert(sizeof(dv_nack_t) == DV_NACK_PAYLOAD_SIZE, "dv_nack_t size");
 _Static_assert(offsetof(dv_nack_t, refused_msg_id) == 0, "dv_nack_t.refused_msg_id");
 _Static_assert(offsetof(dv_nack_t, refused_seq) == 1, "dv_nack_t.refused_seq");
@@ -266,22 +324,135 @@ static inline int dv_schema_byte(uint8_t msg_id)
     }
 }
 
-/* ---- CRC-16/MCRF4XX (X.25 as in MAVLink): poly 0x1021 reflected, init 0xFFFF, no xorout ---- */
-
-static inline uint16_t dv_crc16_mcrf4xx_update(uint16_t crc, const uint8_t *data, size_t len)
+/* Enumeration membership: 1 if v is a member. */
+static inline int dv_is_node(uint32_t v)
 {
-    while (len--) {
-        uint8_t t = (uint8_t)(*data++ ^ (uint8_t)(crc & 0xFFu));
-        t = (uint8_t)(t ^ (uint8_t)(t << 4));
-        crc = (uint16_t)((crc >> 8) ^ ((uint16_t)t << 8) ^ ((uint16_t)t << 3) ^ (t >> 4));
+    switch (v) {
+    case DV_NODE_PC1: case DV_NODE_PC2: return 1;
+    default: return 0;
     }
-    return crc;
+}
+static inline int dv_is_rig_state(uint32_t v)
+{
+    switch (v) {
+    case DV_RIG_STATE_IDLE: case DV_RIG_STATE_TRACKING: case DV_RIG_STATE_SCANNING: case DV_RIG_STATE_FAULT: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_pose_status(uint32_t v)
+{
+    switch (v) {
+    case DV_POSE_STATUS_TRACKED: case DV_POSE_STATUS_REACQUIRED: case DV_POSE_STATUS_LOST: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_height_status(uint32_t v)
+{
+    switch (v) {
+    case DV_HEIGHT_STATUS_UNKNOWN: case DV_HEIGHT_STATUS_ASSUMED: case DV_HEIGHT_STATUS_MEASURED: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_step_status(uint32_t v)
+{
+    switch (v) {
+    case DV_STEP_STATUS_OK: case DV_STEP_STATUS_DUPLICATE: case DV_STEP_STATUS_OUT_OF_SEQ: case DV_STEP_STATUS_FAULT: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_scan_command(uint32_t v)
+{
+    switch (v) {
+    case DV_SCAN_COMMAND_START: case DV_SCAN_COMMAND_END: case DV_SCAN_COMMAND_ABORT: case DV_SCAN_COMMAND_LASER_ON: case DV_SCAN_COMMAND_LASER_OFF: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_scan_mode(uint32_t v)
+{
+    switch (v) {
+    case DV_SCAN_MODE_STEPPED: case DV_SCAN_MODE_HW_TRIGGER: return 1;
+    default: return 0;
+    }
+}
+static inline int dv_is_nack_reason(uint32_t v)
+{
+    switch (v) {
+    case DV_NACK_REASON_BAD_STATE: case DV_NACK_REASON_OUT_OF_RANGE: case DV_NACK_REASON_BUSY: case DV_NACK_REASON_UNSUPPORTED: return 1;
+    default: return 0;
+    }
 }
 
-/* CRC-16/MCRF4XX of data[0..len); dv_crc16_mcrf4xx("123456789", 9) == 0x6F91. */
-static inline uint16_t dv_crc16_mcrf4xx(const uint8_t *data, size_t len)
+/* CRC-32C table: entry i is the CRC register after shifting the byte i through. */
+static const uint32_t dv_crc32c_table[256] = {
+    0x00000000u, 0xF26B8303u, 0xE13B70F7u, 0x1350F3F4u, 0xC79A971Fu, 0x35F1141Cu,
+    0x26A1E7E8u, 0xD4CA64EBu, 0x8AD958CFu, 0x78B2DBCCu, 0x6BE22838u, 0x9989AB3Bu,
+    0x4D43CFD0u, 0xBF284CD3u, 0xAC78BF27u, 0x5E133C24u, 0x105EC76Fu, 0xE235446Cu,
+    0xF165B798u, 0x030E349Bu, 0xD7C45070u, 0x25AFD373u, 0x36FF2087u, 0xC494A384u,
+    0x9A879FA0u, 0x68EC1CA3u, 0x7BBCEF57u, 0x89D76C54u, 0x5D1D08BFu, 0xAF768BBCu,
+    0xBC267848u, 0x4E4DFB4Bu, 0x20BD8EDEu, 0xD2D60DDDu, 0xC186FE29u, 0x33ED7D2Au,
+    0xE72719C1u, 0x154C9AC2u, 0x061C6936u, 0xF477EA35u, 0xAA64D611u, 0x580F5512u,
+    0x4B5FA6E6u, 0xB93425E5u, 0x6DFE410Eu, 0x9F95C20Du, 0x8CC531F9u, 0x7EAEB2FAu,
+    0x30E349B1u, 0xC288CAB2u, 0xD1D83946u, 0x23B3BA45u, 0xF779DEAEu, 0x05125DADu,
+    0x1642AE59u, 0xE4292D5Au, 0xBA3A117Eu, 0x4851927Du, 0x5B016189u, 0xA96AE28Au,
+    0x7DA08661u, 0x8FCB0562u, 0x9C9BF696u, 0x6EF07595u, 0x417B1DBCu, 0xB3109EBFu,
+    0xA0406D4Bu, 0x522BEE48u, 0x86E18AA3u, 0x748A09A0u, 0x67DAFA54u, 0x95B17957u,
+    0xCBA24573u, 0x39C9C670u, 0x2A993584u, 0xD8F2B687u, 0x0C38D26Cu, 0xFE53516Fu,
+    0xED03A29Bu, 0x1F682198u, 0x5125DAD3u, 0xA34E59D0u, 0xB01EAA24u, 0x42752927u,
+    0x96BF4DCCu, 0x64D4CECFu, 0x77843D3Bu, 0x85EFBE38u, 0xDBFC821Cu, 0x2997011Fu,
+    0x3AC7F2EBu, 0xC8AC71E8u, 0x1C661503u, 0xEE0D9600u, 0xFD5D65F4u, 0x0F36E6F7u,
+    0x61C69362u, 0x93AD1061u, 0x80FDE395u, 0x72966096u, 0xA65C047Du, 0x5437877Eu,
+    0x4767748Au, 0xB50CF789u, 0xEB1FCBADu, 0x197448AEu, 0x0A24BB5Au, 0xF84F3859u,
+    0x2C855CB2u, 0xDEEEDFB1u, 0xCDBE2C45u, 0x3FD5AF46u, 0x7198540Du, 0x83F3D70Eu,
+    0x90A324FAu, 0x62C8A7F9u, 0xB602C312u, 0x44694011u, 0x5739B3E5u, 0xA55230E6u,
+    0xFB410CC2u, 0x092A8FC1u, 0x1A7A7C35u, 0xE811FF36u, 0x3CDB9BDDu, 0xCEB018DEu,
+    0xDDE0EB2Au, 0x2F8B6829u, 0x82F63B78u, 0x709DB87Bu, 0x63CD4B8Fu, 0x91A6C88Cu,
+    0x456CAC67u, 0xB7072F64u, 0xA457DC90u, 0x563C5F93u, 0x082F63B7u, 0xFA44E0B4u,
+    0xE9141340u, 0x1B7F9043u, 0xCFB5F4A8u, 0x3DDE77ABu, 0x2E8E845Fu, 0xDCE5075Cu,
+    0x92A8FC17u, 0x60C37F14u, 0x73938CE0u, 0x81F80FE3u, 0x55326B08u, 0xA759E80Bu,
+    0xB4091BFFu, 0x466298FCu, 0x1871A4D8u, 0xEA1A27DBu, 0xF94AD42Fu, 0x0B21572Cu,
+    0xDFEB33C7u, 0x2D80B0C4u, 0x3ED04330u, 0xCCBBC033u, 0xA24BB5A6u, 0x502036A5u,
+    0x4370C551u, 0xB11B4652u, 0x65D122B9u, 0x97BAA1BAu, 0x84EA524Eu, 0x7681D14Du,
+    0x2892ED69u, 0xDAF96E6Au, 0xC9A99D9Eu, 0x3BC21E9Du, 0xEF087A76u, 0x1D63F975u,
+    0x0E330A81u, 0xFC588982u, 0xB21572C9u, 0x407EF1CAu, 0x532E023Eu, 0xA145813Du,
+    0x758FE5D6u, 0x87E466D5u, 0x94B49521u, 0x66DF1622u, 0x38CC2A06u, 0xCAA7A905u,
+    0xD9F75AF1u, 0x2B9CD9F2u, 0xFF56BD19u, 0x0D3D3E1Au, 0x1E6DCDEEu, 0xEC064EEDu,
+    0xC38D26C4u, 0x31E6A5C7u, 0x22B65633u, 0xD0DDD530u, 0x0417B1DBu, 0xF67C32D8u,
+    0xE52CC12Cu, 0x1747422Fu, 0x49547E0Bu, 0xBB3FFD08u, 0xA86F0EFCu, 0x5A048DFFu,
+    0x8ECEE914u, 0x7CA56A17u, 0x6FF599E3u, 0x9D9E1AE0u, 0xD3D3E1ABu, 0x21B862A8u,
+    0x32E8915Cu, 0xC083125Fu, 0x144976B4u, 0xE622F5B7u, 0xF5720643u, 0x07198540u,
+    0x590AB964u, 0xAB613A67u, 0xB831C993u, 0x4A5A4A90u, 0x9E902E7Bu, 0x6CFBAD78u,
+    0x7FAB5E8Cu, 0x8DC0DD8Fu, 0xE330A81Au, 0x115B2B19u, 0x020BD8EDu, 0xF0605BEEu,
+    0x24AA3F05u, 0xD6C1BC06u, 0xC5914FF2u, 0x37FACCF1u, 0x69E9F0D5u, 0x9B8273D6u,
+    0x88D28022u, 0x7AB90321u, 0xAE7367CAu, 0x5C18E4C9u, 0x4F48173Du, 0xBD23943Eu,
+    0xF36E6F75u, 0x0105EC76u, 0x12551F82u, 0xE03E9C81u, 0x34F4F86Au, 0xC69F7B69u,
+    0xD5CF889Du, 0x27A40B9Eu, 0x79B737BAu, 0x8BDCB4B9u, 0x988C474Du, 0x6AE7C44Eu,
+    0xBE2DA0A5u, 0x4C4623A6u, 0x5F16D052u, 0xAD7D5351u,
+};
+
+/* ---- CRC-32C (Castagnoli): poly 0x1EDC6F41 reflected (0x82F63B78), init and xorout
+ * 0xFFFFFFFF ---- */
+
+/* CRC-32C of data[0..len), continuing from the finished CRC crc (0 to start):
+ * dv_crc32c_update(dv_crc32c_update(0, a, n), b, m) is the CRC of a then b. */
+static inline uint32_t dv_crc32c_update(uint32_t crc, const uint8_t *data, size_t len)
 {
-    return dv_crc16_mcrf4xx_update(DV_CRC_INIT, data, len);
+    crc = ~crc;
+    while (len--)
+        crc = (crc >> 8) ^ dv_crc32c_table[(crc ^ *data++) & 0xFFu];
+    return ~crc;
+}
+
+/* CRC-32C of data[0..len); dv_crc32c((const uint8_t *)"123456789", 9) == DV_CRC32C_CHECK. */
+static inline uint32_t dv_crc32c(const uint8_t *data, size_t len)
+{
+    return dv_crc32c_update(0, data, len);
+}
+
+/* The CRC of a frame: CRC-32C over the schema byte, then body[0..len) (msg_id, seq, payload,
+ * without the CRC). */
+static inline uint32_t dv_frame_crc(uint8_t schema, const uint8_t *body, size_t len)
+{
+    return dv_crc32c_update(dv_crc32c_update(0, &schema, 1), body, len);
 }
 
 /* ---- COBS ---- */
@@ -339,21 +510,21 @@ static inline size_t dv_cobs_encode(const uint8_t *in, size_t len, uint8_t *out,
 
 /* ---- Frames ---- */
 
-/* Check a COBS-decoded frame body (msg_id | seq | payload | crc16): DV_OK, DV_ERR_LENGTH,
- * DV_ERR_UNKNOWN_ID or DV_ERR_CRC. On DV_OK the payload is body + DV_HEADER_SIZE. */
+/* Check a COBS-decoded frame body (msg_id | seq | payload | crc32): DV_OK, DV_ERR_LENGTH,
+ * DV_ERR_UNKNOWN_ID or DV_ERR_CRC. On DV_OK the payload is body + DV_HEADER_SIZE; its fields
+ * still need dv_field_check. */
 static inline int dv_frame_check(const uint8_t *body, size_t len)
 {
     int psize;
-    uint8_t schema;
-    uint16_t crc;
+    uint32_t crc;
     if (len == 0) return DV_ERR_LENGTH;
     psize = dv_payload_size(body[0]);
     if (psize < 0) return DV_ERR_UNKNOWN_ID;
     if (len != (size_t)psize + DV_HEADER_SIZE + DV_CRC_SIZE) return DV_ERR_LENGTH;
-    schema = (uint8_t)dv_schema_byte(body[0]);
-    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, len - DV_CRC_SIZE);
-    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
-    if (crc != (uint16_t)(body[len - 2] | (body[len - 1] << 8))) return DV_ERR_CRC;
+    crc = dv_frame_crc((uint8_t)dv_schema_byte(body[0]), body, len - DV_CRC_SIZE);
+    if (crc != ((uint32_t)body[len - 4] | (uint32_t)body[len - 3] << 8
+                | (uint32_t)body[len - 2] << 16 | (uint32_t)body[len - 1] << 24))
+        return DV_ERR_CRC;
     return DV_OK;
 }
 
@@ -363,7 +534,7 @@ static inline uint16_t dv_frame_seq(const uint8_t *body)
     return (uint16_t)(body[1] | (body[2] << 8));
 }
 
-/* Build the wire frame 0x00 | COBS(msg_id | seq | payload | crc16) | 0x00 into out.
+/* Build the wire frame 0x00 | COBS(msg_id | seq | payload | crc32) | 0x00 into out.
  * payload_len must be the message's payload size. Returns the number of bytes written, or 0
  * (unknown id, wrong payload_len, out too small: DV_MAX_WIRE_SIZE always suffices). */
 static inline size_t dv_encode_frame(uint8_t msg_id, uint16_t seq, const void *payload,
@@ -371,24 +542,223 @@ static inline size_t dv_encode_frame(uint8_t msg_id, uint16_t seq, const void *p
 {
     uint8_t body[DV_MAX_BODY_SIZE];
     int psize = dv_payload_size(msg_id);
-    uint8_t schema;
-    uint16_t crc;
-    size_t n;
+    uint32_t crc;
+    size_t n, k;
     if (psize < 0 || (size_t)psize != payload_len || out_cap < 2) return 0;
     body[0] = msg_id;
     body[1] = (uint8_t)(seq & 0xFFu);
     body[2] = (uint8_t)(seq >> 8);
     memcpy(body + DV_HEADER_SIZE, payload, payload_len);
-    schema = (uint8_t)dv_schema_byte(msg_id);
-    crc = dv_crc16_mcrf4xx_update(DV_CRC_INIT, body, DV_HEADER_SIZE + payload_len);
-    crc = dv_crc16_mcrf4xx_update(crc, &schema, 1);
-    body[DV_HEADER_SIZE + payload_len] = (uint8_t)(crc & 0xFFu);
-    body[DV_HEADER_SIZE + payload_len + 1] = (uint8_t)(crc >> 8);
+    crc = dv_frame_crc((uint8_t)dv_schema_byte(msg_id), body, DV_HEADER_SIZE + payload_len);
+    for (k = 0; k < DV_CRC_SIZE; k++)
+        body[DV_HEADER_SIZE + payload_len + k] = (uint8_t)(crc >> (8 * k));
     out[0] = 0;
     n = dv_cobs_encode(body, payload_len + DV_HEADER_SIZE + DV_CRC_SIZE, out + 1, out_cap - 2);
     if (n == 0) return 0;
     out[n + 1] = 0;
     return n + 2;
+}
+
+/* ---- Field checks (docs/wire-protocol.md, "Field checks") ----
+ * dv_check_<name>(m) returns 0 if the payload is valid, else the number of the rule it breaks
+ * (1, 2, ... in the order of the page's table). Floats are tested by their bits, so the checks
+ * also hold under -ffast-math. */
+
+static inline uint32_t dv_f32_bits(float f)
+{
+    uint32_t u;
+    memcpy(&u, &f, sizeof u);
+    return u;
+}
+
+static inline int dv_f32_is_nan(float f)
+{
+    uint32_t u = dv_f32_bits(f);
+    return (u & 0x7F800000u) == 0x7F800000u && (u & 0x007FFFFFu) != 0u;
+}
+
+static inline int dv_f32_is_inf(float f)
+{
+    return (dv_f32_bits(f) & 0x7FFFFFFFu) == 0x7F800000u;
+}
+
+/* Neither NaN nor infinite. */
+static inline int dv_f32_is_finite(float f)
+{
+    return (dv_f32_bits(f) & 0x7F800000u) != 0x7F800000u;
+}
+
+/* lo <= f <= hi, false for NaN. */
+static inline int dv_f32_in(float f, float lo, float hi)
+{
+    return !dv_f32_is_nan(f) && f >= lo && f <= hi;
+}
+
+static inline int dv_check_heartbeat(const dv_heartbeat_t *m)
+{
+    if (!dv_is_node(m->sender)) return 1;
+    if (!dv_is_rig_state(m->state)) return 2;
+    if (m->last_scan_frame < -1 || m->last_scan_frame > 65535) return 3;
+    if (m->sender == DV_NODE_PC2 && (m->stepper_position_usteps != 0 || m->last_scan_frame != -1))
+        return 4;
+    return 0;
+}
+
+static inline int dv_check_pose(const dv_pose_t *m)
+{
+    if (m->status == DV_POSE_STATUS_TRACKED || m->status == DV_POSE_STATUS_REACQUIRED) {
+        if (!dv_f32_is_finite(m->x_c_mm) || !dv_f32_is_finite(m->y_c_mm)
+            || !dv_f32_is_finite(m->x_b_mm) || !dv_f32_is_finite(m->y_b_mm)
+            || !dv_f32_is_finite(m->x_a_mm))
+            return 2;
+        if (!dv_f32_in(m->heading_deg, -180.0f, 180.0f)) return 3;
+        if (dv_f32_is_inf(m->v_b_mm_s)) return 4;
+        if (m->height_status == DV_HEIGHT_STATUS_UNKNOWN)
+            return dv_f32_is_nan(m->z_c_mm) && dv_f32_is_nan(m->z_b_mm)
+                   && dv_f32_is_nan(m->pitch_deg) ? 0 : 6;
+        if (!dv_is_height_status(m->height_status)) return 5;
+        if (!dv_f32_is_finite(m->z_c_mm) || !dv_f32_is_finite(m->z_b_mm)
+            || !dv_f32_in(m->pitch_deg, -90.0f, 90.0f))
+            return 7;
+        return 0;
+    }
+    if (m->status == DV_POSE_STATUS_LOST) {
+        if (!dv_f32_is_nan(m->x_c_mm) || !dv_f32_is_nan(m->y_c_mm) || !dv_f32_is_nan(m->x_b_mm)
+            || !dv_f32_is_nan(m->y_b_mm) || !dv_f32_is_nan(m->heading_deg)
+            || !dv_f32_is_nan(m->v_b_mm_s) || !dv_f32_is_nan(m->x_a_mm)
+            || m->height_status != DV_HEIGHT_STATUS_UNKNOWN || !dv_f32_is_nan(m->z_c_mm)
+            || !dv_f32_is_nan(m->z_b_mm) || !dv_f32_is_nan(m->pitch_deg))
+            return 8;
+        return 0;
+    }
+    return 1;
+}
+
+static inline int dv_check_profile(const dv_profile_t *m)
+{
+    const float h[7] = {m->h_a_mm, m->h_b_mm, m->h_c_mm, m->h_r_l_mm, m->h_r_r_mm, m->h_r_mm,
+                        m->h_dr_mm};
+    uint32_t mask = m->valid_mask, known, sparse, edge, nan = 0;
+    int k;
+    if (mask & ~(uint32_t)DV_PROFILE_VALID_ALL) return 1;
+    known = mask & DV_PROFILE_KNOWN_BITS;
+    sparse = (mask >> DV_PROFILE_SPARSE_SHIFT) & DV_PROFILE_KNOWN_BITS;
+    edge = mask >> DV_PROFILE_PAST_EDGE_SHIFT;
+    if ((known & sparse) || (known & edge) || (sparse & edge)) return 2;
+    for (k = 0; k < 7; k++)
+        if (dv_f32_is_inf(h[k])) return 3;
+    for (k = 0; k < 7; k++)
+        if (dv_f32_is_nan(h[k])) nan |= 1u << k;
+    if (nan != (DV_PROFILE_KNOWN_BITS & ~known)) return 4;
+    return 0;
+}
+
+static inline int dv_check_step_req(const dv_step_req_t *m)
+{
+    (void)m; /* every value is possible: PC1 checks the frame index and the step's range */
+    return 0;
+}
+
+static inline int dv_check_step_done(const dv_step_done_t *m)
+{
+    return dv_is_step_status(m->status) ? 0 : 1;
+}
+
+static inline int dv_check_scan_ctrl(const dv_scan_ctrl_t *m)
+{
+    if (!dv_is_scan_command(m->command)) return 1;
+    if (!dv_is_scan_mode(m->mode)) return 2;
+    if (m->command != DV_SCAN_COMMAND_START || m->mode != DV_SCAN_MODE_HW_TRIGGER)
+        return m->mode == 0 && m->start_position_usteps == 0 && m->dark_frames == 0
+               && m->frames == 0 && m->coarse_frames == 0 && m->coarse_step_usteps == 0
+               && m->fine_step_usteps == 0 && m->frame_period_ms == 0 && m->exposure_us == 0
+               ? 0 : 3;
+    if (m->frames == 0 || m->coarse_frames > m->frames || m->coarse_step_usteps == 0
+        || m->fine_step_usteps == 0 || m->frame_period_ms == 0 || m->exposure_us == 0
+        || m->exposure_us >= 1000u * (uint32_t)m->frame_period_ms
+        || (uint32_t)m->dark_frames + m->frames > 65536u)
+        return 4;
+    return 0;
+}
+
+static inline int dv_check_nack(const dv_nack_t *m)
+{
+    if (dv_payload_size(m->refused_msg_id) < 0) return 1;
+    if (!dv_is_nack_reason(m->reason)) return 2;
+    return 0;
+}
+
+/* Field checks of a frame body that passed dv_frame_check: DV_OK or DV_ERR_FIELD; *rule (if
+ * not NULL) is set to the number of the rule broken (0: none). */
+static inline int dv_field_check(const uint8_t *body, size_t len, int *rule)
+{
+    const uint8_t *payload = body + DV_HEADER_SIZE;
+    int r = -1;
+    if (len < DV_HEADER_SIZE) return DV_ERR_LENGTH;
+    switch (body[0]) {
+    case DV_MSG_HEARTBEAT: {
+        dv_heartbeat_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_heartbeat(&m);
+        break;
+    }
+    case DV_MSG_POSE: {
+        dv_pose_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_pose(&m);
+        break;
+    }
+    case DV_MSG_PROFILE: {
+        dv_profile_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_profile(&m);
+        break;
+    }
+    case DV_MSG_STEP_REQ: {
+        dv_step_req_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_step_req(&m);
+        break;
+    }
+    case DV_MSG_STEP_DONE: {
+        dv_step_done_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_step_done(&m);
+        break;
+    }
+    case DV_MSG_SCAN_CTRL: {
+        dv_scan_ctrl_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_scan_ctrl(&m);
+        break;
+    }
+    case DV_MSG_NACK: {
+        dv_nack_t m;
+        if (len < DV_HEADER_SIZE + sizeof m) return DV_ERR_LENGTH;
+        memcpy(&m, payload, sizeof m);
+        r = dv_check_nack(&m);
+        break;
+    }
+    default: return DV_ERR_UNKNOWN_ID;
+    }
+    if (rule) *rule = r;
+    return r == 0 ? DV_OK : DV_ERR_FIELD;
+}
+
+/* COBS decoding, length, CRC and field checks of one received frame in[0..in_len) (without its
+ * 0x00 delimiters) into body[0..DV_MAX_BODY_SIZE): DV_OK or the first check that failed. */
+static inline int dv_frame_decode(const uint8_t *in, size_t in_len, uint8_t *body, size_t *len)
+{
+    int rc = dv_cobs_decode(in, in_len, body, DV_MAX_BODY_SIZE, len);
+    if (rc == DV_OK) rc = dv_frame_check(body, *len);
+    if (rc == DV_OK) rc = dv_field_check(body, *len, NULL);
+    return rc;
 }
 
 #endif /* DOZERVISION_PROTOCOL_H */

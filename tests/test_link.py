@@ -173,7 +173,7 @@ def test_roundtrip_of_every_message_over_a_pty(peer):
             link.send(m)
         assert wait_until(lambda: len(peer.msgs()) >= 1 + len(sent) + 1)
         back = [
-            p.Heartbeat(1, p.Node.PC1, p.RigState.SCANNING, 99, 1, 2, 3, -1234, 41),
+            p.Heartbeat(2, p.Node.PC1, p.RigState.SCANNING, 99, 1, 2, 3, -1234, 41),
             p.StepDone(3, 61, p.StepStatus.OK, -122),
             p.Nack(p.StepReq.MSG_ID, 5, p.NackReason.BUSY),
             # PC1 never sends these; they still round-trip and are counted as unexpected
@@ -181,7 +181,7 @@ def test_roundtrip_of_every_message_over_a_pty(peer):
             p.Profile.from_heights(1, 2),
             p.StepReq(1, 2, 3),
             p.ScanCtrl(1, p.ScanCommand.ABORT),
-            p.Heartbeat(1, p.Node.PC2, p.RigState.IDLE, 0, 0, 0, 0),
+            p.Heartbeat(2, p.Node.PC2, p.RigState.IDLE, 0, 0, 0, 0),
         ]
         for m in back:
             peer.send(m)
@@ -244,7 +244,7 @@ def test_latest_wins_flood_never_blocks_and_loses_no_step_message(peer):
 
 
 def test_heartbeat_rate_link_up_and_link_lost(peer):
-    with Link(str(peer.link_path), heartbeat_hz=20) as link:
+    with Link(str(peer.link_path), heartbeat_hz=20, pc1_lost_s=0.15) as link:
         t_start = time.monotonic()
         assert not link.link_up and link.pc1 is None
         t_end = time.monotonic() + 0.6
@@ -253,12 +253,13 @@ def test_heartbeat_rate_link_up_and_link_lost(peer):
             time.sleep(0.05)
         assert link.link_up
         assert link.pc1.stepper_position_usteps == 77 and link.pc1.last_scan_frame == 12
-        assert wait_until(lambda: not link.link_up, 1.0)  # 3 x 50 ms without heartbeats
+        assert wait_until(lambda: not link.link_up, 1.0)  # 0.15 s without heartbeats
         time.sleep(0.1)
         st = link.stats()
         n_hb = len(peer.msgs(p.Heartbeat))
         elapsed = time.monotonic() - t_start
     assert st.link_lost == 1 and not st.link_up and st.pc1_heartbeat_age_s > 0.15
+    assert st.ever_up and st.port_ever_open and st.trouble() is None
     assert abs(n_hb - 20 * elapsed) <= 4, (n_hb, elapsed)
     ups = [h.uptime_ms for h in peer.msgs(p.Heartbeat)]
     assert ups == sorted(ups)
@@ -414,14 +415,14 @@ def test_pose_latency_records_and_age_stamp(peer):
 def test_rejects_what_pc1_would_reject(peer):
     with Link(str(peer.link_path)) as link:
         bad_lost = p.Pose(1, 0, 1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, p.PoseStatus.LOST)
-        with pytest.raises(ValueError, match="LOST POSE has every float NaN"):
+        with pytest.raises(ValueError, match="status LOST with a float that is not NaN"):
             link.publish_pose(bad_lost)
         with pytest.raises(ValueError, match="does not fit"):
             link.publish_pose(p.Pose(-1, 0, 1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 0))
-        with pytest.raises(ValueError, match="valid_mask disagrees"):
+        with pytest.raises(ValueError, match="a height is NaN while its known bit is set"):
             link.publish_profile(p.Profile(1, 2, *([1.0] * 7), p.ProfileValid(0)))
         with pytest.raises(ValueError, match="own HEARTBEAT"):
-            link.send(p.Heartbeat(1, p.Node.PC2, p.RigState.IDLE, 0, 0, 0, 0))
+            link.send(p.Heartbeat(2, p.Node.PC2, p.RigState.IDLE, 0, 0, 0, 0))
         with pytest.raises(TypeError):
             link.publish_pose(p.StepReq(1, 2, 3))
         assert link.stats().poses_published == 0
@@ -493,3 +494,99 @@ def test_stats_take_every_counter_by_name():
     assert type(st.sent) is dict and st.sent == {"POSE": sent_before}
     counters.sent["POSE"] += 10  # the snapshot is a copy
     assert st.sent == {"POSE": sent_before} and link.stats().sent == {"POSE": sent_before + 10}
+
+
+def test_link_lost_time_is_the_rig_key_and_pc1_heartbeats_keep_it_up(peer):
+    """The default link-lost time is 0.6 s: PC1 at its minimum rate (5 Hz) keeps the link up;
+    Link.from_config takes [serial] pc1_lost_after from the rig."""
+    from dozervision.config import default_rig
+
+    cfg = default_rig().serial
+    link = Link.from_config(cfg, port=str(peer.link_path))
+    assert link.pc1_lost_s == getattr(cfg, "pc1_lost_s", 0.6)
+    assert Link.from_config(cfg, port="loop://", pc1_lost_s=2.0).pc1_lost_s == 2.0
+    with link:
+        t_end = time.monotonic() + 1.5
+        ups = []
+        while time.monotonic() < t_end:
+            peer.heartbeat()
+            time.sleep(0.2)  # 5 Hz: the slowest rate PC1 may keep
+            ups.append(link.link_up)
+        st = link.stats()
+    assert all(ups) and st.link_lost == 0 and st.ever_up
+
+
+def test_another_protocol_version_never_brings_the_link_up(peer):
+    got: list[p.Message] = []
+    with Link(str(peer.link_path), on_message=lambda m, s: got.append(m)) as link:
+        for _ in range(3):
+            peer.send(p.Heartbeat(1, p.Node.PC1, p.RigState.IDLE, 5, 0, 0, 0))
+            time.sleep(0.05)
+        peer.send(p.StepDone(1, 0, p.StepStatus.OK, 0))  # from an incompatible PC1: ignored
+        assert wait_until(lambda: link.stats().received.get("STEP_DONE") == 1)
+        st = link.stats()
+        assert not st.link_up and not st.ever_up and st.pc1 is None
+        assert st.version_mismatches == 3 and st.pc1_protocol_version == 1
+        assert st.late_acks == 0 and got == []  # nothing of it is handed on
+        assert st.trouble() == (f"serial link {peer.link_path}: PC1 speaks protocol version 1, "
+                                "PC2 version 2: nothing from PC1 was used")
+        peer.heartbeat()  # PC1 updated: this version
+        assert link.wait_for_pc1(1.0) is not None
+        assert link.stats().trouble() is None and link.ever_up
+
+
+def test_a_port_that_never_opens_or_a_silent_pc1_is_one_line(tmp_path, peer):
+    missing = tmp_path / "ttyNOTHERE"
+    with Link(str(missing), wait_for_port=True) as link:
+        time.sleep(0.2)
+        st = link.stats()
+    assert not link.port_ever_open and not link.ever_up and st.open_failures >= 2
+    line = st.trouble()
+    assert line.startswith(f"serial link {missing}: the port never opened (cannot open serial "
+                           f"port {missing}: No such file or directory")
+    assert "\n" not in line
+    with Link(str(peer.link_path)) as link:  # the port opens, PC1 says nothing
+        time.sleep(0.1)
+        st = link.stats()
+    assert st.port_ever_open and not st.ever_up
+    assert st.trouble() == (f"serial link {peer.link_path}: no heartbeat from PC1 ever arrived "
+                            "(0 B received)")
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_log_that_cannot_be_written_stops_the_log_not_the_link(peer):
+    with Link(str(peer.link_path), log="/dev/full", heartbeat_hz=50) as link:
+        peer.heartbeat()
+        assert link.wait_for_pc1(1.0) is not None
+        for k in range(200):  # enough lines to overflow the log's buffer
+            link.publish_pose(pose(k))
+            time.sleep(0.005)
+        assert link.flush()
+        st = link.stats()
+    assert st.log_error == "cannot write /dev/full: No space left on device"
+    assert st.trouble().endswith("the frame log stopped: cannot write /dev/full: No space "
+                                 "left on device")
+    # the writer kept going after the log failed: every pose up to the last reached PC1
+    # (a few superseded: 200 Hz is more than the line carries)
+    assert wait_until(lambda: peer.msgs(p.Pose)[-1].frame == 199)
+    assert len(peer.msgs(p.Pose)) > 100 and link.stats().sent.get("HEARTBEAT", 0) >= 5
+
+
+def test_hw_trigger_scan_frames_are_reported_not_late_acks(peer):
+    start = p.ScanCtrl.hw_trigger_start(
+        4, start_position_usteps=10, frames=3, coarse_frames=1, coarse_step_usteps=2,
+        fine_step_usteps=1, frame_period_ms=20, exposure_us=5000)
+    with Link(str(peer.link_path)) as link:
+        link.send(start)
+        assert wait_until(lambda: peer.msgs(p.ScanCtrl) == [start])
+        for k, pos in enumerate(start.frame_positions()):
+            peer.send(p.StepDone(4, k, p.StepStatus.OK, pos))
+        assert wait_until(lambda: link.stats().scan_frames == 4)
+        frames = link.take_scan_frames()
+        assert link.take_scan_frames() == []
+        link.scan_ctrl(4, p.ScanCommand.END)
+        assert wait_until(lambda: len(peer.msgs(p.ScanCtrl)) == 2)
+        peer.send(p.StepDone(4, 9, p.StepStatus.OK, 0))  # after END: nobody waits for it
+        assert wait_until(lambda: link.stats().late_acks == 1)
+    assert [(f.frame_index, f.actual_position_usteps) for f in frames] == [
+        (0, 10), (1, 10), (2, 12), (3, 13)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from dozervision.link import protocol as p
-from dozervision.link.pc1_model import Note, Pc1Model, Pc1Options, Sent, flip_bit
+from dozervision.link.pc1_model import Note, Pc1Model, Pc1Options, Sent, Trigger, flip_bit
 
 
 class Pc2:
@@ -86,7 +86,7 @@ def test_duplicate_busy_out_of_seq_and_out_of_range():
     steps = m.summary(100.1, "here")["steps"]
     # the requests at 100.005, 100.01 and 100.06 arrive while their own step is executing
     assert steps == {"requests": 9, "ok": 2, "duplicate": 1, "out_of_seq": 1, "busy": 1,
-                     "out_of_range": 1, "repeat_while_moving": 3}
+                     "out_of_range": 1, "bad_state": 0, "repeat_while_moving": 3}
 
 
 def test_scan_ctrl_and_the_state_in_heartbeats():
@@ -104,11 +104,12 @@ def test_scan_ctrl_and_the_state_in_heartbeats():
     assert states == [p.RigState.IDLE, p.RigState.TRACKING, p.RigState.SCANNING,
                       p.RigState.TRACKING, p.RigState.IDLE]
     s = m.summary(101.3, "here")
-    assert s["scans"] == {"started": 1, "ended": 0, "aborted": 1} and s["laser_on"]
+    assert s["scans"] == {"started": 1, "ended": 0, "aborted": 1, "hw_trigger": 0,
+                          "refused": 0} and s["laser_on"]
 
 
 def test_heartbeat_grid_and_pc2_silence():
-    m, pc2 = model(heartbeat_hz=10.0, peer_heartbeat_hz=5.0, quiet=False), Pc2()
+    m, pc2 = model(heartbeat_hz=10.0, quiet=False), Pc2()  # PC2 lost after 0.6 s
     n_hb = sum(isinstance(x, p.Heartbeat) for t in range(50) for x in pc2.got(
         m.tick(100.0 + t * 0.02)))
     assert n_hb == 10  # 1 s at 10 Hz, ticked every 20 ms
@@ -118,7 +119,7 @@ def test_heartbeat_grid_and_pc2_silence():
     early = m.tick(101.59)  # 3 periods of 5 Hz = 0.6 s: not yet lost
     assert m.pc2_up and not any(isinstance(x, Note) for x in early)
     lost = [x for x in m.tick(101.61) if isinstance(x, Note)]
-    assert [x.text for x in lost] == ["link to PC2 LOST (3 heartbeats missed)"]
+    assert [x.text for x in lost] == ["link to PC2 LOST (no heartbeat for 0.6 s)"]
     assert lost[0].always and lost[0].t_s == pytest.approx(1.61)
     s = m.summary(102.0, "here")["pc2"]
     assert s["heartbeats"] == 1 and s["link_lost"] == 1 and s["last_heartbeat"]["uptime_ms"] == 5
@@ -186,3 +187,90 @@ def test_flip_bit_flips_one_bit():
         data = bytes(range(n))
         out = flip_bit(data, rng)
         assert sum(bin(a ^ b).count("1") for a, b in zip(data, out, strict=True)) == 1
+
+
+def _hw_start(scan_id: int = 6, **kw) -> p.ScanCtrl:
+    args = dict(start_position_usteps=100, frames=5, coarse_frames=2, coarse_step_usteps=2,
+                fine_step_usteps=1, frame_period_ms=50, exposure_us=10_000, dark_frames=1)
+    return p.ScanCtrl.hw_trigger_start(scan_id, **{**args, **kw})
+
+
+def _run(m: Pc1Model, t0: float, t1: float, dt: float = 0.001) -> list:
+    out, t = [], t0
+    while t <= t1:
+        out += m.tick(t)
+        t = round(t + dt, 6)
+    return out
+
+
+def test_hw_trigger_scan_steps_triggers_and_reports_every_frame():
+    m, pc2 = model(move_time_s=0.02), Pc2()
+    start = _hw_start()
+    m.receive(pc2.frame(start), 100.0)
+    assert m.scanning and m.hw is not None
+    out = _run(m, 100.0, 100.5)
+    triggers = [x for x in out if isinstance(x, Trigger)]
+    done = [x for x in not_heartbeats(pc2.got(out))]
+    # the dark frame and the first lit one at the start position, then 2, 2, 1, 1 usteps on
+    assert [t.position_usteps for t in triggers] == [100, 100, 102, 104, 105, 106] == list(
+        start.frame_positions())
+    assert [t.laser_on for t in triggers] == [False, True, True, True, True, True]
+    assert done == [p.StepDone(6, k, p.StepStatus.OK, pos)
+                    for k, pos in enumerate(start.frame_positions())]
+    t = [x.t_s for x in triggers]
+    assert t[0] == pytest.approx(0.02)  # after the move to the start position
+    assert all(b - a == pytest.approx(0.05) for a, b in zip(t, t[1:], strict=False))  # period
+    assert not m.laser_on and m.position == 106 and m.scanning  # SCANNING until END
+    hb = pc2.got(m.tick(100.61))[0]
+    assert hb.state == p.RigState.SCANNING and hb.last_scan_frame == 5
+    m.receive(pc2.frame(p.ScanCtrl(6, p.ScanCommand.END)), 100.7)
+    s = m.summary(100.8, "here")
+    assert s["scans"]["hw_trigger"] == 1 and s["scans"]["ended"] == 1
+    assert s["frames_triggered"] == 6 and not m.scanning
+
+
+def test_hw_trigger_timing_waits_for_the_exposure_and_the_move():
+    m, pc2 = model(move_time_s=0.03), Pc2()
+    m.receive(pc2.frame(_hw_start(frame_period_ms=20, exposure_us=15_000)), 100.0)
+    t = [x.t_s for x in _run(m, 100.0, 100.5) if isinstance(x, Trigger)]
+    # dark -> first lit frame: no move, the 20 ms period (longer than the 15 ms exposure);
+    # then the exposure and a move (45 ms) each time
+    gaps = [round(b - a, 4) for a, b in zip(t, t[1:], strict=False)]
+    assert gaps == [0.02, 0.045, 0.045, 0.045, 0.045]
+
+
+def test_hw_trigger_refusals_and_step_req_during_the_scan():
+    m, pc2 = model(hw_trigger=False), Pc2()
+    got = not_heartbeats(pc2.got(m.receive(pc2.frame(_hw_start()), 100.0)))
+    assert got == [p.Nack(p.ScanCtrl.MSG_ID, 0, p.NackReason.UNSUPPORTED)] and not m.scanning
+    m, pc2 = model(max_step=1), Pc2()
+    got = not_heartbeats(pc2.got(m.receive(pc2.frame(_hw_start()), 100.0)))
+    assert got == [p.Nack(p.ScanCtrl.MSG_ID, 0, p.NackReason.OUT_OF_RANGE)]
+    assert m.summary(100.1, "x")["scans"]["refused"] == 1
+    m, pc2 = model(), Pc2()
+    m.receive(pc2.frame(_hw_start()), 100.0)
+    got = not_heartbeats(pc2.got(m.receive(pc2.frame(p.StepReq(6, 0, 100)), 100.001)))
+    assert got == [p.Nack(p.StepReq.MSG_ID, 0, p.NackReason.BAD_STATE)]
+    m.receive(pc2.frame(p.ScanCtrl(6, p.ScanCommand.ABORT)), 100.03)
+    assert not [x for x in _run(m, 100.03, 100.5) if isinstance(x, Trigger)]  # none after ABORT
+    assert m.summary(100.5, "x")["steps"]["bad_state"] == 1
+    # a new START while scanning ends the scan under way
+    m.receive(pc2.frame(_hw_start(7)), 100.6)
+    m.receive(pc2.frame(_hw_start(8)), 100.61)
+    frames = not_heartbeats(pc2.got(_run(m, 100.61, 101.0)))
+    assert {f.scan_id for f in frames} == {8} and len(frames) == 6
+    assert m.summary(101.0, "x")["scans"]["aborted"] == 2
+
+
+def test_pc2_of_another_protocol_version_is_ignored():
+    m, pc2 = model(quiet=False), Pc2()
+    old = p.Heartbeat(1, p.Node.PC2, p.RigState.TRACKING, 5, 0, 0, 0)
+    out = m.receive(pc2.frame(old) + pc2.frame(p.StepReq(1, 0, 5)), 100.0)
+    notes = [x.text for x in out if isinstance(x, Note)]
+    assert notes == ["PC2 speaks protocol version 1, this PC1 2: ignoring it"]
+    assert not m.pc2_up and m.moving is None  # the STEP_REQ was not acted on
+    s = m.summary(100.1, "x")
+    assert s["pc2"]["version_mismatches"] == 1 and s["rx"]["ignored"] == 1
+    hb = p.Heartbeat.from_stats(p.DecoderStats(), state=p.RigState.TRACKING, uptime_ms=5)
+    m.receive(pc2.frame(hb) + pc2.frame(p.StepReq(1, 0, 5)), 100.2)
+    assert m.pc2_up and m.moving is not None

@@ -3,13 +3,16 @@ from it (dozervision.link.protocol_docs: the C header, the manual's message tabl
 
 from __future__ import annotations
 
+import collections
 import importlib.util
 import math
 import random
+import re
 import shutil
 import struct
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -89,12 +92,15 @@ def example(cls: type[p.Message]) -> p.Message:
         p.Heartbeat: p.Heartbeat(1, p.Node.PC1, p.RigState.SCANNING, 123456, 7, 3, 99999,
                                  -1234, 41),
         p.Pose: p.Pose(1_700_000_123_456, 2100, 4242, 512.25, 250.5, 600.75, 255.0, 1.5,
-                       -35.25, 750.125, p.PoseStatus.TRACKED),
+                       -35.25, 750.125, p.PoseStatus.TRACKED, 190.5, 189.25, -0.5,
+                       p.HeightStatus.MEASURED),
         p.Profile: p.Profile(4242, 1_700_000_123_456, 12.5, 8.25, 3.0, 20.5, 19.75, 20.125,
                              11.875, 127),
         p.StepReq: p.StepReq(7, 61, 122),
         p.StepDone: p.StepDone(7, 61, p.StepStatus.OK, 122),
-        p.ScanCtrl: p.ScanCtrl(7, p.ScanCommand.START),
+        p.ScanCtrl: p.ScanCtrl.hw_trigger_start(
+            7, start_position_usteps=-300, frames=275, coarse_frames=60, coarse_step_usteps=2,
+            fine_step_usteps=1, frame_period_ms=62, exposure_us=8000),
         p.Nack: p.Nack(p.StepReq.MSG_ID, 812, p.NackReason.BAD_STATE),
     }[cls]
 
@@ -111,19 +117,31 @@ def synced() -> p.Decoder:
 
 
 def test_crc_check_value():
-    assert p.crc16_mcrf4xx(b"123456789") == 0x6F91
-    assert p.crc16_mcrf4xx_table(b"123456789") == 0x6F91
-    assert p.crc16_mcrf4xx(b"") == 0xFFFF
-    assert p.crc16_mcrf4xx(b"6789", p.crc16_mcrf4xx(b"12345")) == 0x6F91
+    assert p.crc32c(b"123456789") == p.CRC32C_CHECK == 0xE3069283
+    assert p.crc32c_table(b"123456789") == 0xE3069283
+    assert p.crc32c(b"") == 0
+    assert p.crc32c(b"6789", p.crc32c(b"12345")) == 0xE3069283
 
 
-@given(st.binary(max_size=300), st.integers(0, 0xFFFF))
+@given(st.binary(max_size=300), st.integers(0, 0xFFFF_FFFF))
 def test_crc_fast_equals_table(data, init):
-    assert p.crc16_mcrf4xx(data, init) == p.crc16_mcrf4xx_table(data, init)
+    assert p.crc32c(data, init) == p.crc32c_table(data, init)
+    # the receiver's test: a body followed by its CRC (little-endian) leaves the residue
+    crc = p.crc32c(data, init)
+    assert p.crc32c(data + crc.to_bytes(4, "little"), init) == p.CRC32C_RESIDUE
 
 
-def test_crc_table_is_reflected_0x1021():
-    assert p.CRC_TABLE[1] == 0x1189 and p.CRC_TABLE[128] == 0x8408 and len(p.CRC_TABLE) == 256
+def test_crc_table_is_reflected_castagnoli():
+    assert p.CRC32C_TABLE[1] == 0xF26B8303 and p.CRC32C_TABLE[128] == 0x82F63B78
+    assert len(p.CRC32C_TABLE) == 256
+
+
+def test_frame_crc_starts_with_the_schema_byte():
+    body = bytes([p.StepReq.MSG_ID]) + (3).to_bytes(2, "little") + p.StepReq(7, 3, 6).pack()
+    crc = p.frame_crc(p.StepReq.SCHEMA, body)
+    assert crc == p.crc32c(bytes([p.StepReq.SCHEMA]) + body)
+    frame = p.encode(p.StepReq(7, 3, 6), 3)
+    assert p.cobs_decode(frame[1:-1]) == body + crc.to_bytes(4, "little")
 
 
 _WIKI = bytes(range(1, 256))  # 01 02 .. FF
@@ -198,7 +216,17 @@ def test_lost_pose_is_nan_and_roundtrips():
     assert got.status is p.PoseStatus.LOST
     assert (got.capture_time_us, got.age_us, got.frame) == (10**12, 1800, 77)
     floats = [getattr(got, f.name) for f in p.Pose.FIELDS if f.wire_type == "f32"]
-    assert len(floats) == 7 and all(math.isnan(v) for v in floats)
+    assert len(floats) == 10 and all(math.isnan(v) for v in floats)
+    assert got.height_status is p.HeightStatus.UNKNOWN and p.field_error(got) is None
+
+
+def test_pose_defaults_keep_an_eleven_field_pose_valid():
+    """The tracking session builds POSEs from the first 11 fields: the heights default to
+    unknown (NaN, UNKNOWN), which the field checks accept."""
+    pose = p.Pose(5, 0, 9, 1.0, 2.0, 3.0, 4.0, 5.0, math.nan, 7.0, p.PoseStatus.REACQUIRED)
+    assert math.isnan(pose.z_c_mm) and math.isnan(pose.z_b_mm) and math.isnan(pose.pitch_deg)
+    assert pose.height_status is p.HeightStatus.UNKNOWN and p.field_error(pose) is None
+    assert same(p.decode(p.encode(pose, 1), validate=True).msg, pose)
 
 
 def test_enums_decoded_and_unknown_values_kept():
@@ -220,6 +248,43 @@ def test_profile_from_heights_sets_mask():
     assert isinstance(got.valid_mask, p.ProfileValid) and got.valid_mask == prof.valid_mask
     with pytest.raises(TypeError):
         p.Profile.from_heights(1, 2, h_x_mm=1.0)
+
+
+def test_profile_says_why_a_variable_is_unknown():
+    prof = p.Profile.from_heights(5, 6, h_b_mm=1.5, sparse=["h_a_mm", "h_r_mm"],
+                                  past_edge=["h_dr_mm"])
+    V = p.ProfileValid
+    assert prof.valid_mask == V.H_B | V.H_A_SPARSE | V.H_R_SPARSE | V.H_DR_PAST_EDGE
+    assert int(prof.valid_mask) == (1 << 1) | (1 << 8) | (1 << 13) | (1 << 22)
+    states = {n: prof.variable_state(n) for n in p.PROFILE_VARIABLES}
+    assert states == {"h_a_mm": "sparse", "h_b_mm": "known", "h_c_mm": "unknown",
+                      "h_r_l_mm": "unknown", "h_r_r_mm": "unknown", "h_r_mm": "sparse",
+                      "h_dr_mm": "past_edge"}
+    got = p.decode(p.encode(prof, 0), validate=True).msg
+    assert got.valid_mask == prof.valid_mask and got.variable_state("h_dr_mm") == "past_edge"
+    with pytest.raises(ValueError, match="known"):
+        p.Profile.from_heights(1, 2, h_b_mm=1.0, sparse=["h_b_mm"])
+    with pytest.raises(ValueError, match="not both"):
+        p.Profile.from_heights(1, 2, sparse=["h_c_mm"], past_edge=["h_c_mm"])
+    with pytest.raises(TypeError):
+        p.Profile.from_heights(1, 2, past_edge=["h_z_mm"])
+
+
+def test_hw_trigger_schedule_is_the_rig_s_frame_positions():
+    """The HW_TRIGGER START of the reference scan: one laser-off frame, then 275 frames 2
+    microsteps apart for the first 60 steps and 1 after (dozervision.config's schedule)."""
+    from dozervision.config import default_rig
+
+    laser = default_rig().laser
+    msg = p.ScanCtrl.hw_trigger_start(
+        3, start_position_usteps=1000, frames=laser.frames, coarse_frames=laser.coarse_frames,
+        coarse_step_usteps=laser.coarse_step_microsteps,
+        fine_step_usteps=laser.fine_step_microsteps, frame_period_ms=62, exposure_us=5000)
+    assert p.field_error(msg) is None
+    pos = msg.frame_positions()
+    assert len(pos) == 1 + laser.frames and pos[0] == pos[1] == 1000
+    assert tuple(x - 1000 for x in pos[1:]) == laser.frame_microsteps()
+    assert p.decode(p.encode(msg, 0), validate=True).msg == msg
 
 
 def test_heartbeat_from_stats_wraps_counters():
@@ -280,37 +345,63 @@ def test_decode_raises_specific_errors():
 def test_message_table():
     rows = p.message_table()
     assert [r.msg_id for r in rows] == sorted(p.MESSAGES) and len(rows) == 7
-    expected_payload = {"HEARTBEAT": 27, "POSE": 45, "PROFILE": 41, "STEP_REQ": 8,
-                        "STEP_DONE": 9, "SCAN_CTRL": 3, "NACK": 4}
+    expected_payload = {"HEARTBEAT": 27, "POSE": 58, "PROFILE": 44, "STEP_REQ": 8,
+                        "STEP_DONE": 9, "SCAN_CTRL": 21, "NACK": 4}
     for r in rows:
         assert r.payload_size == expected_payload[r.name] == r.cls.PAYLOAD_SIZE
         offsets = [f.offset for f in r.fields]
         assert offsets == [sum(f.size for f in r.fields[:i]) for i in range(len(r.fields))]
-        assert r.body_size == r.payload_size + 5
-        assert r.frame_size == r.payload_size + 8 == p.frame_size(r.cls)  # COBS +1, 2 x 0x00
+        assert r.body_size == r.payload_size + 7  # msg_id, seq, CRC-32C
+        assert r.frame_size == r.payload_size + 10 == p.frame_size(r.cls)  # COBS +1, 2 x 0x00
         assert r.max_rate_hz == pytest.approx(11520 / r.frame_size)
         assert p.max_rate_hz(r.cls, baud=9600) == pytest.approx(960 / r.frame_size)
         assert r.cls.MSG_ID == r.msg_id and r.schema == r.cls.SCHEMA
         assert all(f.unit or f.wire_type != "f32" for f in r.fields)  # every float has a unit
-    # one POSE + one PROFILE (+ even a HEARTBEAT) per 16 Hz tracker frame: < 20 % of the link
-    load = sum(r.frame_size for r in rows if r.name in ("POSE", "PROFILE", "HEARTBEAT")) * 16
-    assert load / 11520 < 0.20
+    # one POSE + one PROFILE per 16 Hz tracker frame: < 20 % of the line, and with both
+    # sides' heartbeats (5 Hz each way, PC2's on this direction) still < 20 %
+    size = {r.name: r.frame_size for r in rows}
+    assert (size["POSE"] + size["PROFILE"]) * 16 / 11520 < 0.17
+    assert ((size["POSE"] + size["PROFILE"]) * 16 + size["HEARTBEAT"] * p.HEARTBEAT_HZ) / (
+        11520) < 0.19
     md = message_table_markdown()
-    assert "| 0x02 | POSE | PC2->PC1 | 45 | 53 | 217 |" in md
-    assert "| 44 | `status` | u8 | - |" in md
+    assert "| 0x02 | POSE | PC2->PC1 | 58 | 68 | 169 |" in md
+    assert "| 44 | `status` | u8 | - | how the pose was found | PoseStatus: 0 TRACKED, " in md
+
+
+def test_generated_page_has_every_enum_value_and_rule():
+    md = message_table_markdown()
+    from dozervision.link.protocol_docs import ENUM_DOCS
+
+    for enum in ENUM_DOCS:
+        assert f"### `{enum.__name__}`" in md
+        for m in enum:
+            assert f"| {int(m)} | `{m.name}` |" in md
+    assert set(ENUM_DOCS) >= {p.Node, p.RigState, p.PoseStatus, p.HeightStatus, p.StepStatus,
+                              p.ScanCommand, p.ScanMode, p.NackReason, p.ProfileValid}
+    for name, rules in p.FIELD_RULES.items():
+        for k, rule in enumerate(rules, 1):
+            assert f"| {name} | {k} | {rule} |" in md
+    assert set(p.FIELD_RULES) == {c.NAME for c in CLASSES}
+    # the enum values are in the field tables too, not only in the enumeration sections
+    assert "RigState: 0 IDLE, 1 TRACKING, 2 SCANNING, 3 FAULT" in md
+    assert "NackReason: 1 BAD_STATE, 2 OUT_OF_RANGE, 3 BUSY, 4 UNSUPPORTED" in md
+    assert p.Heartbeat.__doc__.splitlines()[0].endswith(
+        f"at {p.HEARTBEAT_HZ:g} Hz (at least every {1000 / p.HEARTBEAT_HZ:g} ms).")
 
 
 def test_schema_byte_definition_and_sensitivity():
     pose_layout = [(f.name, f.wire_type) for f in p.Pose.FIELDS]
     assert p.Pose.SCHEMA == p.schema_byte("POSE", pose_layout)
     text = b"POSE " + b"".join(f"{f.c_type} {f.name} ".encode() for f in p.Pose.FIELDS)
-    crc = p.crc16_mcrf4xx(text)
-    assert p.Pose.SCHEMA == (crc & 0xFF) ^ (crc >> 8)
+    crc = p.crc32c(text)
+    assert p.Pose.SCHEMA == crc.to_bytes(4, "little")[0] ^ crc.to_bytes(4, "little")[1] ^ (
+        crc.to_bytes(4, "little")[2]) ^ crc.to_bytes(4, "little")[3]
     variants = [
-        pose_layout[:-1] + [("status", "u16")],  # retyped
+        pose_layout[:-1] + [("height_status", "u16")],  # retyped
         [("x_c", t) if n == "x_c_mm" else (n, t) for n, t in pose_layout],  # renamed
         pose_layout[:3] + [pose_layout[4], pose_layout[3]] + pose_layout[5:],  # reordered
         pose_layout + [("y_a_mm", "f32")],  # field added
+        pose_layout[:11],  # the version-1 layout
     ]
     for v in variants:
         assert p.schema_byte("POSE", v) != p.Pose.SCHEMA
@@ -553,11 +644,12 @@ def _c(exe: Path, *args: str, lines: list[str] | None = None) -> list[str]:
 def test_c_sizes_ids_schema(c_prog):
     out = _c(c_prog, "info")
     assert out[0] == f"version {p.PROTOCOL_VERSION}"
-    assert out[1] == "crc_check 6f91"
+    assert out[1] == f"crc_check {p.CRC32C_CHECK:08x} 1"
     assert out[2] == f"max {p.MAX_BODY_SIZE} {p.MAX_ENCODED_SIZE} {p.MAX_ENCODED_SIZE + 2}"
+    assert out[3] == f"link {1000 / p.HEARTBEAT_HZ:.0f} {1000 * p.LINK_LOST_S:.0f}"
     rows = {r.name: r for r in p.message_table()}
-    assert len(out) == 3 + len(rows)
-    for line in out[3:]:
+    assert len(out) == 4 + len(rows)
+    for line in out[4:]:
         name, mid, sizeof, psize, schema, wire = line.split()
         r = rows[name]
         assert (int(mid), int(sizeof), int(psize), int(schema), int(wire)) == (
@@ -570,7 +662,7 @@ def test_c_crc_and_cobs_agree(c_prog):
     blobs += [bytes(rng.choice([0, 0, 1, 255]) for _ in range(rng.randrange(1, 600)))
               for _ in range(100)]
     crcs = _c(c_prog, "crc", lines=[b.hex() for b in blobs])
-    assert [int(x, 16) for x in crcs] == [p.crc16_mcrf4xx(b) for b in blobs]
+    assert [int(x, 16) for x in crcs] == [p.crc32c(b) for b in blobs]
     raws = [raw for raw, _ in COBS_VECTORS if raw] + [b for b in blobs if b]
     encs = _c(c_prog, "cobs", lines=[r.hex() for r in raws])
     assert encs == [p.cobs_encode(r).hex() for r in raws]
@@ -593,9 +685,12 @@ def test_c_decodes_python_frames(c_prog):
     assert out == [f"{m.MSG_ID} {s} {_c_fields(m)}" for m, s in frames]
 
 
+_C_CODES = {p.CobsError: -1, p.LengthError: -2, p.UnknownIdError: -3, p.CrcError: -4,
+            p.FieldError: -5}
+
+
 def test_c_rejects_like_python(c_prog):
     rng = random.Random(13)
-    codes = {p.CobsError: -1, p.LengthError: -2, p.UnknownIdError: -3, p.CrcError: -4}
     bad = []
     for _ in range(3000):
         frame = fuzz.corrupt(p.encode(fuzz.random_message(rng), rng.getrandbits(16)), rng)
@@ -609,11 +704,117 @@ def test_c_rejects_like_python(c_prog):
         try:
             fr = p.decode(frame)
         except p.ProtocolError as e:
-            assert line == f"ERR {codes[type(e)]}", frame.hex()
+            assert line == f"ERR {_C_CODES[type(e)]}", frame.hex()
             n_rejected += 1
         else:  # a harmless corruption (e.g. an extra 0x00 at the edge)
             assert line == f"{fr.msg.MSG_ID} {fr.seq} {_c_fields(fr.msg)}"
     assert n_rejected > 2000
+
+
+def _rule_number(msg: p.Message) -> int:
+    reason = p.field_error(msg)
+    return 0 if reason is None else p.FIELD_RULES[msg.NAME].index(reason) + 1
+
+
+def _near_valid(rng: random.Random) -> p.Message:
+    """A valid message with one field replaced by a value that is often invalid: the edges of
+    the field checks (NaN, infinities, range ends, unknown enum values, stray mask bits)."""
+    msg = fuzz.random_message(rng)
+    f = rng.choice(msg.FIELDS)
+    if f.wire_type == "f32":
+        v: float | int = rng.choice([math.nan, math.inf, -math.inf, 180.0, -180.0, 180.00002,
+                                     90.0, -90.00001, 0.0, 1e30, -5.5])
+    elif f.enum == "ProfileValid":
+        v = int(msg.valid_mask) ^ (1 << rng.randrange(32))
+    else:
+        lo, hi = _INT_RANGES[f.wire_type]
+        v = rng.choice([lo, hi, lo + 1, hi - 1, 0, 1, -1, 2, 3, 4, 5, 6, 7, 8, 255, 65535,
+                        65536]) if rng.random() < 0.8 else rng.randint(lo, hi)
+        v = min(max(v, lo), hi)
+    return replace(msg, **{f.name: v})
+
+
+def test_c_field_checks_break_the_same_rule_as_python(c_prog):
+    """dv_check_<name> of the header returns the number of the same FIELD_RULES rule."""
+    rng = random.Random(14)
+    msgs = [example(c) for c in CLASSES] + [_near_valid(rng) for _ in range(6000)]
+    msgs += [type(m).unpack(rng.randbytes(type(m).PAYLOAD_SIZE)) for m in msgs[:2000]]
+    out = _c(c_prog, "check", lines=[f"{m.MSG_ID} {m.pack().hex()}" for m in msgs])
+    want = [_rule_number(m) for m in msgs]
+    assert [int(x) for x in out] == want
+    broken = collections.Counter((m.NAME, r) for m, r in zip(msgs, want, strict=True) if r)
+    every_rule = {(n, k) for n, rules in p.FIELD_RULES.items() for k in range(1, len(rules) + 1)}
+    assert set(broken) == every_rule  # every rule of every message was exercised
+    assert 0.2 < sum(r == 0 for r in want) / len(want) < 0.8
+
+
+def _recorded_stream(rng: random.Random) -> bytes:
+    """Frames of every message type as a link would record them: valid ones, ones that pass
+    the CRC but break a field check, corrupted ones, noise, an over-long run and garbage."""
+    enc = p.Encoder(first_seq=0xFFF0)
+    parts = [b"\x13\x37\xff"]  # mid-frame start: dropped up to the first 0x00
+    for k in range(1500):
+        r = rng.random()
+        if r < 0.55:
+            msg = fuzz.random_message(rng) if k >= len(CLASSES) else example(CLASSES[k])
+            parts.append(enc.encode(msg))
+        elif r < 0.8:
+            msg = _near_valid(rng)
+            parts.append(p.encode(msg, enc.next_seq(type(msg))))
+        elif r < 0.95:
+            parts.append(fuzz.corrupt(enc.encode(fuzz.random_message(rng)), rng))
+        elif r < 0.98:
+            parts.append(bytes(rng.randrange(1, 256) for _ in range(rng.randint(1, 40))))
+        else:
+            parts.append(b"\x00" + bytes(rng.randrange(1, 256) for _ in range(100)) + b"\x00")
+    return b"".join(parts) + b"\x00"
+
+
+def _python_verdicts(stream: bytes) -> tuple[list[str], p.DecoderStats]:
+    """The validating Decoder's verdict on each frame of ``stream``, fed one frame at a time,
+    in the C program's output format."""
+    d = p.Decoder(validate=True)
+    d.feed(stream[: stream.index(0) + 1])
+    codes = [("cobs_errors", -1), ("length_errors", -2), ("unknown_ids", -3),
+             ("crc_errors", -4), ("invalid_fields", -5)]
+    out = []
+    for chunk in stream[stream.index(0) + 1:].split(b"\x00")[:-1]:
+        if not chunk:
+            continue
+        before = d.stats()
+        got = d.feed_frames(chunk + b"\x00")
+        after = d.stats()
+        if got:
+            (fr,) = got
+            out.append(f"OK {fr.msg.MSG_ID} {fr.seq} {_c_fields(fr.msg)}")
+            continue
+        (code,) = [c for name, c in codes if getattr(after, name) != getattr(before, name)]
+        rule = 0
+        if code == -5:
+            body = p.cobs_decode(chunk)
+            cls = p.MESSAGES[body[0]]
+            rule = _rule_number(cls.unpack(body[p.HEADER_SIZE:-p.CRC_SIZE]))
+        out.append(f"ERR {code} {rule}")
+    return out, d.stats()
+
+
+def test_c_receiver_agrees_with_python_frame_by_frame(c_prog, tmp_path):
+    """A C receiver built on the header (COBS, length, CRC and the field checks) decodes a
+    recorded stream of every message type exactly as the link's validating Decoder does."""
+    stream = _recorded_stream(random.Random(15))
+    path = tmp_path / "stream.bin"
+    path.write_bytes(stream)
+    out = _c(c_prog, "stream", str(path))
+    want, stats = _python_verdicts(stream)
+    assert out[:-1] == want
+    assert out[-1] == (f"TOTAL {stats.frames_ok} {stats.cobs_errors} {stats.length_errors} "
+                       f"{stats.unknown_ids} {stats.crc_errors} {stats.invalid_fields}")
+    kinds = collections.Counter(line.split()[0] + line.split()[1] for line in want)
+    assert all(kinds[f"OK{c.MSG_ID}"] > 20 for c in CLASSES)  # every message type accepted
+    assert all(kinds[f"ERR{c}"] > 0 for c in (-1, -2, -3, -4, -5))  # every kind of rejection
+    ref = p.Decoder(validate=True)
+    ref.feed(stream)  # in one piece: the same counters
+    assert ref.stats() == stats
 
 
 def test_c_encodes_step_done(c_prog):
@@ -633,30 +834,57 @@ _finite = st.floats(-1e6, 1e6, width=32)
 
 def _valid_pose() -> st.SearchStrategy[p.Message]:
     ints = (st.integers(0, 2**64 - 1), st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1))
+    heights = st.tuples(st.just(math.nan), st.just(math.nan), st.just(math.nan),
+                        st.just(p.HeightStatus.UNKNOWN)) | st.tuples(
+        _finite, _finite, st.floats(-90, 90, width=32),
+        st.sampled_from([p.HeightStatus.ASSUMED, p.HeightStatus.MEASURED]))
     tracked = st.builds(
-        p.Pose, *ints, _finite, _finite, _finite, _finite, st.floats(-180, 180, width=32),
-        _finite | st.just(math.nan), _finite,
-        st.sampled_from([p.PoseStatus.TRACKED, p.PoseStatus.REACQUIRED]))
+        lambda *a: p.Pose(*a[:-1], *a[-1]), *ints, _finite, _finite, _finite, _finite,
+        st.floats(-180, 180, width=32), _finite | st.just(math.nan), _finite,
+        st.sampled_from([p.PoseStatus.TRACKED, p.PoseStatus.REACQUIRED]), heights)
     return tracked | st.builds(p.Pose.lost, *ints)
 
 
 def _valid_profile() -> st.SearchStrategy[p.Message]:
-    names = ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm")
-    return st.builds(
-        lambda f, t, hs: p.Profile.from_heights(f, t, **dict(zip(names, hs, strict=True))),
-        st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1),
-        st.tuples(*[_finite | st.none() for _ in names]))
+    names = p.PROFILE_VARIABLES
+
+    def build(f: int, t: int, hs: tuple, why: tuple) -> p.Message:
+        known = {n: h for n, h in zip(names, hs, strict=True) if h is not None}
+        return p.Profile.from_heights(
+            f, t, **known, sparse=[n for n, w in zip(names, why, strict=True)
+                                   if w == 1 and n not in known],
+            past_edge=[n for n, w in zip(names, why, strict=True) if w == 2 and n not in known])
+
+    return st.builds(build, st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1),
+                     st.tuples(*[_finite | st.none() for _ in names]),
+                     st.tuples(*[st.integers(0, 2) for _ in names]))
 
 
-u16, u32, i32 = st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1), st.integers(-(2**31), 2**31 - 1)
+u8, u16, u32 = st.integers(0, 0xFF), st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1)
+i32 = st.integers(-(2**31), 2**31 - 1)
+
+
+def _valid_hw_start() -> st.SearchStrategy[p.Message]:
+    def build(sid, pos, dark, frames, coarse, c_step, f_step, period, exp_frac):
+        return p.ScanCtrl.hw_trigger_start(
+            sid, start_position_usteps=pos, dark_frames=dark, frames=frames,
+            coarse_frames=min(coarse, frames), coarse_step_usteps=c_step,
+            fine_step_usteps=f_step, frame_period_ms=period,
+            exposure_us=max(1, int(exp_frac * (1000 * period - 1))))
+
+    return st.builds(build, u16, i32, u8, st.integers(1, 0xFFFF - 255), u16,
+                     st.integers(1, 255), st.integers(1, 255), st.integers(1, 0xFFFF),
+                     st.floats(0, 1))
+
+
 valid_message = st.one_of(
-    st.builds(p.Heartbeat, st.just(1), st.just(p.Node.PC1), st.sampled_from(list(p.RigState)),
+    st.builds(p.Heartbeat, st.just(2), st.just(p.Node.PC1), st.sampled_from(list(p.RigState)),
               u32, u32, u32, u32, i32, st.integers(-1, 0xFFFF)),
-    st.builds(p.Heartbeat, st.just(1), st.just(p.Node.PC2), st.sampled_from(list(p.RigState)),
+    st.builds(p.Heartbeat, st.just(2), st.just(p.Node.PC2), st.sampled_from(list(p.RigState)),
               u32, u32, u32, u32),
     _valid_pose(), _valid_profile(), st.builds(p.StepReq, u16, u16, i32),
     st.builds(p.StepDone, u16, u16, st.sampled_from(list(p.StepStatus)), i32),
-    st.builds(p.ScanCtrl, u16, st.sampled_from(list(p.ScanCommand))),
+    st.builds(p.ScanCtrl, u16, st.sampled_from(list(p.ScanCommand))), _valid_hw_start(),
     st.builds(p.Nack, st.sampled_from(sorted(p.MESSAGES)), u16,
               st.sampled_from(list(p.NackReason))),
 )
@@ -682,34 +910,77 @@ def test_validating_decoder_rejects_exactly_what_field_error_rejects(msg, seq):
         assert got == [] and s.invalid_fields == 1 and s.frames_ok == 0
         assert s.frame_errors == 1 and s.bytes_discarded == len(frame) - 2
         assert d.last_seq(type(msg)) is None  # an impossible frame's seq is not trusted
-        with pytest.raises(p.FieldError):
+        with pytest.raises(p.FieldError, match=msg.NAME):
             p.decode(frame, validate=True)
         assert len(p.Decoder().feed(b"\x00" + frame)) == 1  # the plain decoder delivers it
 
 
-@pytest.mark.parametrize(("msg", "reason"), [
-    (p.Heartbeat(1, 3, 0, 0, 0, 0, 0), "sender"),
-    (p.Heartbeat(1, 1, 4, 0, 0, 0, 0), "state"),
-    (p.Heartbeat(1, 1, 0, 0, 0, 0, 0, 5, -2), "last_scan_frame"),
-    (p.Heartbeat(1, 2, 0, 0, 0, 0, 0, 5, -1), "PC2 HEARTBEAT"),
-    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 3), "status"),
-    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, 6, 7, p.PoseStatus.LOST), "LOST POSE"),
-    (p.Pose(0, 0, 0, math.nan, 2, 3, 4, 5, 6, 7, 0), "finite positions"),
-    (p.Pose(0, 0, 0, 1, 2, 3, 4, 5, math.inf, 7, 0), "infinite"),
-    (p.Pose(0, 0, 0, 1, 2, 3, 4, 180.5, 6, 7, 1), "heading"),
-    (p.Profile(0, 0, *([1.0] * 7), 0x80 | 0x7F), "valid_mask"),
-    (p.Profile(0, 0, *([1.0] * 7), 0x7E), "disagrees"),
-    (p.Profile(0, 0, math.inf, *([1.0] * 6), 0x7F), "finite or NaN"),
-    (p.StepDone(0, 0, 4, 0), "StepStatus"),
-    (p.ScanCtrl(0, 0), "ScanCommand"),
-    (p.Nack(0x55, 0, 1), "refused_msg_id"),
-    (p.Nack(4, 0, 0), "NackReason"),
+_POSE = (0, 0, 0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)
+_HW = dict(start_position_usteps=0, frames=275, coarse_frames=60, coarse_step_usteps=2,
+           fine_step_usteps=1, frame_period_ms=62, exposure_us=5000)
+
+
+@pytest.mark.parametrize(("msg", "rule"), [
+    (p.Heartbeat(2, 3, 0, 0, 0, 0, 0), ("HEARTBEAT", 1)),
+    (p.Heartbeat(2, 1, 4, 0, 0, 0, 0), ("HEARTBEAT", 2)),
+    (p.Heartbeat(2, 1, 0, 0, 0, 0, 0, 5, -2), ("HEARTBEAT", 3)),
+    (p.Heartbeat(2, 1, 0, 0, 0, 0, 0, 5, 65536), ("HEARTBEAT", 3)),
+    (p.Heartbeat(2, 2, 0, 0, 0, 0, 0, 5, -1), ("HEARTBEAT", 4)),
+    (p.Pose(*_POSE, 3), ("POSE", 1)),
+    (p.Pose(0, 0, 0, math.nan, *_POSE[4:], 0), ("POSE", 2)),
+    (p.Pose(*_POSE[:9], math.inf, 1), ("POSE", 2)),
+    (p.Pose(*_POSE[:7], 180.5, 6, 7, 1), ("POSE", 3)),
+    (p.Pose(*_POSE[:7], math.nan, 6, 7, 1), ("POSE", 3)),
+    (p.Pose(*_POSE[:8], -math.inf, 7, 0), ("POSE", 4)),
+    (p.Pose(*_POSE, 0, 190.0, 190.0, 0.0, 3), ("POSE", 5)),
+    (p.Pose(*_POSE, 0, 190.0, math.nan, math.nan, 0), ("POSE", 6)),
+    (p.Pose(*_POSE, 0, 190.0, math.nan, 0.0, 2), ("POSE", 7)),
+    (p.Pose(*_POSE, 0, 190.0, 180.0, 90.5, 1), ("POSE", 7)),
+    (p.Pose(*_POSE, p.PoseStatus.LOST), ("POSE", 8)),
+    (replace(p.Pose.lost(0, 0, 0), height_status=p.HeightStatus.ASSUMED), ("POSE", 8)),
+    (replace(p.Pose.lost(0, 0, 0), pitch_deg=0.0), ("POSE", 8)),
+    (p.Profile(0, 0, *([1.0] * 7), 0x80 | 0x7F), ("PROFILE", 1)),
+    (p.Profile(0, 0, *([1.0] * 7), 1 << 23), ("PROFILE", 1)),
+    (p.Profile(0, 0, *([1.0] * 6), math.nan, 0x3F | 1 << 14 | 1 << 22), ("PROFILE", 2)),
+    (p.Profile(0, 0, *([1.0] * 7), 0x7F | 1 << 8), ("PROFILE", 2)),
+    (p.Profile(0, 0, math.inf, *([1.0] * 6), 0x7F), ("PROFILE", 3)),
+    (p.Profile(0, 0, *([1.0] * 7), 0x7E), ("PROFILE", 4)),
+    (p.StepDone(0, 0, 4, 0), ("STEP_DONE", 1)),
+    (p.ScanCtrl(0, 0), ("SCAN_CTRL", 1)),
+    (p.ScanCtrl(0, 1, 2), ("SCAN_CTRL", 2)),
+    (p.ScanCtrl(0, 2, 1), ("SCAN_CTRL", 3)),
+    (p.ScanCtrl(0, 1, 0, 0, 0, 275), ("SCAN_CTRL", 3)),
+    (replace(p.ScanCtrl.hw_trigger_start(0, **_HW), command=p.ScanCommand.END), ("SCAN_CTRL", 3)),
+    (p.ScanCtrl.hw_trigger_start(0, **{**_HW, "frames": 0, "coarse_frames": 0}),
+     ("SCAN_CTRL", 4)),
+    (p.ScanCtrl.hw_trigger_start(0, **{**_HW, "coarse_frames": 276}), ("SCAN_CTRL", 4)),
+    (p.ScanCtrl.hw_trigger_start(0, **{**_HW, "fine_step_usteps": 0}), ("SCAN_CTRL", 4)),
+    (p.ScanCtrl.hw_trigger_start(0, **{**_HW, "exposure_us": 62000}), ("SCAN_CTRL", 4)),
+    (p.ScanCtrl.hw_trigger_start(0, **{**_HW, "frames": 65535, "dark_frames": 2}),
+     ("SCAN_CTRL", 4)),
+    (p.Nack(0x55, 0, 1), ("NACK", 1)),
+    (p.Nack(4, 0, 0), ("NACK", 2)),
 ])
-def test_field_error_rules(msg, reason):
-    assert reason in p.field_error(msg)
+def test_field_error_rules(msg, rule):
+    name, k = rule
+    assert msg.NAME == name and p.field_error(msg) == p.FIELD_RULES[name][k - 1]
     d = p.Decoder(validate=True)
     assert d.feed(b"\x00" + p.encode(msg, 0)) == [] and d.stats().invalid_fields == 1
-    assert p.field_error(p.Pose(0, 0, 0, 1, 2, 3, 4, 5, math.nan, 7, 0)) is None  # v_b unknown
+    with pytest.raises(p.FieldError, match=re.escape(p.FIELD_RULES[name][k - 1])):
+        p.decode(p.encode(msg, 0), validate=True)
+
+
+def test_field_rules_accept_their_edges():
+    assert p.field_error(p.Pose(*_POSE[:8], math.nan, 7.0, 0)) is None  # v_b unknown
+    for heading in (-180.0, 180.0):
+        assert p.field_error(p.Pose(*_POSE[:7], heading, 6.0, 7.0, 0)) is None
+    for pitch in (-90.0, 90.0):
+        assert p.field_error(p.Pose(*_POSE, 0, 190.0, 180.0, pitch, 2)) is None
+    assert p.field_error(p.ScanCtrl.hw_trigger_start(0, **{**_HW, "exposure_us": 61999})) is None
+    assert p.field_error(p.ScanCtrl.hw_trigger_start(
+        0, **{**_HW, "frames": 65535, "dark_frames": 1})) is None
+    assert p.field_error(p.Profile.from_heights(0, 0)) is None  # nothing known, no reason
+    assert p.field_error(p.Heartbeat(2, 1, 0, 0, 0, 0, 0, -7, 65535)) is None
 
 
 def _reframe(body: bytes) -> bytes:
@@ -726,16 +997,17 @@ def _flip(body: bytes, bits: list[int]) -> bytes:
 @settings(max_examples=400)
 @given(valid_message, seqs, st.data())
 def test_body_errors_the_crc_always_detects(msg, seq, data):
-    """1-3 flipped bits or one burst of <= 16 bits anywhere in msg_id..crc16: never accepted."""
+    """1-5 flipped bits (Hamming distance 6) or one burst of <= 32 bits anywhere in
+    msg_id..crc32: never accepted."""
     body = p.cobs_decode(p.encode(msg, seq)[1:-1])
     n = 8 * len(body)
     if data.draw(st.booleans()):
-        bits = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=3, unique=True))
+        bits = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=5, unique=True))
     else:
-        length = data.draw(st.integers(1, 16))
+        length = data.draw(st.integers(1, 32))
         start = data.draw(st.integers(0, n - length))
         inner = data.draw(st.lists(st.integers(start + 1, start + max(1, length - 2)),
-                                   max_size=14, unique=True)) if length > 2 else []
+                                   max_size=30, unique=True)) if length > 2 else []
         bits = sorted({start, start + length - 1, *inner})
     for validate in (False, True):
         d = synced()

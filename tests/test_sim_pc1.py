@@ -14,8 +14,9 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, fill_fs, run_cli
 
+from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.pc1_emulator import Pc1Emulator, PtyPort, run_pc1_emulator
 from dozervision.link.pc1_model import Pc1Options
@@ -128,6 +129,11 @@ def test_emulator_loop_in_process_against_a_link_over_a_pty(tmp_path):
 
 def test_run_pc1_emulator_writes_and_prints_the_summary(tmp_path):
     out = io.StringIO()
+    with pytest.raises(UserError, match="does not exist"):  # checked before the port is taken
+        run_pc1_emulator(Pc1Options(duration_s=0.5), pty_link=tmp_path / "pc1",
+                         summary_path=tmp_path / "s" / "sum.json", out=out)
+    assert not (tmp_path / "pc1").exists()
+    (tmp_path / "s").mkdir()
     s = run_pc1_emulator(Pc1Options(duration_s=0.5, heartbeat_hz=10.0, quiet=True),
                          pty_link=tmp_path / "pc1", summary_path=tmp_path / "s" / "sum.json",
                          out=out)
@@ -143,7 +149,8 @@ def test_options_and_one_line_errors(tmp_path):
     proc = run_cli("sim-pc1", "--help")
     assert proc.returncode == 0
     for opt in ("--port", "--pty", "--move-time", "--drop-rx", "--corrupt-tx", "--ack-delay",
-                "--close-for", "--close-after", "--duration", "--summary", "--log", "--quiet"):
+                "--close-for", "--close-after", "--duration", "--summary", "--log", "--quiet",
+                "--pc2-lost", "--no-trigger-line"):
         assert opt in proc.stdout
     assert_one_line_error(run_cli("sim-pc1", "--pty", str(tmp_path / "l"), "--close-for", "1"),
                           "--close-after and --close-for go together")
@@ -275,7 +282,8 @@ def test_duplicate_out_of_seq_and_scan_control(tmp_path):
     assert s["steps"]["ok"] == 3 and s["steps"]["duplicate"] == 1
     assert s["steps"]["out_of_seq"] == 1 and s["stepper_position_usteps"] == 50
     assert s["steps"]["out_of_range"] == 1
-    assert s["scans"] == {"started": 1, "ended": 1, "aborted": 0} and s["laser_on"]
+    assert s["scans"] == {"started": 1, "ended": 1, "aborted": 0, "hw_trigger": 0,
+                          "refused": 0} and s["laser_on"]
     out = sim.stdout
     assert "DUPLICATE, not moved" in out and "OUT_OF_SEQ" in out and "POSE frame" in out
     assert "SCAN_CTRL scan 1 START" in out and "moved to 50 usteps" in out
@@ -308,3 +316,82 @@ def test_port_closed_for_2s_link_reconnects_by_itself(tmp_path):
     assert s["pc2"]["link_lost"] >= 1
     assert s["pose"]["last_frame"] == n - 1
     assert "fault: port closed for 2 s" in sim.stdout and "port open again" in sim.stdout
+
+
+def test_a_second_emulator_on_the_same_link_is_refused(tmp_path):
+    first = Sim(tmp_path, "--duration", "6", "--quiet")
+    target = os.readlink(first.link)
+    proc = run_cli("sim-pc1", "--pty", str(first.link), "--duration", "1")
+    assert_one_line_error(proc, f"{first.link} is in use", target)
+    assert proc.stdout == ""  # it never started
+    assert os.readlink(first.link) == target  # the first one's link is untouched
+    with Link(str(first.link)) as link:  # and still works
+        assert link.wait_for_pc1(3.0) is not None
+    first.stop()
+    first.finish()
+    # a stale link (its emulator was killed: the pty is gone) is taken over
+    stale = tmp_path / "stale"
+    os.symlink("/dev/pts/999999", stale)
+    s = run_pc1_emulator(Pc1Options(duration_s=0.2, quiet=True), pty_link=stale,
+                         out=io.StringIO())
+    assert s["duration_s"] >= 0.2 and not stale.exists()
+
+
+def test_log_that_cannot_be_written_is_one_line(tmp_path, readonly_dir):
+    ro, make_readonly = readonly_dir
+    make_readonly()
+    proc = run_cli("sim-pc1", "--pty", str(tmp_path / "pc1"), "--duration", "1",
+                   "--log", str(ro / "pc1.jsonl"))
+    # refused before the port is taken (dozervision.outputs.check_outputs)
+    assert_one_line_error(proc, f"{ro / 'pc1.jsonl'}: the directory {ro} is not writable")
+    assert proc.stdout == "" and not (tmp_path / "pc1").exists()
+    if os.path.exists("/dev/full"):  # a device: never written over, refused in one line
+        proc = run_cli("sim-pc1", "--pty", "--duration", "1", "--log", "/dev/full")
+        assert_one_line_error(proc, "/dev/full: is not a regular file")
+
+
+def test_log_that_fills_the_disk_during_the_run_is_one_line(tmp_path, small_fs):
+    fill_fs(small_fs, leave_bytes=8192)
+    log = small_fs / "pc1.jsonl"
+    proc = run_cli("sim-pc1", "--pty", str(tmp_path / "pc1"), "--duration", "30",
+                   "--heartbeat-hz", "200", "--log", str(log))
+    assert_one_line_error(proc, f"cannot write log {log}: No space left on device")
+    assert "sim-pc1 summary" in proc.stdout  # the run ended, with its summary
+    assert not (tmp_path / "pc1").exists()
+
+
+def test_hw_trigger_scan_over_the_emulator(tmp_path):
+    sim = Sim(tmp_path, "--duration", "10", "--move-time", "0.005")
+    start = p.ScanCtrl.hw_trigger_start(
+        3, start_position_usteps=-20, frames=30, coarse_frames=10, coarse_step_usteps=2,
+        fine_step_usteps=1, frame_period_ms=10, exposure_us=2000)
+    with Link(str(sim.link)) as link:
+        assert link.wait_for_pc1(3.0) is not None
+        link.send(start)
+        assert _wait(lambda: link.stats().scan_frames == 31, 5.0)
+        with pytest.raises(StepRefused, match="BAD_STATE"):
+            link.request_step(3, 0, 0)  # PC1 steps by itself in this mode
+        link.scan_ctrl(3, p.ScanCommand.END)
+        frames = link.take_scan_frames()
+        assert link.flush()
+        time.sleep(0.3)
+        hb = link.pc1
+        sim.stop()
+    s = sim.finish()
+    assert [(f.frame_index, f.actual_position_usteps) for f in frames] == list(
+        enumerate(start.frame_positions()))
+    assert all(f.status == p.StepStatus.OK and f.scan_id == 3 for f in frames)
+    assert s["frames_triggered"] == 31 and s["scans"]["hw_trigger"] == 1
+    assert s["scans"]["ended"] == 1 and s["steps"]["bad_state"] == 1
+    assert hb.last_scan_frame == 30 and hb.stepper_position_usteps == start.frame_positions()[-1]
+    assert "trigger scan 3 frame 0 at -20 usteps, laser off" in sim.stdout
+    assert "trigger scan 3 frame 30 at 19 usteps, laser on" in sim.stdout
+
+
+def _wait(cond, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
 from conftest import run_cli
 from test_sim_pc1 import Sim
 
@@ -18,8 +21,22 @@ def track(port: Path, log: Path, *args: str) -> subprocess.CompletedProcess:
     return proc
 
 
-def test_every_pose_reaches_pc1_in_order(tmp_path):
+@pytest.fixture
+def sims() -> Iterator[list[Sim]]:
+    """The emulators a test starts; any still running at its end (a failed assertion) is
+    ended, so that a failure does not leave a sim-pc1 process behind."""
+    started: list[Sim] = []
+    yield started
+    for sim in started:
+        if sim.proc.poll() is None:
+            with contextlib.suppress(Exception):
+                sim.proc.kill()
+                sim.proc.wait(10)
+
+
+def test_every_pose_reaches_pc1_in_order(tmp_path, sims):
     sim = Sim(tmp_path, "--quiet")
+    sims.append(sim)
     log = tmp_path / "poses.csv"
     out = track(sim.link, log, "--max-frames", "48")
     summary = sim_summary(sim)
@@ -32,8 +49,9 @@ def test_every_pose_reaches_pc1_in_order(tmp_path):
     assert "serial link" in out.stdout and "superseded 0" in out.stdout
 
 
-def test_faults_are_counted_and_never_misread(tmp_path):
+def test_faults_are_counted_and_never_misread(tmp_path, sims):
     sim = Sim(tmp_path, "--quiet", "--drop-rx", "0.1", "--corrupt-rx", "0.1", "--seed", "3")
+    sims.append(sim)
     log = tmp_path / "poses.csv"
     track(sim.link, log, "--max-frames", "80", "--no-realtime")
     summary = sim_summary(sim)
@@ -48,10 +66,11 @@ def test_faults_are_counted_and_never_misread(tmp_path):
     assert pose["received"] < 80
 
 
-def test_pulling_the_link_for_2_s_while_tracking(tmp_path):
+def test_pulling_the_link_for_2_s_while_tracking(tmp_path, sims):
     # the tracker needs a few seconds to start (the synthetic rig renders its floor first);
     # the port is closed 9 s after the emulator starts, for 2 s, while frames come at 16 Hz
     sim = Sim(tmp_path, "--quiet", "--close-after", "9", "--close-for", "2")
+    sims.append(sim)
     log = tmp_path / "poses.csv"
     out = track(sim.link, log, "--max-frames", "200")  # 12.5 s at the rig's 16 Hz
     summary = sim_summary(sim)

@@ -6,13 +6,14 @@ creates (``--pty [LINK]``: it prints the path of the pty's other end, which the 
 with LINK it also keeps a symlink LINK pointing at it, so that the path stays the same when the
 emulator closes the pty and makes a new one for ``--close-for``).
 
-PC1's rules (heartbeats, the stepper's answers to STEP_REQ, SCAN_CTRL, the fault injection)
-are modelled in :mod:`dozervision.link.pc1_model`; the loop over the port, the printing and the
-summary are in :mod:`dozervision.link.pc1_emulator`. At the end (``--duration``, Ctrl-C or
-SIGTERM) it prints a summary, and writes it as JSON with ``--summary``. ``pose.age_ms_*`` are
-the POSE's own ``age_us`` (capture to sending, by PC2's clock); ``pose.transit_ms_*`` are
-reception time minus ``capture_time_us``, counted only when that difference is plausible
-(0-10 s), i.e. when PC2 runs on the same machine and uses the same monotonic clock (over a pty).
+PC1's rules (heartbeats, the stepper's answers to STEP_REQ, SCAN_CTRL and hardware-triggered
+scans, the fault injection) are modelled in :mod:`dozervision.link.pc1_model`; the loop over
+the port, the printing and the summary are in :mod:`dozervision.link.pc1_emulator`. At the
+end (``--duration``, Ctrl-C or SIGTERM) it prints a summary, and writes it as JSON with
+``--summary``. ``pose.age_ms_*`` are the POSE's own ``age_us`` (capture to sending, by PC2's
+clock); ``pose.transit_ms_*`` are reception time minus ``capture_time_us``, counted only when
+that difference is plausible (0-10 s), i.e. when PC2 runs on the same machine and uses the same
+monotonic clock (over a pty).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
 from dozervision.link.pc1_emulator import run_pc1_emulator
 from dozervision.link.pc1_model import Pc1Options
-from dozervision.link.protocol import BAUD
+from dozervision.link.protocol import BAUD, HEARTBEAT_HZ, LINK_LOST_S
 
 # --------------------------------------------------------------------------------------------
 # Command line
@@ -49,16 +50,21 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                        help="create a pseudo-terminal pair and print the path the tracker "
                             "opens; with LINK also keep a symlink LINK to it")
     s.add_argument("--baud", type=int, default=BAUD, help="bit/s (default 115200)")
-    s.add_argument("--heartbeat-hz", type=_positive, default=5.0,
-                   help="PC1 heartbeat rate, Hz (default 5)")
-    s.add_argument("--peer-heartbeat-hz", type=_positive, default=None,
-                   help="PC2's heartbeat rate, Hz, for its link-lost time (default: the same)")
+    s.add_argument("--heartbeat-hz", type=_positive, default=HEARTBEAT_HZ,
+                   help=f"PC1 heartbeat rate, Hz (default {HEARTBEAT_HZ:g}, the protocol's "
+                        "minimum)")
+    s.add_argument("--pc2-lost", type=_positive, default=LINK_LOST_S, metavar="S",
+                   help=f"count PC2 as lost after S seconds without its heartbeat (default "
+                        f"{LINK_LOST_S:g})")
     s.add_argument("--move-time", type=_seconds, default=0.02, metavar="S",
                    help="stepper move time per STEP_REQ, s (default 0.02)")
     s.add_argument("--ack-delay", type=_seconds, default=0.0, metavar="S",
                    help="extra delay before each STEP_DONE, s")
     s.add_argument("--max-step", type=int, default=None, metavar="USTEPS",
                    help="refuse (NACK OUT_OF_RANGE) a STEP_REQ moving farther than this")
+    s.add_argument("--no-trigger-line", action="store_true",
+                   help="a PC1 without a camera trigger line: refuse (NACK UNSUPPORTED) "
+                        "hardware-triggered scans")
     for name, what in (("drop-rx", "drop"), ("drop-tx", "drop"), ("corrupt-rx", "corrupt"),
                        ("corrupt-tx", "corrupt")):
         way = "received" if name.endswith("rx") else "sent"
@@ -92,9 +98,9 @@ def run_sim_pc1(args: argparse.Namespace) -> int:
         raise UserError("--close-for with --pty needs a LINK path (--pty /tmp/pc1) so that "
                         "the tracker finds the new pty")
     opts = Pc1Options(
-        baud=args.baud, heartbeat_hz=args.heartbeat_hz,
-        peer_heartbeat_hz=args.peer_heartbeat_hz or args.heartbeat_hz,
+        baud=args.baud, heartbeat_hz=args.heartbeat_hz, pc2_lost_s=args.pc2_lost,
         move_time_s=args.move_time, ack_delay_s=args.ack_delay, max_step=args.max_step,
+        hw_trigger=not args.no_trigger_line,
         drop_rx=args.drop_rx, drop_tx=args.drop_tx, corrupt_rx=args.corrupt_rx,
         corrupt_tx=args.corrupt_tx, close_after_s=args.close_after, close_for_s=args.close_for,
         duration_s=args.duration, seed=args.seed, print_rate_hz=args.print_rate,

@@ -8,7 +8,15 @@ and makes a new one). It prints the model's notes (at most ``print_rate_hz`` rec
 second), logs every frame received and sent (JSON lines, :class:`~.frame_log.FrameLog`), can
 close the port for ``close_for_s`` seconds ``close_after_s`` seconds after the start (a pty then
 vanishes for the other side, like a pulled USB adapter), and stops after ``duration_s``, on
-SIGTERM (in the main thread), Ctrl-C or :meth:`Pc1Emulator.request_stop`.
+SIGTERM (in the main thread), Ctrl-C or :meth:`Pc1Emulator.request_stop`. The frames of a
+hardware-triggered scan are printed (and handed to ``on_trigger``, where a synthetic scan camera
+can take its picture) instead of pulsing a trigger line.
+
+A ``--pty LINK`` whose symlink points at a pty that is open (another emulator runs on it) is
+refused: taking it over would cut the other emulator's PC2 off and delete the link on exit. A
+symlink to a pty that no longer exists (an emulator that was killed) is taken over. A log that
+cannot be written, at the start or later (disk full), stops the emulator with a one-line
+:class:`~dozervision.errors.UserError`.
 """
 
 from __future__ import annotations
@@ -19,16 +27,18 @@ import math
 import os
 import select
 import signal
+import stat
 import sys
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import FrameLog
-from dozervision.link.pc1_model import Note, Pc1Model, Pc1Options, Sent
+from dozervision.link.pc1_model import Note, Pc1Model, Pc1Options, Sent, Trigger
 
 __all__ = ["Pc1Emulator", "Port", "PtyPort", "SerialPort", "run_pc1_emulator", "summary_text"]
 
@@ -74,8 +84,8 @@ class PtyPort(Port):
 
     def __init__(self, link: Path | None) -> None:
         self.link = link
-        if link is not None and (link.exists() or link.is_symlink()) and not link.is_symlink():
-            raise UserError(f"{link} exists and is not a symlink; choose another --pty LINK")
+        if link is not None:
+            _check_link_free(link)
         self.master = self.slave = -1
         self._open()
 
@@ -140,6 +150,23 @@ class PtyPort(Port):
         self._open()
 
 
+def _check_link_free(link: Path) -> None:
+    """Refuse a ``--pty LINK`` that is not a symlink, or points at a pty that is open."""
+    if not link.is_symlink():
+        if link.exists():
+            raise UserError(f"{link} exists and is not a symlink; choose another --pty LINK")
+        return
+    target = os.readlink(link)
+    try:
+        mode = os.stat(link).st_mode  # follows the link: the pty, while its master is open
+    except OSError:
+        return  # a stale link (its emulator was killed): taken over
+    if stat.S_ISCHR(mode):
+        raise UserError(f"{link} is in use: it points at {target}, an open pty (another "
+                        "sim-pc1?); stop that one, remove the link, or choose another --pty LINK")
+    raise UserError(f"{link} points at {target}, which is not a pty; choose another --pty LINK")
+
+
 class SerialPort(Port):
     """A serial device or pyserial URL, opened 8N1 for exclusive use."""
 
@@ -187,15 +214,18 @@ class Pc1Emulator:
     """:class:`~.pc1_model.Pc1Model` on ``port``; :meth:`run` is its loop (one thread).
 
     ``log``: where to log every frame received and sent; ``out``: where to print (default
-    stdout).
+    stdout); ``on_trigger``: called with every frame of a HW_TRIGGER scan, in the loop.
     """
 
     def __init__(self, port: Port, opts: Pc1Options, *, log: FrameLog | None = None,
-                 out: TextIO | None = None) -> None:
+                 out: TextIO | None = None,
+                 on_trigger: Callable[[Trigger], None] | None = None) -> None:
         self.port = port
         self.opts = opts
         self.log = log
         self.out = out or sys.stdout
+        self.on_trigger = on_trigger
+        self.log_error: str | None = None  #: why the log could not be written (run stopped)
         self.model = Pc1Model(opts, time.monotonic())
         self._stop = False
         self._close_at: float | None = None
@@ -273,19 +303,40 @@ class Pc1Emulator:
         if data:
             self._emit(self.model.receive(data, time.monotonic()))
 
-    def _emit(self, outputs: list[p.Frame | Sent | Note]) -> None:
+    def _emit(self, outputs: list[p.Frame | Sent | Note | Trigger]) -> None:
         """Log, write and print what the model did, in order."""
         for x in outputs:
             if isinstance(x, Sent):
-                if self.log is not None:
-                    self.log.frame("tx", x.msg, x.seq, x.fault)
+                self._log("tx", x.msg, x.seq, x.fault)
                 if x.fault != "dropped":
                     self.model.written(x, self.port.write(x.data))
             elif isinstance(x, Note):
                 if x.always or not self.opts.quiet:
                     self._print(x.t_s, x.text)
-            elif self.log is not None:
-                self.log.frame("rx", x.msg, x.seq)
+            elif isinstance(x, Trigger):
+                if not self.opts.quiet:
+                    self._print(x.t_s, f"trigger scan {x.scan_id} frame {x.frame_index} at "
+                                       f"{x.position_usteps} usteps, laser "
+                                       f"{'on' if x.laser_on else 'off'}")
+                if self.on_trigger is not None:
+                    self.on_trigger(x)
+            else:
+                self._log("rx", x.msg, x.seq)
+
+    def _log(self, direction: str, msg: p.Message, seq: int, fault: str | None = None) -> None:
+        """One frame to the log; a log that cannot be written stops the run."""
+        if self.log is None:
+            return
+        try:
+            self.log.frame(direction, msg, seq, fault)
+        except OSError as exc:
+            self.log_error = f"cannot write log {self.log.path}: {exc.strerror or exc}"
+            bad, self.log = self.log, None
+            self._stop = True
+            try:
+                bad.close()
+            except OSError:
+                pass
 
     def _say(self, text: str) -> None:
         """A line about the port (printed even when quiet)."""
@@ -308,32 +359,62 @@ def run_pc1_emulator(
     log_path: Path | None = None,
     summary_path: Path | None = None,
     out: TextIO | None = None,
+    on_trigger: Callable[[Trigger], None] | None = None,
 ) -> dict[str, Any]:
     """Run the emulator on serial ``port``, or (None) on a new pty (symlinked at ``pty_link``).
 
     Prints to ``out`` (default stdout) as it goes and the summary at the end; logs frames to
     ``log_path`` and writes the summary as JSON to ``summary_path`` if given. Returns the
     summary. Raises :class:`~dozervision.errors.UserError` for a port, log or summary file that
-    cannot be opened or written.
+    cannot be opened or written (a log that fails during the run ends it, after the summary).
     """
+    from dozervision.outputs import check_outputs
+
     out = out or sys.stdout
-    where: Port = SerialPort(port, opts.baud) if port is not None else PtyPort(pty_link)
-    log = None
+    check_outputs([log_path, summary_path])  # before the port is taken: one line, exit 2
+    log = _open_log(log_path) if log_path else None
     try:
-        log = FrameLog(log_path) if log_path else None
-        summary = Pc1Emulator(where, opts, log=log, out=out).run()
+        where: Port = SerialPort(port, opts.baud) if port is not None else PtyPort(pty_link)
+    except UserError:
+        _close_log(log, log_path)
+        raise
+    emulator = Pc1Emulator(where, opts, log=log, out=out, on_trigger=on_trigger)
+    try:
+        summary = emulator.run()
     finally:
         where.close()
-        if log is not None:
-            log.close()
+        error = _close_log(emulator.log, log_path)
     print(summary_text(summary), file=out, flush=True)
+    if emulator.log_error or error:
+        raise UserError(emulator.log_error or error or "")
     if summary_path:
-        try:
-            summary_path.parent.mkdir(parents=True, exist_ok=True)
-            summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-        except OSError as exc:
-            raise UserError(f"cannot write {summary_path}: {exc.strerror or exc}") from None
+        from dozervision.outputs import write_text
+
+        write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _open_log(path: Path) -> FrameLog:
+    """The frame log at ``path``, after a write that proves it can be written (one line)."""
+    try:  # a full disk (or /dev/full) accepts the open and fails the first write
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w", encoding="utf-8") as f:
+            f.write("\n")
+            f.flush()
+    except OSError as exc:
+        raise UserError(f"cannot write log {path}: {exc.strerror or exc}") from None
+    return FrameLog(path)  # truncates the probe line again
+
+
+def _close_log(log: FrameLog | None, path: Path | None) -> str | None:
+    """Close ``log``; the one-line reason if its last lines could not be written."""
+    if log is None:
+        return None
+    try:
+        log.close()
+    except OSError as exc:
+        return f"cannot write log {path}: {exc.strerror or exc}"
+    return None
 
 
 def summary_text(s: dict[str, Any]) -> str:
@@ -358,7 +439,9 @@ def summary_text(s: dict[str, Any]) -> str:
         f"{pose['backwards']}, age median {pose['age_ms_median']} ms p99 {pose['age_ms_p99']} "
         f"ms; longest silence {rx['longest_silence_s']:.3f} s",
         f"  steps: {counts(steps)}; stepper at {s['stepper_position_usteps']} usteps, last "
-        f"scan frame {s['last_scan_frame']}",
-        f"  PC2 heartbeats {s['pc2']['heartbeats']}, link lost {s['pc2']['link_lost']}; "
-        f"port closed {len(s['port_closed'])} time(s)",
+        f"scan frame {s['last_scan_frame']}; scans: {counts(s['scans'])}, frames triggered "
+        f"{s['frames_triggered']}",
+        f"  PC2 heartbeats {s['pc2']['heartbeats']}, link lost {s['pc2']['link_lost']}, "
+        f"other protocol version {s['pc2']['version_mismatches']}; port closed "
+        f"{len(s['port_closed'])} time(s)",
     ])

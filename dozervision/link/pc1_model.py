@@ -20,7 +20,18 @@ The rules modelled:
   new scan id may have any index); with ``max_step``, a step farther than that from the current
   position gets NACK OUT_OF_RANGE;
 * SCAN_CTRL starts, ends or aborts a scan and switches the laser;
-* PC2 counts as lost once its last HEARTBEAT is 3 of its periods old (``peer_heartbeat_hz``);
+* hardware-triggered scans (SCAN_CTRL START with mode HW_TRIGGER): the stepper goes to the
+  start position, then each frame of the schedule is "triggered" (a :class:`Trigger` output,
+  where a real PC1 pulses the camera's trigger line) once the stepper has settled, at most one
+  every ``frame_period_ms``, the stepper holding still for ``exposure_us``, the laser off for
+  the dark frames and on for the others; each trigger is reported with a STEP_DONE OK. A
+  STEP_REQ during such a scan gets NACK BAD_STATE; without ``hw_trigger`` (a PC1 with no
+  trigger line) the START gets NACK UNSUPPORTED; with ``max_step``, a schedule whose steps
+  are larger gets NACK OUT_OF_RANGE. A START while a scan is under way ends that one (counted
+  aborted);
+* PC2 counts as lost once its last HEARTBEAT is ``pc2_lost_s`` old; a PC2 HEARTBEAT of another
+  protocol version is counted and, until one of this version arrives, every other frame from
+  PC2 is ignored;
 * faults, from a ``random.Random(seed)``: drop or corrupt (one flipped bit, always detected) a
   fraction of the frames received (``drop_rx``, ``corrupt_rx``) or sent (``drop_tx``,
   ``corrupt_tx``).
@@ -39,10 +50,8 @@ from typing import Any
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import message_fields
 
-__all__ = ["Note", "Output", "Pc1Model", "Pc1Options", "Sent", "flip_bit"]
+__all__ = ["Note", "Output", "Pc1Model", "Pc1Options", "Sent", "Trigger", "flip_bit"]
 
-#: PC2 heartbeat periods without one after which PC2 counts as lost.
-PC2_LOST_PERIODS = 3
 #: Received POSEs make PC1 report TRACKING for this long after the last one, s.
 TRACKING_HOLD_S = 1.0
 #: A POSE's transit time (reception - capture_time_us) is plausible below this (the same
@@ -55,11 +64,12 @@ class Pc1Options:
     """Settings of the PC1 model and its emulator; times in s, rates in Hz, fractions 0..1."""
 
     baud: int = p.BAUD  #: line speed of the emulator's port, bit/s
-    heartbeat_hz: float = 5.0  #: rate of PC1's HEARTBEATs
-    peer_heartbeat_hz: float = 5.0  #: rate of PC2's HEARTBEATs (sets the PC2-lost time)
-    move_time_s: float = 0.02  #: stepper move time per STEP_REQ
+    heartbeat_hz: float = p.HEARTBEAT_HZ  #: rate of PC1's HEARTBEATs
+    pc2_lost_s: float = p.LINK_LOST_S  #: PC2 counts as lost after this long without a heartbeat
+    move_time_s: float = 0.02  #: stepper move time per STEP_REQ (and per HW_TRIGGER step)
     ack_delay_s: float = 0.0  #: extra delay before each STEP_DONE
     max_step: int | None = None  #: farthest STEP_REQ accepted from the position, usteps
+    hw_trigger: bool = True  #: PC1 has a camera trigger line (HW_TRIGGER scans)
     drop_rx: float = 0.0  #: fraction of the received frames dropped
     drop_tx: float = 0.0  #: fraction of the sent frames dropped
     corrupt_rx: float = 0.0  #: fraction of the received frames corrupted (one bit)
@@ -91,7 +101,29 @@ class Note:
     always: bool = False  #: shown even when quiet (faults, the port)
 
 
-Output = p.Frame | Sent | Note
+@dataclass(frozen=True)
+class Trigger:
+    """A frame of a HW_TRIGGER scan: where a real PC1 pulses the camera's trigger line."""
+
+    t_s: float  #: when, s after the model started
+    scan_id: int
+    frame_index: int
+    position_usteps: int  #: the stepper's position, usteps
+    laser_on: bool  #: the laser's state (off for the dark frames)
+    exposure_us: int  #: how long the stepper holds still for the camera, us
+
+
+Output = p.Frame | Sent | Note | Trigger
+
+
+@dataclass
+class _HwScan:
+    """A HW_TRIGGER scan under way: its START, the frame positions and the next frame."""
+
+    start: p.ScanCtrl
+    positions: tuple[int, ...]
+    next_index: int  # the next frame to trigger (== len(positions): all done)
+    next_at: float  # when it is triggered, s
 
 
 @dataclass(frozen=True)
@@ -139,6 +171,8 @@ class Pc1Model:
         self.scanning = False
         self.scan_id: int | None = None
         self.laser_on = False
+        self.hw: _HwScan | None = None
+        self.triggers = 0
         # counters
         self.rx_frames: collections.Counter[str] = collections.Counter()
         self.tx_frames: collections.Counter[str] = collections.Counter()
@@ -167,6 +201,9 @@ class Pc1Model:
         self.pc2_up = False
         self.pc2_link_lost = 0
         self.pc2_heartbeats = 0
+        self.pc2_version: int | None = None
+        self.pc2_version_mismatches = 0
+        self.rx_ignored = 0
 
     # ---- the interface ------------------------------------------------------------------
 
@@ -174,6 +211,9 @@ class Pc1Model:
         """Finish a move that is done, send the acknowledgements and heartbeat due, check PC2."""
         if self.moving is not None and now >= self.moving.done_at:
             self._finish_move(now)
+        while self.hw is not None and self.hw.next_index < len(self.hw.positions) and (
+                now >= self.hw.next_at):
+            self._trigger(self.hw)
         if self.acks:
             due = [a for a in self.acks if a[0] <= now]
             if due:
@@ -193,6 +233,8 @@ class Pc1Model:
         times = [self.next_hb, *(a[0] for a in self.acks)]
         if self.moving is not None:
             times.append(self.moving.done_at)
+        if self.hw is not None and self.hw.next_index < len(self.hw.positions):
+            times.append(self.hw.next_at)
         return min(times)
 
     def receive(self, data: bytes, now: float) -> list[Output]:
@@ -250,27 +292,42 @@ class Pc1Model:
             self.longest_silence_s = max(self.longest_silence_s, now - self.last_rx_t)
         self.last_rx_t = now
         self._out.append(fr)
-        if isinstance(msg, p.Pose):
+        if isinstance(msg, p.Heartbeat):
+            self._on_heartbeat(msg, now)
+        elif self.pc2_version not in (None, p.PROTOCOL_VERSION):
+            self.rx_ignored += 1  # PC2 speaks another protocol version: not acted on
+        elif isinstance(msg, p.Pose):
             self._on_pose(msg, now)
         elif isinstance(msg, p.Profile):
             if msg.valid_mask:
                 self.profiles_known += 1
-        elif isinstance(msg, p.Heartbeat):
-            if msg.sender != p.Node.PC2:
-                self.rx_unexpected += 1
-                return
-            self.pc2_hb, self.pc2_t = msg, now
-            self.pc2_heartbeats += 1
-            self._check_pc2(now)
         elif isinstance(msg, p.StepReq):
             self._on_step(msg, fr.seq, now)
         elif isinstance(msg, p.ScanCtrl):
-            self._on_scan_ctrl(msg, now)
+            self._on_scan_ctrl(msg, now, fr.seq)
         elif isinstance(msg, p.Nack):
             self.nacks_received += 1
             self._say(now, f"NACK from PC2: {message_fields(msg)}")
         else:
             self.rx_unexpected += 1
+
+    def _on_heartbeat(self, msg: p.Heartbeat, now: float) -> None:
+        if msg.sender != p.Node.PC2:
+            self.rx_unexpected += 1
+            return
+        if msg.protocol_version != self.pc2_version and msg.protocol_version != (
+                p.PROTOCOL_VERSION):
+            self._say(now, f"PC2 speaks protocol version {msg.protocol_version}, this PC1 "
+                           f"{p.PROTOCOL_VERSION}: ignoring it", always=True)
+        self.pc2_version = msg.protocol_version
+        if msg.protocol_version != p.PROTOCOL_VERSION:
+            self.pc2_version_mismatches += 1
+            self.pc2_t = None
+            self._check_pc2(now)
+            return
+        self.pc2_hb, self.pc2_t = msg, now
+        self.pc2_heartbeats += 1
+        self._check_pc2(now)
 
     def _on_pose(self, pose: p.Pose, now: float) -> None:
         f = pose.frame
@@ -301,6 +358,12 @@ class Pc1Model:
         key = (req.scan_id, req.frame_index)
         self.steps["requests"] += 1
         o = self.opts
+        if self.hw is not None:
+            self.steps["bad_state"] += 1
+            self._send(p.Nack(p.StepReq.MSG_ID, seq, p.NackReason.BAD_STATE))
+            self._say(now, f"STEP_REQ scan {key[0]} frame {key[1]} during a HW_TRIGGER scan: "
+                           "refused")
+            return
         if self.moving is not None and self.moving.key == key:
             self.steps["repeat_while_moving"] += 1
             return
@@ -350,31 +413,87 @@ class Pc1Model:
         else:
             self._send(ack)
 
-    def _on_scan_ctrl(self, msg: p.ScanCtrl, now: float) -> None:
+    def _on_scan_ctrl(self, msg: p.ScanCtrl, now: float, seq: int = 0) -> None:
         cmd = msg.command
+        name = cmd.name if isinstance(cmd, p.ScanCommand) else str(cmd)
         if cmd == p.ScanCommand.START:
+            if msg.mode == p.ScanMode.HW_TRIGGER and not self._hw_possible(msg, seq, now):
+                return
+            if self.scanning:  # a new START ends the scan under way
+                self.scans["aborted"] += 1
+                self.hw = None
             self.scanning, self.scan_id = True, msg.scan_id
             self.scans["started"] += 1
+            if msg.mode == p.ScanMode.HW_TRIGGER:
+                self._start_hw(msg, now)
+                name += f" HW_TRIGGER ({msg.dark_frames} dark + {msg.frames} frames)"
         elif cmd in (p.ScanCommand.END, p.ScanCommand.ABORT):
+            if self.scanning:
+                self.scans["ended" if cmd == p.ScanCommand.END else "aborted"] += 1
             self.scanning = False
-            self.scans["ended" if cmd == p.ScanCommand.END else "aborted"] += 1
+            if self.hw is not None:
+                self.hw = None
+                self.laser_on = False
         elif cmd == p.ScanCommand.LASER_ON:
             self.laser_on = True
         elif cmd == p.ScanCommand.LASER_OFF:
             self.laser_on = False
-        name = cmd.name if isinstance(cmd, p.ScanCommand) else str(cmd)
         self._say(now, f"SCAN_CTRL scan {msg.scan_id} {name}")
 
+    def _hw_possible(self, msg: p.ScanCtrl, seq: int, now: float) -> bool:
+        """Whether this PC1 can run the HW_TRIGGER START ``msg``; NACKs it if not."""
+        o = self.opts
+        reason = None
+        if not o.hw_trigger:
+            reason, why = p.NackReason.UNSUPPORTED, "no camera trigger line"
+        elif o.max_step is not None and max(msg.coarse_step_usteps, msg.fine_step_usteps) > (
+                o.max_step):
+            reason, why = p.NackReason.OUT_OF_RANGE, f"a step larger than --max-step {o.max_step}"
+        if reason is None:
+            return True
+        self.scans["refused"] += 1
+        self._send(p.Nack(p.ScanCtrl.MSG_ID, seq, reason))
+        self._say(now, f"SCAN_CTRL scan {msg.scan_id} START HW_TRIGGER refused: {why}")
+        return False
+
+    def _start_hw(self, msg: p.ScanCtrl, now: float) -> None:
+        """Go to the start position; the first frame is triggered once the stepper settled."""
+        self.scans["hw_trigger"] += 1
+        self.moving = None
+        self.last_done = None
+        self.laser_on = msg.dark_frames == 0
+        self.hw = _HwScan(msg, msg.frame_positions(), 0, now + self.opts.move_time_s)
+
+    def _trigger(self, hw: _HwScan) -> None:
+        """Trigger frame ``hw.next_index`` at ``hw.next_at``; schedule the next one."""
+        k, t = hw.next_index, hw.next_at
+        st = hw.start
+        self.position = hw.positions[k]
+        self.laser_on = k >= st.dark_frames
+        self.last_done = (st.scan_id, k)
+        self.triggers += 1
+        self._out.append(Trigger(t - self.t0, st.scan_id, k, self.position, self.laser_on,
+                                 st.exposure_us))
+        self._send(p.StepDone(st.scan_id, k, p.StepStatus.OK, self.position))
+        hw.next_index = k + 1
+        if hw.next_index == len(hw.positions):
+            self.laser_on = False
+            self._say(t, f"HW_TRIGGER scan {st.scan_id}: {len(hw.positions)} frames triggered")
+            return
+        settle = st.exposure_us / 1e6 + (
+            self.opts.move_time_s if hw.positions[k + 1] != self.position else 0.0)
+        hw.next_at = t + max(st.frame_period_ms / 1000, settle)
+
     def _check_pc2(self, now: float) -> None:
-        up = self.pc2_t is not None and (
-            now - self.pc2_t < PC2_LOST_PERIODS / self.opts.peer_heartbeat_hz)
+        up = self.pc2_t is not None and now - self.pc2_t < self.opts.pc2_lost_s
         if up != self.pc2_up:
             self.pc2_up = up
             if up:
                 self._say(now, "link to PC2 up (heartbeat received)")
             else:
                 self.pc2_link_lost += 1
-                self._say(now, "link to PC2 LOST (3 heartbeats missed)", always=True)
+                self._say(now, f"link to PC2 LOST (no heartbeat for {self.opts.pc2_lost_s:g} s)",
+                          always=True)
 
     # ---- sending ------------------------------------------------------------------------
 
@@ -437,14 +556,18 @@ class Pc1Model:
                         "with_known_values": self.profiles_known},
             "steps": {k: self.steps.get(k, 0) for k in
                       ("requests", "ok", "duplicate", "out_of_seq", "busy", "out_of_range",
-                       "repeat_while_moving")},
+                       "bad_state", "repeat_while_moving")},
             "stepper_position_usteps": self.position,
             "last_scan_frame": self.last_done[1] if self.last_done is not None else -1,
-            "scans": {k: self.scans.get(k, 0) for k in ("started", "ended", "aborted")},
+            "scans": {k: self.scans.get(k, 0) for k in
+                      ("started", "ended", "aborted", "hw_trigger", "refused")},
+            "frames_triggered": self.triggers,
             "laser_on": self.laser_on,
             "pc2": {
                 "heartbeats": self.pc2_heartbeats,
                 "link_lost": self.pc2_link_lost,
+                "protocol_version": self.pc2_version,
+                "version_mismatches": self.pc2_version_mismatches,
                 "last_heartbeat": message_fields(self.pc2_hb) if self.pc2_hb else None,
             },
             "nacks_received": self.nacks_received,
@@ -467,6 +590,7 @@ class Pc1Model:
             "seq_resets": s.seq_resets,
             "bytes_discarded": s.bytes_discarded,
             "unexpected": self.rx_unexpected,
+            "ignored": self.rx_ignored,
             "injected_drops": self.rx_dropped,
             "injected_corruptions": self.rx_corrupted,
             "longest_silence_s": round(self.longest_silence_s, 3),

@@ -3,35 +3,35 @@
 The link is a 115200-baud 8N1 serial line. This module is pure: it turns message objects into
 bytes and bytes into message objects, and counts what it rejects. It does no I/O.
 
-Wire format
------------
+Wire format (protocol version 2)
+--------------------------------
 One frame on the wire is::
 
-    0x00 | COBS( msg_id u8 | seq u16 | payload | crc16 ) | 0x00
+    0x00 | COBS( msg_id u8 | seq u16 | payload | crc32 ) | 0x00
 
 * Integers and floats are little-endian and packed (no padding). Each message id has a FIXED
   payload length; a frame of another length is rejected.
 * ``seq`` is a per-message-id counter kept by the sender, incremented by one (mod 2**16) for each
   frame of that id it sends. The receiver counts missing numbers (``seq_gaps``) and backwards
   jumps or repeats (``seq_resets``, e.g. after a peer restart).
-* ``crc16`` is CRC-16/MCRF4XX (MAVLink's X.25 CRC: polynomial 0x1021 reflected = 0x8408, init
-  0xFFFF, no final XOR, check value 0x6F91 for ``b"123456789"``) over msg_id, seq and payload,
-  then continued over one *schema byte* of the message id (MAVLink's CRC_EXTRA idea). The schema
-  byte is derived from the message's name and its fields' names and C types (see
-  :func:`schema_byte`), so a peer built with another layout of a message is rejected as a CRC
-  error rather than misread.
+* ``crc32`` is CRC-32C (Castagnoli: polynomial 0x1EDC6F41, reflected 0x82F63B78, init
+  0xFFFFFFFF, final XOR 0xFFFFFFFF, check value 0xE3069283 for ``b"123456789"``) over the
+  message's *schema byte* followed by msg_id, seq and payload (MAVLink's CRC_EXTRA idea, with
+  the extra byte first). The schema byte is not sent; it is derived from the message's name and
+  its fields' names and C types (see :func:`schema_byte`), so a peer built with another layout
+  of a message is rejected as a CRC error rather than misread.
 * COBS (Consistent Overhead Byte Stuffing) removes every 0x00 from the frame body, so 0x00 only
   ever delimits frames: a receiver resynchronises at the next 0x00 after any garbage. Frames
   here are shorter than 254 bytes, so COBS adds exactly one byte. Each frame is sent with a
   delimiter on both sides, so losing or corrupting one delimiter costs at most one frame.
 
-Integrity: every error confined to the CRC-protected body with at most three flipped bits, and
-every burst of at most 16 bits, is detected for certain (CRC-16 with this polynomial). A
-corrupted COBS code byte moves bytes around; such frames are rejected by the COBS structure or
-the fixed length in most cases and otherwise by the CRC with probability 1 - 2**-16. A
-validating :class:`Decoder` (``validate=True``, as the link uses it) also rejects frames whose
-field values no sender of this version produces (:func:`field_error`), which catches most of
-what passes the CRC by chance (``benchmarks/bench_protocol.py`` measures both by class).
+Integrity: CRC-32C has Hamming distance 6 at these frame lengths (every error of at most five
+flipped bits in the CRC-protected body is detected) and detects every burst of at most 32 bits;
+anything else passes it with probability 2**-32. A corrupted COBS code byte moves bytes around;
+such frames are rejected by the COBS structure or the fixed length in most cases and otherwise
+by the CRC. A validating :class:`Decoder` (``validate=True``, as the link uses it) also rejects
+frames whose field values no sender of this version produces (:func:`field_error`; the rules
+are :data:`FIELD_RULES`). ``benchmarks/bench_protocol.py`` measures both by class.
 
 Units are in field names: ``_mm`` millimetres (world frame of the rig), ``_deg`` degrees,
 ``_mm_s`` millimetres per second, ``_us`` microseconds, ``_ms`` milliseconds, ``_usteps``
@@ -47,18 +47,28 @@ import functools
 import math
 import operator
 import struct
-from binascii import crc_hqx
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import MISSING, dataclass, field
 from dataclasses import fields as dataclass_fields
 from enum import IntEnum, IntFlag
 from typing import Any, ClassVar, NamedTuple, Self
 
+from crc32c import crc32c as _crc32c
+
 __all__ = [
     "BAUD",
     "BITS_PER_BYTE_8N1",
+    "CRC32C_CHECK",
+    "CRC32C_RESIDUE",
+    "CRC32C_TABLE",
     "CRC_SIZE",
+    "FIELD_RULES",
     "HEADER_SIZE",
+    "HEARTBEAT_HZ",
+    "LINK_LOST_S",
+    "PROFILE_PAST_EDGE_SHIFT",
+    "PROFILE_SPARSE_SHIFT",
+    "PROFILE_VARIABLES",
     "MAX_BODY_SIZE",
     "MAX_ENCODED_SIZE",
     "MESSAGES",
@@ -72,6 +82,7 @@ __all__ = [
     "FieldInfo",
     "Frame",
     "Heartbeat",
+    "HeightStatus",
     "LengthError",
     "Message",
     "MessageInfo",
@@ -86,6 +97,7 @@ __all__ = [
     "RigState",
     "ScanCommand",
     "ScanCtrl",
+    "ScanMode",
     "StepDone",
     "StepReq",
     "StepStatus",
@@ -93,31 +105,42 @@ __all__ = [
     "cobs_decode",
     "cobs_encode",
     "cobs_max_encoded_size",
-    "crc16_mcrf4xx",
+    "crc32c",
+    "crc32c_table",
     "decode",
     "encode",
     "encode_payload",
     "encode_raw",
     "field_error",
+    "frame_crc",
     "frame_size",
     "max_rate_hz",
     "message_table",
     "schema_byte",
 ]
 
-#: Version of this protocol, sent in every HEARTBEAT.
-PROTOCOL_VERSION = 1
+#: Version of this protocol, sent in every HEARTBEAT (1: CRC-16 frames; 2: CRC-32C frames,
+#: POSE target heights, PROFILE reasons, SCAN_CTRL hardware-trigger mode).
+PROTOCOL_VERSION = 2
 #: Default line speed of the PC1-PC2 serial link, bit/s.
 BAUD = 115200
 #: Bits per byte on an 8N1 line (start bit + 8 data bits + stop bit).
 BITS_PER_BYTE_8N1 = 10
 #: msg_id u8 + seq u16, bytes.
 HEADER_SIZE = 3
-#: The trailing CRC-16, bytes.
-CRC_SIZE = 2
+#: The trailing CRC-32C, bytes.
+CRC_SIZE = 4
 #: Frame delimiter byte.
 DELIMITER = 0x00
-CRC_INIT = 0xFFFF
+#: CRC-32C of the ASCII bytes ``123456789`` (the standard check value).
+CRC32C_CHECK = 0xE3069283
+#: CRC-32C of any byte string followed by its own CRC-32C (little-endian): the receiver's test.
+CRC32C_RESIDUE = 0x48674BC7
+#: Each side's HEARTBEAT rate, Hz: a heartbeat at least every 1 / HEARTBEAT_HZ s (200 ms).
+HEARTBEAT_HZ = 5.0
+#: Default time without a valid heartbeat after which a side counts the other as lost, s (three
+#: heartbeat periods; PC2's is the rig's ``[serial] pc1_lost_after``).
+LINK_LOST_S = 0.6
 _SEQ_MASK = 0xFFFF
 _SEQ_HALF = 0x8000
 
@@ -176,8 +199,16 @@ class PoseStatus(IntEnum):
     """Quality of a POSE."""
 
     TRACKED = 0  #: both targets found, continuing the previous track
-    REACQUIRED = 1  #: both targets found again after a loss (v_b restarts)
+    REACQUIRED = 1  #: both targets found again after a loss, or the first time (v_b restarts)
     LOST = 2  #: targets not found; every float of the POSE is NaN
+
+
+class HeightStatus(IntEnum):
+    """Where a POSE's target heights (``z_c_mm``, ``z_b_mm``) and ``pitch_deg`` come from."""
+
+    UNKNOWN = 0  #: not given: the two heights and the pitch are NaN
+    ASSUMED = 1  #: the rig's configured target heights (the pitch they imply)
+    MEASURED = 2  #: measured in this frame
 
 
 class StepStatus(IntEnum):
@@ -199,6 +230,13 @@ class ScanCommand(IntEnum):
     LASER_OFF = 5
 
 
+class ScanMode(IntEnum):
+    """How a scan's frames are stepped and triggered (SCAN_CTRL START)."""
+
+    STEPPED = 0  #: PC2 asks for every step with a STEP_REQ and triggers the camera itself
+    HW_TRIGGER = 1  #: PC1 steps through the schedule and triggers the camera by its line
+
+
 class NackReason(IntEnum):
     """Why a message was refused, in NACK."""
 
@@ -209,7 +247,14 @@ class NackReason(IntEnum):
 
 
 class ProfileValid(IntFlag):
-    """Bits of PROFILE.valid_mask: set when the variable is known (otherwise its value is NaN)."""
+    """Bits of PROFILE.valid_mask: per variable, known, or why it is unknown (at most one of the
+    three bits of a variable is set; none set: unknown, no height map to take it from).
+
+    Bits 0-6: the variable is known (its value is a number; otherwise it is NaN). Bits 8-14: it
+    is unknown because too little of its area has a height. Bits 16-22: it is unknown because its
+    area lies past the removal edge. Bit ``k``, ``k + 8`` and ``k + 16`` belong to the ``k``-th
+    height of the PROFILE (``h_a_mm`` = 0 ... ``h_dr_mm`` = 6).
+    """
 
     H_A = 1 << 0
     H_B = 1 << 1
@@ -218,50 +263,69 @@ class ProfileValid(IntFlag):
     H_R_R = 1 << 4
     H_R = 1 << 5
     H_DR = 1 << 6
+    H_A_SPARSE = 1 << 8
+    H_B_SPARSE = 1 << 9
+    H_C_SPARSE = 1 << 10
+    H_R_L_SPARSE = 1 << 11
+    H_R_R_SPARSE = 1 << 12
+    H_R_SPARSE = 1 << 13
+    H_DR_SPARSE = 1 << 14
+    H_A_PAST_EDGE = 1 << 16
+    H_B_PAST_EDGE = 1 << 17
+    H_C_PAST_EDGE = 1 << 18
+    H_R_L_PAST_EDGE = 1 << 19
+    H_R_R_PAST_EDGE = 1 << 20
+    H_R_PAST_EDGE = 1 << 21
+    H_DR_PAST_EDGE = 1 << 22
+
+
+#: Shift of ProfileValid's group of "too little known area" bits, and of "past the removal edge".
+PROFILE_SPARSE_SHIFT = 8
+PROFILE_PAST_EDGE_SHIFT = 16
 
 
 # --------------------------------------------------------------------------------------------
-# CRC-16/MCRF4XX and COBS
+# CRC-32C and COBS
 # --------------------------------------------------------------------------------------------
 
 
-def _make_crc_table() -> tuple[int, ...]:
+def _make_crc32c_table() -> tuple[int, ...]:
     table = []
     for i in range(256):
         c = i
         for _ in range(8):
-            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
         table.append(c)
     return tuple(table)
 
 
-#: 256-entry table of the reflected CRC (of the reference loop :func:`crc16_mcrf4xx_table`).
-CRC_TABLE = _make_crc_table()
-# Bit reversal of each byte: MCRF4XX is the bit-reflected form of the CCITT CRC that
-# binascii.crc_hqx computes in C, so reflecting the data and the register gives the same CRC.
-_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+#: 256-entry table of the reflected CRC-32C (the C header's, and :func:`crc32c_table`'s).
+CRC32C_TABLE = _make_crc32c_table()
 
 
-def _rev16(x: int) -> int:
-    return (_REV8[x & 0xFF] << 8) | _REV8[x >> 8]
+def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """CRC-32C (Castagnoli) of ``data``, continuing from the finished CRC ``crc`` (0 to start).
 
-
-def crc16_mcrf4xx(data: bytes | bytearray, crc: int = CRC_INIT) -> int:
-    """CRC-16/MCRF4XX of ``data``, continuing from ``crc`` (init 0xFFFF, no final XOR).
-
-    ``crc16_mcrf4xx(b + c) == crc16_mcrf4xx(c, crc16_mcrf4xx(b))``. Computed in C by
-    :func:`binascii.crc_hqx` on the bit-reflected data; :func:`crc16_mcrf4xx_table` is the
-    textbook table-driven loop it is tested against.
+    Init 0xFFFFFFFF, reflected, final XOR 0xFFFFFFFF: ``crc32c(b"123456789") == 0xE3069283``
+    and ``crc32c(b + c) == crc32c(c, crc32c(b))``. Computed by the ``crc32c`` package (SSE4.2
+    or ARMv8 CRC instructions where the CPU has them); :func:`crc32c_table` is the textbook
+    table-driven loop it is tested against (and the C header's).
     """
-    return _rev16(crc_hqx(data.translate(_REV8), _rev16(crc)))
+    return _crc32c(data, crc)
 
 
-def crc16_mcrf4xx_table(data: bytes | bytearray, crc: int = CRC_INIT) -> int:
-    """Reference CRC-16/MCRF4XX: byte-wise loop over the 256-entry :data:`CRC_TABLE`."""
-    table = CRC_TABLE
+def crc32c_table(data: bytes | bytearray, crc: int = 0) -> int:
+    """Reference CRC-32C: byte-wise loop over the 256-entry :data:`CRC32C_TABLE`."""
+    table = CRC32C_TABLE
+    c = crc ^ 0xFFFF_FFFF
     for b in data:
-        crc = (crc >> 8) ^ table[(crc ^ b) & 0xFF]
-    return crc
+        c = (c >> 8) ^ table[(c ^ b) & 0xFF]
+    return c ^ 0xFFFF_FFFF
+
+
+def frame_crc(schema: int, body: bytes | bytearray) -> int:
+    """The CRC of a frame: CRC-32C over the schema byte, then ``body`` (msg_id, seq, payload)."""
+    return _crc32c(body, _crc32c(bytes([schema])))
 
 
 def cobs_max_encoded_size(n: int) -> int:
@@ -367,12 +431,17 @@ def _wire(
     doc: str,
     *,
     enum: type[IntEnum] | type[IntFlag] | None = None,
+    accept: str = "",
     default: Any = MISSING,
 ) -> Any:
-    """A dataclass field with its wire type, unit and meaning as metadata."""
+    """A dataclass field with its wire type, unit, meaning and accepted values as metadata.
+
+    ``accept``: the values a receiver accepts, in words, when not every value of the wire type
+    (enum fields: their members, written out by the documentation; "" otherwise: any value).
+    """
     if wire_type not in _WIRE_TYPES:
         raise ValueError(f"unknown wire type {wire_type!r}")
-    md = {"wire": wire_type, "unit": unit, "doc": doc, "enum": enum}
+    md = {"wire": wire_type, "unit": unit, "doc": doc, "enum": enum, "accept": accept}
     if default is MISSING:
         return field(metadata=md)
     return field(default=default, metadata=md)
@@ -390,18 +459,20 @@ class FieldInfo:
     unit: str  #: unit ("" for counts, ids and enums)
     doc: str  #: meaning
     enum: str | None  #: name of the IntEnum/IntFlag of the values, if any
+    accept: str = ""  #: the values a receiver accepts, in words ("": see ``enum``, or any)
 
 
 def schema_byte(name: str, layout: Iterable[tuple[str, str]]) -> int:
     """Schema byte of a message: its name and ``(field name, wire type)`` layout, folded to 8 bits.
 
-    The text ``"NAME ctype1 name1 ctype2 name2 ... "`` (C type names, single spaces, trailing
-    space) is run through CRC-16/MCRF4XX and folded as ``(crc & 0xFF) ^ (crc >> 8)``. Renaming,
-    retyping, reordering, adding or removing a field changes it (with probability 255/256).
+    The ASCII text ``"NAME ctype1 name1 ctype2 name2 ... "`` (C type names, single spaces,
+    trailing space) is run through CRC-32C and folded to one byte by XOR of its four bytes.
+    Renaming, retyping, reordering, adding or removing a field changes it (with probability
+    255/256).
     """
     text = name + " " + "".join(f"{_WIRE_TYPES[t][1]} {n} " for n, t in layout)
-    crc = crc16_mcrf4xx(text.encode("ascii"))
-    return (crc & 0xFF) ^ (crc >> 8)
+    crc = _crc32c(text.encode("ascii"))
+    return (crc ^ (crc >> 8) ^ (crc >> 16) ^ (crc >> 24)) & 0xFF
 
 
 class Message:
@@ -421,7 +492,7 @@ class Message:
     _BODY: ClassVar[struct.Struct]  # header + payload (no CRC)
     _PAYLOAD: ClassVar[struct.Struct]
     _BODY_SIZE: ClassVar[int]  # header + payload + CRC, bytes
-    _SCHEMA_BYTES: ClassVar[bytes]
+    _CRC_INIT: ClassVar[int]  # CRC-32C of the schema byte: where the frame's CRC starts
     _GET: ClassVar[Callable[[Any], tuple[Any, ...]]]
     _NAMES: ClassVar[tuple[str, ...]]
     _CONVERT: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]]
@@ -470,6 +541,21 @@ def _enum_table(enum: type[IntEnum] | type[IntFlag]) -> tuple[int, ...]:
     return tuple(members.get(v, v) for v in range(256))  # type: ignore[misc]
 
 
+class _FlagTable(dict):  # type: ignore[type-arg]
+    """Decoded value of a wider flag field: ``table[v]`` is ``flag(v)``, remembered (up to a
+    bound: garbage that passed a non-validating decoder must not grow it forever)."""
+
+    def __init__(self, flag: type[IntFlag]) -> None:
+        super().__init__()
+        self.flag = flag
+
+    def __missing__(self, v: int) -> IntFlag:
+        member = self.flag(v)
+        if len(self) < 4096:
+            self[v] = member
+        return member
+
+
 def _register(msg_id: int, name: str, direction: str) -> Callable[[type[Message]], Any]:
     def register(cls: type[Message]) -> type[Message]:
         if msg_id in MESSAGES or not 0 < msg_id < 256:
@@ -487,13 +573,16 @@ def _register(msg_id: int, name: str, direction: str) -> Callable[[type[Message]
             infos.append(
                 FieldInfo(
                     f.name, wt, ctype, offset, size, f.metadata["unit"], f.metadata["doc"],
-                    enum.__name__ if enum else None,
+                    enum.__name__ if enum else None, f.metadata["accept"],
                 )
             )
             if enum is not None:
-                if wt != "u8":
-                    raise TypeError(f"{name}.{f.name}: enum fields must be u8")
-                convert.append((f.name, _enum_table(enum)))
+                if wt == "u8":
+                    convert.append((f.name, _enum_table(enum)))
+                elif issubclass(enum, IntFlag) and wt in ("u16", "u32"):
+                    convert.append((f.name, _FlagTable(enum)))
+                else:
+                    raise TypeError(f"{name}.{f.name}: enum fields are u8 (flags u8-u32)")
             codes += code
             offset += size
         cls.MSG_ID = msg_id
@@ -502,7 +591,7 @@ def _register(msg_id: int, name: str, direction: str) -> Callable[[type[Message]
         cls.FIELDS = tuple(infos)
         cls.PAYLOAD_SIZE = offset
         cls.SCHEMA = schema_byte(name, ((fi.name, fi.wire_type) for fi in infos))
-        cls._SCHEMA_BYTES = bytes([cls.SCHEMA])
+        cls._CRC_INIT = _crc32c(bytes([cls.SCHEMA]))
         cls._BODY = struct.Struct("<BH" + codes)
         cls._PAYLOAD = struct.Struct("<" + codes)
         cls._BODY_SIZE = HEADER_SIZE + offset + CRC_SIZE
@@ -519,24 +608,29 @@ def _register(msg_id: int, name: str, direction: str) -> Callable[[type[Message]
 @_register(0x01, "HEARTBEAT", "both")
 @dataclass(frozen=True)
 class Heartbeat(Message):
-    """Liveness and link health, sent by both computers (e.g. at 2-10 Hz).
+    """Liveness and link health, sent by both computers at 5 Hz (at least every 200 ms).
 
     The ``rx_*`` counters are the sender's receive statistics for frames from the other side,
-    modulo 2**32. PC2 sends ``stepper_position_usteps = 0`` and ``last_scan_frame = -1``.
+    modulo 2**32. PC2 sends ``stepper_position_usteps = 0`` and ``last_scan_frame = -1``. The
+    HEARTBEAT's layout is the same in every protocol version from 2 on, so that a receiver can
+    always read the peer's ``protocol_version``.
     """
 
-    protocol_version: int = _wire("u8", "", "PROTOCOL_VERSION of the sender")
-    sender: Node = _wire("u8", "", "who sends: 1 = PC1, 2 = PC2", enum=Node)
+    protocol_version: int = _wire(
+        "u8", "", "PROTOCOL_VERSION of the sender",
+        accept=f"any; not {PROTOCOL_VERSION}: see [protocol version](#protocol-version)")
+    sender: Node = _wire("u8", "", "who sends", enum=Node)
     state: RigState = _wire("u8", "", "state of the sender", enum=RigState)
     uptime_ms: int = _wire("u32", "ms", "time since the sender started, mod 2**32")
     rx_crc_errors: int = _wire("u32", "", "frames received with a bad CRC, mod 2**32")
     rx_seq_gaps: int = _wire("u32", "", "missing sequence numbers received, mod 2**32")
     rx_frames_ok: int = _wire("u32", "", "valid frames received, mod 2**32")
     stepper_position_usteps: int = _wire(
-        "i32", "usteps", "PC1: stepper position; PC2: 0", default=0
+        "i32", "usteps", "PC1: stepper position; PC2: 0", accept="PC2: 0", default=0
     )
     last_scan_frame: int = _wire(
-        "i32", "", "PC1: frame_index of the last completed step, -1 = none; PC2: -1", default=-1
+        "i32", "", "PC1: frame_index of the last completed step or trigger, -1 = none; PC2: -1",
+        accept="-1 or 0..65535; PC2: -1", default=-1,
     )
 
     @classmethod
@@ -558,6 +652,9 @@ class Heartbeat(Message):
         )
 
 
+_TRACKED_ONLY = "finite if status is 0 or 1; NaN if 2"
+
+
 @_register(0x02, "POSE", "PC2->PC1")
 @dataclass(frozen=True)
 class Pose(Message):
@@ -565,19 +662,39 @@ class Pose(Message):
 
     PC1 gets the capture time in its own clock as (receive time - ``age_us``), so the two clocks
     need not be synchronised. For ``status == LOST`` every float is NaN (see :meth:`lost`).
+    ``z_c_mm``, ``z_b_mm`` (the targets' heights above the floor, world Z) and ``pitch_deg``
+    (the robot's pitch they imply) are NaN with ``height_status`` UNKNOWN until the tracker
+    fills them in.
     """
 
     capture_time_us: int = _wire("u64", "us", "capture time of the image, PC2 monotonic clock")
     age_us: int = _wire("u32", "us", "time from capture to sending")
     frame: int = _wire("u32", "", "tracker frame counter")
-    x_c_mm: float = _wire("f32", "mm", "robot centre (large target) X")
-    y_c_mm: float = _wire("f32", "mm", "robot centre (large target) Y")
-    x_b_mm: float = _wire("f32", "mm", "blade edge (small target) X")
-    y_b_mm: float = _wire("f32", "mm", "blade edge (small target) Y")
-    heading_deg: float = _wire("f32", "deg", "atan2(y_b - y_c, x_b - x_c) (A.17), (-180, 180]")
-    v_b_mm_s: float = _wire("f32", "mm/s", "velocity of x_b, backward difference")
-    x_a_mm: float = _wire("f32", "mm", "x_b + delta_a along the heading")
-    status: PoseStatus = _wire("u8", "", "0 tracked, 1 reacquired, 2 lost", enum=PoseStatus)
+    x_c_mm: float = _wire("f32", "mm", "robot centre (large target) X", accept=_TRACKED_ONLY)
+    y_c_mm: float = _wire("f32", "mm", "robot centre (large target) Y", accept=_TRACKED_ONLY)
+    x_b_mm: float = _wire("f32", "mm", "blade edge (small target) X", accept=_TRACKED_ONLY)
+    y_b_mm: float = _wire("f32", "mm", "blade edge (small target) Y", accept=_TRACKED_ONLY)
+    heading_deg: float = _wire(
+        "f32", "deg", "atan2(y_b - y_c, x_b - x_c) (A.17), from +X towards +Y",
+        accept="-180..180 if status is 0 or 1 (-180 and 180: the same direction); NaN if 2")
+    v_b_mm_s: float = _wire(
+        "f32", "mm/s", "velocity of x_b, backward difference",
+        accept="finite or NaN if status is 0 or 1 (NaN: no previous frame to difference "
+               "with, as on every REACQUIRED frame after a loss and the first); NaN if 2")
+    x_a_mm: float = _wire("f32", "mm", "x_b + delta_a along the heading", accept=_TRACKED_ONLY)
+    status: PoseStatus = _wire("u8", "", "how the pose was found", enum=PoseStatus)
+    z_c_mm: float = _wire(
+        "f32", "mm", "height of the large target above the floor",
+        accept="finite if height_status is 1 or 2; NaN if 0", default=math.nan)
+    z_b_mm: float = _wire(
+        "f32", "mm", "height of the small target above the floor",
+        accept="finite if height_status is 1 or 2; NaN if 0", default=math.nan)
+    pitch_deg: float = _wire(
+        "f32", "deg", "atan2(z_b - z_c, horizontal distance c->b): positive = blade end up",
+        accept="-90..90 if height_status is 1 or 2; NaN if 0", default=math.nan)
+    height_status: HeightStatus = _wire(
+        "u8", "", "where z_c_mm, z_b_mm and pitch_deg come from", enum=HeightStatus,
+        accept="0 UNKNOWN if status is 2", default=HeightStatus.UNKNOWN)
 
     @classmethod
     def lost(cls, capture_time_us: int, age_us: int, frame: int) -> Pose:
@@ -587,15 +704,10 @@ class Pose(Message):
                    PoseStatus.LOST)
 
 
-_PROFILE_BITS = {
-    "h_a_mm": ProfileValid.H_A,
-    "h_b_mm": ProfileValid.H_B,
-    "h_c_mm": ProfileValid.H_C,
-    "h_r_l_mm": ProfileValid.H_R_L,
-    "h_r_r_mm": ProfileValid.H_R_R,
-    "h_r_mm": ProfileValid.H_R,
-    "h_dr_mm": ProfileValid.H_DR,
-}
+#: The PROFILE's heights in field order; the k-th owns ProfileValid bits k, k + 8 and k + 16.
+PROFILE_VARIABLES = ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm")
+_PROFILE_BITS = {name: ProfileValid(1 << k) for k, name in enumerate(PROFILE_VARIABLES)}
+_PROFILE_HEIGHT = "finite if its known bit (ProfileValid) is set, else NaN"
 
 
 @_register(0x03, "PROFILE", "PC2->PC1")
@@ -603,45 +715,75 @@ _PROFILE_BITS = {
 class Profile(Message):
     """Material profile variables at the robot pose (A.31-A.41, Eq. 3.9), heights in mm.
 
-    A variable whose bit is clear in ``valid_mask`` is unknown (its value is NaN); use
-    :meth:`from_heights` to build the mask from the values.
+    A variable whose known bit is clear in ``valid_mask`` is unknown (its value is NaN), and
+    its other two bits may say why; use :meth:`from_heights` to build the mask from the values.
     """
 
     frame: int = _wire("u32", "", "tracker frame counter of the POSE used")
     capture_time_us: int = _wire("u64", "us", "capture time of that frame, PC2 monotonic clock")
-    h_a_mm: float = _wire("f32", "mm", "mean height across the blade width at x_a")
-    h_b_mm: float = _wire("f32", "mm", "mean height under the blade at x_b")
-    h_c_mm: float = _wire("f32", "mm", "mean height across the robot width at x_c")
-    h_r_l_mm: float = _wire("f32", "mm", "mean height of the left ridge strip")
-    h_r_r_mm: float = _wire("f32", "mm", "mean height of the right ridge strip")
-    h_r_mm: float = _wire("f32", "mm", "(h_r_l + h_r_r) / 2")
-    h_dr_mm: float = _wire("f32", "mm", "h_r - h_b")
+    h_a_mm: float = _wire("f32", "mm", "mean height across the blade width at x_a",
+                          accept=_PROFILE_HEIGHT)
+    h_b_mm: float = _wire("f32", "mm", "mean height under the blade at x_b",
+                          accept=_PROFILE_HEIGHT)
+    h_c_mm: float = _wire("f32", "mm", "mean height across the robot width at x_c",
+                          accept=_PROFILE_HEIGHT)
+    h_r_l_mm: float = _wire("f32", "mm", "mean height of the left ridge strip",
+                            accept=_PROFILE_HEIGHT)
+    h_r_r_mm: float = _wire("f32", "mm", "mean height of the right ridge strip",
+                            accept=_PROFILE_HEIGHT)
+    h_r_mm: float = _wire("f32", "mm", "(h_r_l + h_r_r) / 2", accept=_PROFILE_HEIGHT)
+    h_dr_mm: float = _wire("f32", "mm", "h_r - h_b", accept=_PROFILE_HEIGHT)
     valid_mask: ProfileValid = _wire(
-        "u8", "", "one bit per variable, set = known", enum=ProfileValid
-    )
+        "u32", "", "per variable: known, too little known area, or past the removal edge",
+        enum=ProfileValid,
+        accept="ProfileValid bits only; at most one of the three bits of a variable")
 
     @classmethod
     def from_heights(
-        cls, frame: int, capture_time_us: int, **heights_mm: float | None
+        cls, frame: int, capture_time_us: int, *, sparse: Iterable[str] = (),
+        past_edge: Iterable[str] = (), **heights_mm: float | None,
     ) -> Profile:
-        """PROFILE from the known heights (keyword ``h_*_mm``); missing/None/NaN = unknown."""
-        unknown = set(heights_mm) - set(_PROFILE_BITS)
+        """PROFILE from the known heights (keyword ``h_*_mm``); missing/None/NaN = unknown.
+
+        ``sparse``: names of unknown variables whose area has too little known height;
+        ``past_edge``: of unknown variables whose area lies past the removal edge.
+        """
+        sparse, past_edge = set(sparse), set(past_edge)
+        unknown = (set(heights_mm) | sparse | past_edge) - set(_PROFILE_BITS)
         if unknown:
             raise TypeError(f"unknown profile variables: {sorted(unknown)}")
         mask = ProfileValid(0)
         vals = []
         for name, bit in _PROFILE_BITS.items():
             v = heights_mm.get(name)
-            if v is None or math.isnan(v):
-                vals.append(math.nan)
-            else:
-                vals.append(float(v))
+            known = v is not None and not math.isnan(v)
+            if known and (name in sparse or name in past_edge):
+                raise ValueError(f"{name} is known: it cannot be sparse or past the edge too")
+            if name in sparse and name in past_edge:
+                raise ValueError(f"{name}: sparse or past the edge, not both")
+            vals.append(float(v) if known else math.nan)  # type: ignore[arg-type]
+            if known:
                 mask |= bit
+            elif name in sparse:
+                mask |= ProfileValid(bit << PROFILE_SPARSE_SHIFT)
+            elif name in past_edge:
+                mask |= ProfileValid(bit << PROFILE_PAST_EDGE_SHIFT)
         return cls(frame, capture_time_us, *vals, mask)
 
     def is_known(self, name: str) -> bool:
         """Whether variable ``name`` (e.g. ``"h_b_mm"``) is flagged known in ``valid_mask``."""
         return bool(self.valid_mask & _PROFILE_BITS[name])
+
+    def variable_state(self, name: str) -> str:
+        """``"known"``, ``"sparse"`` (too little known area), ``"past_edge"`` or ``"unknown"``."""
+        bit, mask = int(_PROFILE_BITS[name]), int(self.valid_mask)
+        if mask & bit:
+            return "known"
+        if mask & (bit << PROFILE_SPARSE_SHIFT):
+            return "sparse"
+        if mask & (bit << PROFILE_PAST_EDGE_SHIFT):
+            return "past_edge"
+        return "unknown"
 
 
 @_register(0x04, "STEP_REQ", "PC2->PC1")
@@ -657,33 +799,89 @@ class StepReq(Message):
 @_register(0x05, "STEP_DONE", "PC1->PC2")
 @dataclass(frozen=True)
 class StepDone(Message):
-    """PC1's acknowledgement of a STEP_REQ, sent when the stepper has settled (or failed)."""
+    """PC1's answer to a STEP_REQ once the stepper has settled, or a HW_TRIGGER frame's report.
 
-    scan_id: int = _wire("u16", "", "scan_id of the request")
-    frame_index: int = _wire("u16", "", "frame_index of the request")
-    status: StepStatus = _wire(
-        "u8", "", "0 OK, 1 DUPLICATE, 2 OUT_OF_SEQ, 3 FAULT", enum=StepStatus
-    )
+    In a HW_TRIGGER scan PC1 sends one, status OK, for each frame it triggers.
+    """
+
+    scan_id: int = _wire("u16", "", "scan_id of the request (or of the HW_TRIGGER scan)")
+    frame_index: int = _wire("u16", "", "frame_index of the request (or of the frame triggered)")
+    status: StepStatus = _wire("u8", "", "PC1's answer", enum=StepStatus)
     actual_position_usteps: int = _wire("i32", "usteps", "position reached")
+
+
+_START_HW = "START with mode HW_TRIGGER: "
+_ELSE_0 = "; else 0"
 
 
 @_register(0x06, "SCAN_CTRL", "PC2->PC1")
 @dataclass(frozen=True)
 class ScanCtrl(Message):
-    """Start, end or abort a scan; switch the laser."""
+    """Start, end or abort a scan; switch the laser. A START says how the scan is stepped.
+
+    ``mode`` and the schedule (``start_position_usteps`` ... ``exposure_us``) are used by START
+    only and are 0 in every other command and in a STEPPED START. In a HW_TRIGGER scan PC1 takes
+    ``dark_frames`` laser-off frames at the start position, then ``frames`` laser-on frames:
+    the first at the start position, each next one ``coarse_step_usteps`` further for the first
+    ``coarse_frames`` frames, ``fine_step_usteps`` after that.
+    """
 
     scan_id: int = _wire("u16", "", "scan the command applies to")
-    command: ScanCommand = _wire(
-        "u8", "", "1 START, 2 END, 3 ABORT, 4 LASER_ON, 5 LASER_OFF", enum=ScanCommand
-    )
+    command: ScanCommand = _wire("u8", "", "what to do", enum=ScanCommand)
+    mode: ScanMode = _wire("u8", "", "START: how the scan is stepped", enum=ScanMode,
+                           accept="0 STEPPED unless command is 1 START", default=ScanMode.STEPPED)
+    start_position_usteps: int = _wire(
+        "i32", "usteps", "HW_TRIGGER: absolute stepper position of the first frames",
+        accept=_START_HW + "any" + _ELSE_0, default=0)
+    dark_frames: int = _wire(
+        "u8", "", "HW_TRIGGER: laser-off frames first, at the start position",
+        accept=_START_HW + "any" + _ELSE_0, default=0)
+    frames: int = _wire("u16", "", "HW_TRIGGER: laser-on frames",
+                        accept=_START_HW + ">= 1" + _ELSE_0, default=0)
+    coarse_frames: int = _wire(
+        "u16", "", "HW_TRIGGER: laser-on frames followed by a coarse step",
+        accept=_START_HW + "0..frames" + _ELSE_0, default=0)
+    coarse_step_usteps: int = _wire(
+        "u8", "usteps", "HW_TRIGGER: step after each of the first coarse_frames frames",
+        accept=_START_HW + ">= 1" + _ELSE_0, default=0)
+    fine_step_usteps: int = _wire(
+        "u8", "usteps", "HW_TRIGGER: step after each later frame",
+        accept=_START_HW + ">= 1" + _ELSE_0, default=0)
+    frame_period_ms: int = _wire(
+        "u16", "ms", "HW_TRIGGER: shortest time from one trigger to the next",
+        accept=_START_HW + ">= 1" + _ELSE_0, default=0)
+    exposure_us: int = _wire(
+        "u32", "us", "HW_TRIGGER: the camera's exposure; the stepper holds still for it",
+        accept=_START_HW + "1 .. 1000 x frame_period_ms - 1" + _ELSE_0, default=0)
+
+    @classmethod
+    def hw_trigger_start(
+        cls, scan_id: int, *, start_position_usteps: int, frames: int, coarse_frames: int,
+        coarse_step_usteps: int, fine_step_usteps: int, frame_period_ms: int, exposure_us: int,
+        dark_frames: int = 1,
+    ) -> ScanCtrl:
+        """The SCAN_CTRL START of a hardware-triggered scan (see the class docstring)."""
+        return cls(scan_id, ScanCommand.START, ScanMode.HW_TRIGGER, start_position_usteps,
+                   dark_frames, frames, coarse_frames, coarse_step_usteps, fine_step_usteps,
+                   frame_period_ms, exposure_us)
+
+    def frame_positions(self) -> tuple[int, ...]:
+        """HW_TRIGGER: the stepper position of every frame, dark frames first, usteps."""
+        pos = [self.start_position_usteps] * (self.dark_frames + min(self.frames, 1))
+        for k in range(1, self.frames):
+            step = self.coarse_step_usteps if k - 1 < self.coarse_frames else (
+                self.fine_step_usteps)
+            pos.append(pos[-1] + step)
+        return tuple(pos)
 
 
 @_register(0x07, "NACK", "both")
 @dataclass(frozen=True)
 class Nack(Message):
-    """Refusal of a valid, received message (e.g. a STEP_REQ while not scanning)."""
+    """Refusal of a valid, received message (e.g. a STEP_REQ during a HW_TRIGGER scan)."""
 
-    refused_msg_id: int = _wire("u8", "", "msg_id of the refused message")
+    refused_msg_id: int = _wire("u8", "", "msg_id of the refused message",
+                                accept="a message id of this version (0x01..0x07)")
     refused_seq: int = _wire("u16", "", "seq of the refused message")
     reason: NackReason = _wire("u8", "", "why it was refused", enum=NackReason)
 
@@ -692,112 +890,176 @@ class Nack(Message):
 # Field validation
 # --------------------------------------------------------------------------------------------
 #
-# A frame whose CRC matches can still be wrong: a random corruption passes CRC-16 with
-# probability 2**-16 once it is not one of the errors the CRC detects for certain (at most three
-# flipped bits, or one burst of at most 16 bits, in the CRC-protected body). These checks reject
-# values no sender of this protocol version can produce, at the cost of a few comparisons per
-# frame. Every rule follows from the field documentation above: enum fields hold one of their
-# members, flag fields only known bits, a LOST pose is all NaN and a tracked one finite, a
-# PROFILE variable is finite exactly when its valid_mask bit is set. The checks see the raw
-# values in field order (ints and floats as unpacked).
+# A frame whose CRC matches can still be wrong: a corruption that is not one of the errors the
+# CRC detects for certain passes CRC-32C with probability 2**-32, and a peer may have a bug.
+# These checks reject values no sender of this protocol version can produce, at the cost of a
+# few comparisons per frame. Every rule follows from the field documentation above: enum fields
+# hold one of their members, flag fields only known bits, a LOST pose is all NaN and a tracked
+# one finite, a PROFILE variable is finite exactly when its known bit is set, a SCAN_CTRL
+# carries a schedule only in a hardware-triggered START. The checks see the raw values in field
+# order (ints and floats as unpacked); each returns the text of the rule broken, one of
+# FIELD_RULES (the C header's dv_check_* functions apply the same rules).
 
-_isfinite = math.isfinite
-_NODE_VALUES = frozenset(int(m) for m in Node)
-_STATE_VALUES = frozenset(int(m) for m in RigState)
-_STEP_STATUS_VALUES = frozenset(int(m) for m in StepStatus)
-_SCAN_COMMAND_VALUES = frozenset(int(m) for m in ScanCommand)
-_NACK_REASON_VALUES = frozenset(int(m) for m in NackReason)
-_PROFILE_ALL_BITS = int(functools.reduce(operator.or_, ProfileValid))
+
+def _values(enum: type[IntEnum]) -> str:
+    v = sorted(int(m) for m in enum)
+    return ", ".join(map(str, v)) if len(v) < 3 or v != list(range(v[0], v[-1] + 1)) else (
+        f"{v[0]}..{v[-1]}")
 
 
 def _index(cls: type[Message], name: str) -> int:
     return cls._NAMES.index(name)
 
 
+_R_HB = (
+    f"sender is not a Node ({_values(Node)})",
+    f"state is not a RigState ({_values(RigState)})",
+    "last_scan_frame is neither -1 nor a frame index 0..65535",
+    "a PC2 HEARTBEAT (sender 2) with stepper_position_usteps other than 0 or last_scan_frame "
+    "other than -1",
+)
+_R_POSE = (
+    f"status is not a PoseStatus ({_values(PoseStatus)})",
+    "status TRACKED or REACQUIRED with x_c_mm, y_c_mm, x_b_mm, y_b_mm or x_a_mm not finite "
+    "(NaN or infinite)",
+    "status TRACKED or REACQUIRED with heading_deg outside -180..180 (or NaN)",
+    "status TRACKED or REACQUIRED with v_b_mm_s infinite",
+    f"height_status is not a HeightStatus ({_values(HeightStatus)})",
+    "height_status UNKNOWN with z_c_mm, z_b_mm or pitch_deg not NaN",
+    "height_status ASSUMED or MEASURED with z_c_mm or z_b_mm not finite, or pitch_deg outside "
+    "-90..90 (or NaN)",
+    "status LOST with a float that is not NaN, or with height_status other than UNKNOWN",
+)
+_R_PROFILE = (
+    "valid_mask has a bit that is not a ProfileValid bit",
+    "valid_mask sets more than one of a variable's three bits (known, sparse, past the edge)",
+    "a height is infinite",
+    "a height is NaN while its known bit is set, or a number while its known bit is clear",
+)
+_R_STEP_DONE = (f"status is not a StepStatus ({_values(StepStatus)})",)
+_R_SCAN = (
+    f"command is not a ScanCommand ({_values(ScanCommand)})",
+    f"mode is not a ScanMode ({_values(ScanMode)})",
+    "a command other than START, or a STEPPED START, with mode or a schedule field "
+    "(start_position_usteps .. exposure_us) other than 0",
+    "a HW_TRIGGER START with frames 0, coarse_frames > frames, a step of 0, frame_period_ms 0, "
+    "exposure_us 0 or >= 1000 x frame_period_ms, or dark_frames + frames > 65536",
+)
+_R_NACK = (
+    "refused_msg_id is not a message id of this version",
+    f"reason is not a NackReason ({_values(NackReason)})",
+)
+
+#: The field checks by message name: each text names the values rejected. A validating
+#: :class:`Decoder` rejects a frame that breaks one; :func:`field_error` returns the one broken.
+#: STEP_REQ has none: every value is possible (PC1 checks the frame index and the range).
+FIELD_RULES: dict[str, tuple[str, ...]] = {
+    "HEARTBEAT": _R_HB, "POSE": _R_POSE, "PROFILE": _R_PROFILE, "STEP_REQ": (),
+    "STEP_DONE": _R_STEP_DONE, "SCAN_CTRL": _R_SCAN, "NACK": _R_NACK,
+}
+
+_PROFILE_ALL_BITS = int(functools.reduce(operator.or_, ProfileValid))
+_KNOWN_BITS = 0x7F
+
+
 def _make_heartbeat_check() -> Callable[[tuple[Any, ...]], str | None]:
     i_sender, i_state = _index(Heartbeat, "sender"), _index(Heartbeat, "state")
     i_pos = _index(Heartbeat, "stepper_position_usteps")
     i_last = _index(Heartbeat, "last_scan_frame")
+    nodes, states = frozenset(map(int, Node)), frozenset(map(int, RigState))
 
     def check(v: tuple[Any, ...]) -> str | None:
-        if v[i_sender] not in _NODE_VALUES:
-            return "HEARTBEAT.sender is not a Node"
-        if v[i_state] not in _STATE_VALUES:
-            return "HEARTBEAT.state is not a RigState"
+        if v[i_sender] not in nodes:
+            return _R_HB[0]
+        if v[i_state] not in states:
+            return _R_HB[1]
         if not -1 <= v[i_last] <= 0xFFFF:
-            return "HEARTBEAT.last_scan_frame is neither -1 nor a frame index (0..65535)"
+            return _R_HB[2]
         if v[i_sender] == Node.PC2 and (v[i_pos] != 0 or v[i_last] != -1):
-            return "a PC2 HEARTBEAT has stepper_position_usteps 0 and last_scan_frame -1"
+            return _R_HB[3]
         return None
 
     return check
 
 
 def _make_pose_check() -> Callable[[tuple[Any, ...]], str | None]:
+    names = ("x_c_mm", "y_c_mm", "x_b_mm", "y_b_mm", "heading_deg", "v_b_mm_s", "x_a_mm",
+             "status", "z_c_mm", "z_b_mm", "pitch_deg", "height_status")
     i0 = _index(Pose, "x_c_mm")
-    i1 = _index(Pose, "x_a_mm") + 1
-    i_status = _index(Pose, "status")
-    order = ("x_c_mm", "y_c_mm", "x_b_mm", "y_b_mm", "heading_deg", "v_b_mm_s", "x_a_mm")
-    if Pose._NAMES[i0:i1] != order:
-        raise AssertionError("POSE float fields moved: update _make_pose_check")
-    lost, tracked, reacquired = (
-        int(PoseStatus.LOST), int(PoseStatus.TRACKED), int(PoseStatus.REACQUIRED))
+    if Pose._NAMES[i0:] != names:
+        raise AssertionError("POSE fields moved: update _make_pose_check")
+    lost, tracked, reacquired = map(int, (PoseStatus.LOST, PoseStatus.TRACKED,
+                                          PoseStatus.REACQUIRED))
+    unknown = int(HeightStatus.UNKNOWN)
+    heights = frozenset(map(int, HeightStatus))
     inf, ninf = math.inf, -math.inf
 
     def check(v: tuple[Any, ...]) -> str | None:
-        status = v[i_status]
-        floats = v[i0:i1]
+        x_c, y_c, x_b, y_b, heading, v_b, x_a, status, z_c, z_b, pitch, hs = v[i0:]
         if status == tracked or status == reacquired:
-            x_c, y_c, x_b, y_b, heading, _v_b, x_a = floats
-            if inf in floats or ninf in floats:
-                return "a tracked POSE has no infinite value"
-            # NaN != NaN; v_b may be NaN (no previous frame), the rest may not
-            if x_c != x_c or y_c != y_c or x_b != x_b or y_b != y_b or x_a != x_a:
-                return "a tracked POSE has finite positions"
+            # NaN != NaN; x - x is NaN for an infinity too
+            if (x_c - x_c != 0.0 or y_c - y_c != 0.0 or x_b - x_b != 0.0 or y_b - y_b != 0.0
+                    or x_a - x_a != 0.0):
+                return _R_POSE[1]
             if not -180.0 <= heading <= 180.0:
-                return "POSE.heading_deg is outside [-180, 180]"
+                return _R_POSE[2]
+            if v_b == inf or v_b == ninf:
+                return _R_POSE[3]
+            if hs == unknown:
+                if z_c == z_c or z_b == z_b or pitch == pitch:
+                    return _R_POSE[5]
+                return None
+            if hs not in heights:
+                return _R_POSE[4]
+            if z_c - z_c != 0.0 or z_b - z_b != 0.0 or not -90.0 <= pitch <= 90.0:
+                return _R_POSE[6]
             return None
         if status == lost:
-            for x in floats:
+            for x in v[i0:i0 + 7]:
                 if x == x:
-                    return "a LOST POSE has every float NaN"
+                    return _R_POSE[7]
+            if hs != unknown or z_c == z_c or z_b == z_b or pitch == pitch:
+                return _R_POSE[7]
             return None
-        return "POSE.status is not a PoseStatus"
+        return _R_POSE[0]
 
     return check
 
 
 def _make_profile_check() -> Callable[[tuple[Any, ...]], str | None]:
     i_mask = _index(Profile, "valid_mask")
-    idx = [_index(Profile, name) for name in _PROFILE_BITS]
-    bits = [int(bit) for bit in _PROFILE_BITS.values()]
+    idx = [_index(Profile, name) for name in PROFILE_VARIABLES]
     i0, i1 = idx[0], idx[-1] + 1
-    if idx != list(range(i0, i1)) or bits != [1 << k for k in range(len(bits))]:
+    if idx != list(range(i0, i1)) or len(idx) != 7:
         raise AssertionError("PROFILE fields moved: update _make_profile_check")
     inf, ninf = math.inf, -math.inf
+    s1, s2 = PROFILE_SPARSE_SHIFT, PROFILE_PAST_EDGE_SHIFT
 
     def check(v: tuple[Any, ...]) -> str | None:
         mask = v[i_mask]
         if mask & ~_PROFILE_ALL_BITS:
-            return "PROFILE.valid_mask has bits that are not ProfileValid"
+            return _R_PROFILE[0]
+        known, sparse, edge = mask & _KNOWN_BITS, (mask >> s1) & _KNOWN_BITS, mask >> s2
+        if known & sparse or known & edge or sparse & edge:
+            return _R_PROFILE[1]
         h = v[i0:i1]
         if inf in h or ninf in h:
-            return "PROFILE heights are finite or NaN"
+            return _R_PROFILE[2]
         a, b, c, d, e, f, g = h
-        unknown = ((a != a) | (b != b) << 1 | (c != c) << 2 | (d != d) << 3 | (e != e) << 4
-                   | (f != f) << 5 | (g != g) << 6)
-        if unknown != _PROFILE_ALL_BITS & ~mask:
-            return "PROFILE.valid_mask disagrees with which heights are NaN (unknown)"
+        nan = ((a != a) | (b != b) << 1 | (c != c) << 2 | (d != d) << 3 | (e != e) << 4
+               | (f != f) << 5 | (g != g) << 6)
+        if nan != _KNOWN_BITS & ~known:
+            return _R_PROFILE[3]
         return None
 
     return check
 
 
 def _make_enum_check(
-    cls: type[Message], name: str, values: frozenset[int], what: str
+    cls: type[Message], name: str, enum: type[IntEnum], reason: str
 ) -> Callable[[tuple[Any, ...]], str | None]:
     i = _index(cls, name)
-    reason = f"{cls.NAME}.{name} is not a {what}"
+    values = frozenset(map(int, enum))
 
     def check(v: tuple[Any, ...]) -> str | None:
         return None if v[i] in values else reason
@@ -805,15 +1067,43 @@ def _make_enum_check(
     return check
 
 
+def _make_scan_ctrl_check() -> Callable[[tuple[Any, ...]], str | None]:
+    names = ("scan_id", "command", "mode", "start_position_usteps", "dark_frames", "frames",
+             "coarse_frames", "coarse_step_usteps", "fine_step_usteps", "frame_period_ms",
+             "exposure_us")
+    if ScanCtrl._NAMES != names:
+        raise AssertionError("SCAN_CTRL fields moved: update _make_scan_ctrl_check")
+    commands, modes = frozenset(map(int, ScanCommand)), frozenset(map(int, ScanMode))
+    start, hw = int(ScanCommand.START), int(ScanMode.HW_TRIGGER)
+
+    def check(v: tuple[Any, ...]) -> str | None:
+        _, command, mode, pos, dark, frames, coarse, c_step, f_step, period, exposure = v
+        if command not in commands:
+            return _R_SCAN[0]
+        if mode not in modes:
+            return _R_SCAN[1]
+        if command != start or mode != hw:
+            if mode or pos or dark or frames or coarse or c_step or f_step or period or exposure:
+                return _R_SCAN[2]
+            return None
+        if (frames == 0 or coarse > frames or c_step == 0 or f_step == 0 or period == 0
+                or exposure == 0 or exposure >= 1000 * period or dark + frames > 0x10000):
+            return _R_SCAN[3]
+        return None
+
+    return check
+
+
 def _make_nack_check() -> Callable[[tuple[Any, ...]], str | None]:
     i_id, i_reason = _index(Nack, "refused_msg_id"), _index(Nack, "reason")
     known_ids = frozenset(MESSAGES)
+    reasons = frozenset(map(int, NackReason))
 
     def check(v: tuple[Any, ...]) -> str | None:
         if v[i_id] not in known_ids:
-            return "NACK.refused_msg_id is not a message id"
-        if v[i_reason] not in _NACK_REASON_VALUES:
-            return "NACK.reason is not a NackReason"
+            return _R_NACK[0]
+        if v[i_reason] not in reasons:
+            return _R_NACK[1]
         return None
 
     return check
@@ -823,15 +1113,14 @@ Heartbeat._CHECK = staticmethod(_make_heartbeat_check())  # type: ignore[assignm
 Pose._CHECK = staticmethod(_make_pose_check())  # type: ignore[assignment]
 Profile._CHECK = staticmethod(_make_profile_check())  # type: ignore[assignment]
 StepDone._CHECK = staticmethod(  # type: ignore[assignment]
-    _make_enum_check(StepDone, "status", _STEP_STATUS_VALUES, "StepStatus"))
-ScanCtrl._CHECK = staticmethod(  # type: ignore[assignment]
-    _make_enum_check(ScanCtrl, "command", _SCAN_COMMAND_VALUES, "ScanCommand"))
+    _make_enum_check(StepDone, "status", StepStatus, _R_STEP_DONE[0]))
+ScanCtrl._CHECK = staticmethod(_make_scan_ctrl_check())  # type: ignore[assignment]
 Nack._CHECK = staticmethod(_make_nack_check())  # type: ignore[assignment]
 # STEP_REQ: every value is possible (PC1 checks the sequence of frame indices and its range).
 
 
 def field_error(msg: Message) -> str | None:
-    """Why ``msg``'s field values are impossible for this protocol version, or None if valid.
+    """The rule of :data:`FIELD_RULES` that ``msg``'s field values break, or None if valid.
 
     The same rules reject received frames in a validating :class:`Decoder`; a sender should
     check with this before sending (the link does).
@@ -886,8 +1175,8 @@ def encode(msg: Message, seq: int) -> bytes:
         body = cls._BODY.pack(cls.MSG_ID, seq, *cls._GET(msg))
     except (struct.error, OverflowError, TypeError) as e:
         raise _range_error(msg, seq) from e
-    crc = crc16_mcrf4xx(body + cls._SCHEMA_BYTES)
-    return b"\x00" + cobs_encode(body + crc.to_bytes(2, "little")) + b"\x00"
+    crc = _crc32c(body, cls._CRC_INIT)
+    return b"\x00" + cobs_encode(body + crc.to_bytes(4, "little")) + b"\x00"
 
 
 def encode_raw(msg_id: int, seq: int, payload: bytes, *, schema: int | None = None) -> bytes:
@@ -900,8 +1189,8 @@ def encode_raw(msg_id: int, seq: int, payload: bytes, *, schema: int | None = No
         cls = MESSAGES.get(msg_id)
         schema = cls.SCHEMA if cls is not None else 0
     body = struct.pack("<BH", msg_id, seq) + bytes(payload)
-    crc = crc16_mcrf4xx(body + bytes([schema]))
-    return b"\x00" + cobs_encode(body + crc.to_bytes(2, "little")) + b"\x00"
+    crc = frame_crc(schema, body)
+    return b"\x00" + cobs_encode(body + crc.to_bytes(4, "little")) + b"\x00"
 
 
 class Encoder:
@@ -965,7 +1254,7 @@ def decode(frame: bytes | bytearray, *, validate: bool = False) -> Frame:
         cls = MESSAGES[body[0]]
         check = cls._CHECK
         reason = check(cls._PAYLOAD.unpack_from(body, HEADER_SIZE)) if check else None
-        raise FieldError(reason or "impossible field values")
+        raise FieldError(f"{cls.NAME}: {reason or 'impossible field values'}")
     raise LengthError("wrong frame length for the message id")
 
 
@@ -1102,9 +1391,9 @@ class Decoder:
             self._length += 1
             self._discarded += n
             return
-        # CRC over msg_id..payload, schema byte, then the received CRC: residue 0 if it matches.
-        # (crc_hqx on bit-reflected bytes is CRC-16/MCRF4XX with its register bit-reflected.)
-        if crc_hqx((body[:-2] + cls._SCHEMA_BYTES + body[-2:]).translate(_REV8), 0xFFFF):
+        # CRC-32C over the schema byte, msg_id..payload, then the received CRC: the residue
+        # is CRC32C_RESIDUE exactly when the received CRC matches.
+        if _crc32c(body, cls._CRC_INIT) != CRC32C_RESIDUE:
             self._crc += 1
             self._discarded += n
             return

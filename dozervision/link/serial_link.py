@@ -24,8 +24,13 @@
   back-off while the caller carries on; after a reconnect PC1's state is forgotten and relearned
   from its next heartbeat.
 
-The link to PC1 is *up* while PC1's last HEARTBEAT is younger than three PC1 heartbeat periods;
-each transition from up to lost is counted (``link_lost``).
+The link to PC1 is *up* while PC1's last HEARTBEAT (of this protocol version) is younger than
+``pc1_lost_s`` (the rig's ``[serial] pc1_lost_after``, 0.6 s by default: three of PC1's 200 ms
+heartbeat periods); each transition from up to lost is counted (``link_lost``). A PC1 heartbeat
+of another protocol version never brings the link up: it is counted (``version_mismatches``)
+and every other frame from PC1 is ignored until a heartbeat of this version arrives.
+:attr:`Link.ever_up`, :attr:`Link.port_ever_open` and :meth:`LinkStats.trouble` say whether
+the link ever worked, for a one-line report at the end of a run.
 
 Times are ``time.monotonic()`` seconds unless a name says otherwise; POSE capture times are in
 microseconds of the same clock (:func:`monotonic_us`), so the link can fill in the POSE's
@@ -62,6 +67,7 @@ from dozervision.link.frame_log import FrameLog, message_fields
 
 __all__ = [
     "DEFAULT_HEARTBEAT_HZ",
+    "DEFAULT_PC1_LOST_S",
     "FrameLog",
     "Link",
     "LinkCounters",
@@ -76,10 +82,11 @@ __all__ = [
     "tx_time_s",
 ]
 
-#: Default rate of each side's HEARTBEAT, Hz (link lost after 3 missed periods = 0.6 s).
-DEFAULT_HEARTBEAT_HZ = 5.0
-#: Heartbeat periods without PC1's HEARTBEAT after which the link counts as lost.
-LINK_LOST_PERIODS = 3
+#: Default rate of PC2's HEARTBEAT, Hz (the protocol's: one at least every 200 ms).
+DEFAULT_HEARTBEAT_HZ = p.HEARTBEAT_HZ
+#: Default time without a PC1 HEARTBEAT after which the link counts as lost, s (the rig's
+#: ``[serial] pc1_lost_after``).
+DEFAULT_PC1_LOST_S = p.LINK_LOST_S
 _PORT_ERRORS = (serial.SerialException, OSError, termios.error)
 _U32 = 0xFFFF_FFFF
 
@@ -206,6 +213,8 @@ class LinkCounters:
     step_timeouts: int = 0
     late_acks: int = 0
     nacks: int = 0
+    scan_frames: int = 0
+    version_mismatches: int = 0
 
     def snapshot(self) -> dict[str, Any]:
         """The counters by field name; the per-message counts as plain dicts (copies)."""
@@ -220,7 +229,12 @@ class LinkStats:
     port: str
     baud: int
     port_open: bool  #: the port is open now
-    link_up: bool  #: PC1's last heartbeat is younger than 3 of its periods
+    link_up: bool  #: PC1's last heartbeat is younger than pc1_lost_s
+    port_ever_open: bool  #: the port was open at some time since start()
+    ever_up: bool  #: a PC1 heartbeat of this protocol version arrived at some time
+    last_open_error: str | None  #: why the port could not be opened, the last time it failed
+    log_error: str | None  #: why the JSON-lines log stopped (it is then closed), or None
+    pc1_protocol_version: int | None  #: protocol_version of PC1's last heartbeat
     sent: dict[str, int]  #: frames written, by message name
     bytes_sent: int
     poses_published: int  #: publish_pose() calls
@@ -244,6 +258,8 @@ class LinkStats:
     step_timeouts: int  #: request_step() calls that ran out of time
     late_acks: int  #: STEP_DONE nobody was waiting for (e.g. answer to an earlier retry)
     nacks: int  #: NACK frames received
+    scan_frames: int  #: STEP_DONE reports of a HW_TRIGGER scan (see Link.take_scan_frames)
+    version_mismatches: int  #: PC1 heartbeats of another protocol version
     pc1: p.Heartbeat | None  #: PC1's last heartbeat since the last (re)connect
     pc1_heartbeat_age_s: float | None  #: its age, s
     pose_latency_median_s: float | None  #: frame arrival -> last byte written, s
@@ -254,6 +270,25 @@ class LinkStats:
         d = asdict(self)
         d["pc1"] = message_fields(self.pc1) if self.pc1 is not None else None
         return d
+
+    def trouble(self) -> str | None:
+        """One line saying why the link to PC1 never worked or stopped logging, or None."""
+        where = f"serial link {self.port}"
+        if not self.port_ever_open:
+            why = self.last_open_error or "it could not be opened"
+            return f"{where}: the port never opened ({why})"
+        if self.pc1_protocol_version not in (None, p.PROTOCOL_VERSION) and not self.link_up:
+            return (f"{where}: PC1 speaks protocol version {self.pc1_protocol_version}, PC2 "
+                    f"version {p.PROTOCOL_VERSION}: nothing from PC1 was used")
+        if not self.ever_up:
+            d = self.decoder
+            heard = (f"; {d.frame_errors} frames rejected ({d.crc_errors} CRC errors: another "
+                     "baud rate or protocol version?)" if d.frame_errors else "")
+            return (f"{where}: no heartbeat from PC1 ever arrived ({self.rx_bytes} B "
+                    f"received{heard})")
+        if self.log_error:
+            return f"{where}: the frame log stopped: {self.log_error}"
+        return None
 
     def summary(self) -> str:
         """A few human-readable lines."""
@@ -274,7 +309,9 @@ class LinkStats:
             f"{self.link_lost}; write errors {self.write_errors}, timeouts "
             f"{self.write_timeouts}, unsent {self.frames_unsent}",
             f"  steps requested {self.step_requests}, retries {self.step_retries}, timeouts "
-            f"{self.step_timeouts}, late acks {self.late_acks}, nacks {self.nacks}",
+            f"{self.step_timeouts}, late acks {self.late_acks}, nacks {self.nacks}; "
+            f"hardware-triggered frames {self.scan_frames}; PC1 heartbeats of another "
+            f"protocol version {self.version_mismatches}",
         ])
 
 
@@ -347,9 +384,10 @@ class Link:
     """Publisher of PC2's messages to PC1 over one serial port (see the module docstring).
 
     ``port``: device path or pyserial URL; ``baud``: bit/s (8N1). ``heartbeat_hz``: rate of
-    PC2's HEARTBEAT; ``peer_heartbeat_hz``: PC1's (default the same), which sets the link-lost
-    time (3 periods). ``ack_timeout_s``: how long :meth:`request_step` waits for a STEP_DONE
-    before sending the request again. ``write_timeout_s``: longest a single write may block.
+    PC2's HEARTBEAT; ``pc1_lost_s``: time without a PC1 HEARTBEAT after which the link counts
+    as lost, s (the rig's ``[serial] pc1_lost_after``). ``ack_timeout_s``: how long
+    :meth:`request_step` waits for a STEP_DONE before sending the request again.
+    ``write_timeout_s``: longest a single write may block.
     ``log``: path of a JSON-lines log of every frame (:class:`FrameLog`), or None.
     ``pace``: never write faster than the baud rate (see the module docstring).
     ``stamp_age``: set each POSE's ``age_us`` when it is sent, from its ``capture_time_us``
@@ -368,7 +406,7 @@ class Link:
         baud: int = p.BAUD,
         *,
         heartbeat_hz: float = DEFAULT_HEARTBEAT_HZ,
-        peer_heartbeat_hz: float | None = None,
+        pc1_lost_s: float = DEFAULT_PC1_LOST_S,
         ack_timeout_s: float = 1.0,
         write_timeout_s: float = 0.5,
         log: str | os.PathLike[str] | None = None,
@@ -382,14 +420,14 @@ class Link:
         latency_history: int = 200_000,
         on_message: Callable[[p.Message, int], None] | None = None,
     ) -> None:
-        if heartbeat_hz <= 0 or (peer_heartbeat_hz is not None and peer_heartbeat_hz <= 0):
-            raise ValueError("heartbeat rates must be positive")
+        if heartbeat_hz <= 0 or pc1_lost_s <= 0:
+            raise ValueError("heartbeat_hz and pc1_lost_s must be positive")
         if baud <= 0 or ack_timeout_s <= 0 or write_timeout_s <= 0:
             raise ValueError("baud, ack_timeout_s and write_timeout_s must be positive")
         self.port = port
         self.baud = baud
         self.heartbeat_period_s = 1.0 / heartbeat_hz
-        self.peer_heartbeat_period_s = 1.0 / (peer_heartbeat_hz or heartbeat_hz)
+        self.pc1_lost_s = pc1_lost_s
         self.ack_timeout_s = ack_timeout_s
         self.write_timeout_s = write_timeout_s
         self.exclusive = exclusive
@@ -421,6 +459,12 @@ class Link:
         self._pc1: p.Heartbeat | None = None
         self._pc1_t: float | None = None
         self._was_up = False
+        self._ever_up = self._ever_open = False
+        self._open_error: str | None = None
+        self._log_error: str | None = None
+        self._pc1_version: int | None = None
+        self._hw_scans: set[int] = set()  # scan ids of the HW_TRIGGER scans under way
+        self._scan_frames: collections.deque[p.StepDone] = collections.deque(maxlen=65536)
         self._writes: collections.deque[PoseWrite] = collections.deque(maxlen=latency_history)
         self._writer: threading.Thread | None = None
         self._reader: threading.Thread | None = None
@@ -430,6 +474,7 @@ class Link:
     def from_config(cls, cfg: SerialConfig, port: str | None = None, **kwargs: Any) -> Link:
         """Link from the rig's ``[serial]`` section (``port`` overrides its port)."""
         kwargs.setdefault("ack_timeout_s", cfg.ack_timeout_s)
+        kwargs.setdefault("pc1_lost_s", getattr(cfg, "pc1_lost_s", DEFAULT_PC1_LOST_S))
         return cls(port or cfg.port, cfg.baud, **kwargs)
 
     # ---- life cycle ---------------------------------------------------------------------
@@ -445,13 +490,14 @@ class Link:
             self._ser = self._open()
         except LinkError as exc:
             if not self.wait_for_port:
-                if self._log is not None:
-                    self._log.close()
+                self._close_log()
                 raise
             with self._cv:
                 self._counters.open_failures += 1
+                self._open_error = str(exc)
             self._event("open_failed", str(exc))
         else:
+            self._ever_open = True
             self._event("port_open", self.port)
         self._started = True
         self._t0 = self._next_hb = time.monotonic()
@@ -495,8 +541,7 @@ class Link:
                 if self._ser is not None:
                     _close_quietly(self._ser)
                     self._ser = None
-        if self._log is not None:
-            self._log.close()
+        self._close_log()
 
     def __enter__(self) -> Link:
         return self.start()
@@ -566,8 +611,18 @@ class Link:
             return self._enqueue_locked(msg)
 
     def scan_ctrl(self, scan_id: int, command: p.ScanCommand) -> int:
-        """Queue a SCAN_CTRL (start, end, abort, laser on/off). Returns its seq."""
+        """Queue a SCAN_CTRL (start of a STEPPED scan, end, abort, laser on/off). Returns its
+        seq. A hardware-triggered scan starts with :meth:`send` of
+        :meth:`~.protocol.ScanCtrl.hw_trigger_start`."""
         return self.send(p.ScanCtrl(scan_id, p.ScanCommand(command)))
+
+    def take_scan_frames(self) -> list[p.StepDone]:
+        """The STEP_DONE reports of HW_TRIGGER scans received since the last call, in order
+        (one per frame PC1 triggered: its scan id, frame index and stepper position)."""
+        with self._cv:
+            out = list(self._scan_frames)
+            self._scan_frames.clear()
+            return out
 
     def request_step(
         self,
@@ -647,15 +702,24 @@ class Link:
 
     @property
     def link_up(self) -> bool:
-        """PC1's last heartbeat (since the last reconnect) is younger than 3 of its periods."""
+        """PC1's last heartbeat (since the last reconnect) is younger than ``pc1_lost_s``."""
         t = self._pc1_t
-        return t is not None and time.monotonic() - t < (
-            LINK_LOST_PERIODS * self.peer_heartbeat_period_s)
+        return t is not None and time.monotonic() - t < self.pc1_lost_s
+
+    @property
+    def ever_up(self) -> bool:
+        """A PC1 heartbeat of this protocol version arrived at some time since :meth:`start`."""
+        return self._ever_up
 
     @property
     def port_open(self) -> bool:
         """The port is open now (False while it is being reopened)."""
         return self._ser is not None
+
+    @property
+    def port_ever_open(self) -> bool:
+        """The port was open at some time since :meth:`start`."""
+        return self._ever_open
 
     @property
     def pc1(self) -> p.Heartbeat | None:
@@ -685,7 +749,10 @@ class Link:
             age = None if self._pc1_t is None else time.monotonic() - self._pc1_t
             return LinkStats(
                 port=self.port, baud=self.baud, port_open=self._ser is not None,
-                link_up=self.link_up, decoder=self._decoder.stats(), pc1=self._pc1,
+                link_up=self.link_up, port_ever_open=self._ever_open, ever_up=self._ever_up,
+                last_open_error=self._open_error, log_error=self._log_error,
+                pc1_protocol_version=self._pc1_version, decoder=self._decoder.stats(),
+                pc1=self._pc1,
                 pc1_heartbeat_age_s=age,
                 pose_latency_median_s=_percentile(lat, 50) if lat else None,
                 pose_latency_p99_s=_percentile(lat, 99) if lat else None,
@@ -708,6 +775,11 @@ class Link:
             raise ValueError(f"cannot send {msg.NAME}: {reason}")
 
     def _enqueue_locked(self, msg: p.Message) -> int:
+        if isinstance(msg, p.ScanCtrl):  # a HW_TRIGGER scan's STEP_DONEs are its frames
+            if msg.command == p.ScanCommand.START and msg.mode == p.ScanMode.HW_TRIGGER:
+                self._hw_scans.add(msg.scan_id)
+            elif msg.command in (p.ScanCommand.END, p.ScanCommand.ABORT):
+                self._hw_scans.discard(msg.scan_id)
         seq = self._encoder.next_seq(type(msg))
         self._reliable.append(_Out(msg, seq, self._encoder.encode(msg)))
         self._cv.notify()
@@ -718,8 +790,34 @@ class Link:
                          write_timeout_s=self.write_timeout_s, exclusive=self.exclusive)
 
     def _event(self, name: str, detail: str = "") -> None:
-        if self._log is not None:
-            self._log.event(name, detail)
+        log = self._log
+        if log is not None:
+            try:
+                log.event(name, detail)
+            except OSError as exc:
+                self._log_failed(exc)
+
+    def _log_frame(self, direction: str, msg: p.Message, seq: int) -> None:
+        log = self._log
+        if log is not None:
+            try:
+                log.frame(direction, msg, seq)
+            except OSError as exc:
+                self._log_failed(exc)
+
+    def _log_failed(self, exc: OSError) -> None:
+        """The log cannot be written (disk full, file gone): stop logging, never the link."""
+        self._log_error = f"cannot write {self._log_path}: {exc.strerror or exc}"
+        self._close_log()
+
+    def _close_log(self) -> None:
+        log, self._log = self._log, None
+        if log is not None:
+            try:
+                log.close()
+            except OSError as exc:
+                self._log_error = self._log_error or (
+                    f"cannot write {self._log_path}: {exc.strerror or exc}")
 
     def _lose_port(self, ser: serial.SerialBase, why: str) -> None:
         """Mark ``ser`` as gone (called with self._cv held); the reader closes and reopens."""
@@ -733,16 +831,15 @@ class Link:
             self._cv.notify_all()
 
     def _update_link_locked(self, now: float, why: str = "") -> None:
-        up = self._pc1_t is not None and now - self._pc1_t < (
-            LINK_LOST_PERIODS * self.peer_heartbeat_period_s)
+        up = self._pc1_t is not None and now - self._pc1_t < self.pc1_lost_s
         if up != self._was_up:
             self._was_up = up
             if up:
+                self._ever_up = True
                 self._event("link_up", "PC1 heartbeat received")
             else:
                 self._counters.link_lost += 1
-                self._event("link_lost", why or f"no PC1 heartbeat for {LINK_LOST_PERIODS} "
-                                                "periods")
+                self._event("link_lost", why or f"no PC1 heartbeat for {self.pc1_lost_s:g} s")
 
     # ---- internals: writer --------------------------------------------------------------
 
@@ -761,7 +858,7 @@ class Link:
                 self._cv.notify_all()
             if self._log is not None and failure is None:
                 for m, seq, _ in batch.frames:
-                    self._log.frame("tx", m, seq)
+                    self._log_frame("tx", m, seq)
 
     def _has_data_locked(self) -> bool:
         """Something waits for the writer: reliable frames, a POSE, a PROFILE or a carry."""
@@ -793,8 +890,8 @@ class Link:
                 return now
             else:
                 wake = self._next_hb + (defer if hb_due else 0.0)
-            # wake at least once per peer period to notice a lost link
-            wake = min(wake, now + self.peer_heartbeat_period_s)
+            # wake at least three times per link-lost time to notice a lost link
+            wake = min(wake, now + self.pc1_lost_s / 3)
             cv.wait(max(wake - now, 0.0))
 
     def _take_batch_locked(self, now: float) -> _Batch:
@@ -895,7 +992,7 @@ class Link:
             self._cv.notify_all()
         if self._log is not None and failure is None and n == len(data):
             for m, seq, _ in frames:
-                self._log.frame("tx", m, seq)
+                self._log_frame("tx", m, seq)
 
     def _written_locked(self, frames: list[tuple[p.Message, int, bytes]], n_bytes: int,
                         t0: float, t1: float, poses: list[tuple[int, float]],
@@ -946,6 +1043,7 @@ class Link:
                 except LinkError as exc:
                     with self._cv:
                         self._counters.open_failures += 1
+                        self._open_error = str(exc)
                     self._event("open_failed", str(exc))
                     backoff = min(backoff * 2, hi)
                     continue
@@ -955,6 +1053,7 @@ class Link:
                         _close_quietly(new)
                         break
                     self._ser = new
+                    self._ever_open = True
                     self._counters.reconnects += 1
                     self._line_free_at = 0.0
                     self._cv.notify_all()
@@ -983,25 +1082,17 @@ class Link:
     def _handle(self, frames: Iterable[p.Frame]) -> None:
         for fr in frames:
             msg = fr.msg
-            if self._log is not None:
-                self._log.frame("rx", msg, fr.seq)
+            self._log_frame("rx", msg, fr.seq)
             with self._cv:
                 self._counters.received[msg.NAME] += 1
                 if isinstance(msg, p.Heartbeat):
-                    if msg.sender == p.Node.PC1:
-                        self._pc1 = msg
-                        self._pc1_t = time.monotonic()
-                        self._update_link_locked(self._pc1_t)
-                        self._cv.notify_all()
-                    else:
-                        self._counters.rx_unexpected += 1
+                    self._on_heartbeat_locked(msg)
+                    if msg.protocol_version != p.PROTOCOL_VERSION:
+                        continue
+                elif self._pc1_version not in (None, p.PROTOCOL_VERSION):
+                    continue  # PC1 speaks another version: nothing it sends is used
                 elif isinstance(msg, p.StepDone):
-                    w = self._waiters.get((msg.scan_id, msg.frame_index))
-                    if w is not None and w.ack is None:
-                        w.ack = msg
-                        self._cv.notify_all()
-                    else:
-                        self._counters.late_acks += 1
+                    self._on_step_done_locked(msg)
                 elif isinstance(msg, p.Nack):
                     self._counters.nacks += 1
                     for w in self._waiters.values():
@@ -1012,6 +1103,41 @@ class Link:
                     self._counters.rx_unexpected += 1
             if self.on_message is not None:
                 self.on_message(msg, fr.seq)
+
+    def _on_heartbeat_locked(self, msg: p.Heartbeat) -> None:
+        """PC1's heartbeat: the link is up (this version), or PC1 is incompatible."""
+        if msg.sender != p.Node.PC1:
+            self._counters.rx_unexpected += 1
+            return
+        now = time.monotonic()
+        self._pc1_version = msg.protocol_version
+        if msg.protocol_version != p.PROTOCOL_VERSION:
+            self._counters.version_mismatches += 1
+            if self._pc1_t is not None or self._counters.version_mismatches == 1:
+                self._event("version_mismatch", f"PC1 speaks protocol version "
+                            f"{msg.protocol_version}, PC2 {p.PROTOCOL_VERSION}")
+            self._pc1 = None
+            self._pc1_t = None
+            self._update_link_locked(now, "PC1 speaks another protocol version")
+            return
+        self._pc1 = msg
+        self._pc1_t = now
+        self._update_link_locked(now)
+        self._cv.notify_all()
+
+    def _on_step_done_locked(self, msg: p.StepDone) -> None:
+        """A STEP_DONE: the answer a request_step waits for, a HW_TRIGGER scan's frame report,
+        or a late answer (to an earlier attempt)."""
+        w = self._waiters.get((msg.scan_id, msg.frame_index))
+        if w is not None and w.ack is None:
+            w.ack = msg
+            self._cv.notify_all()
+        elif msg.scan_id in self._hw_scans:
+            self._counters.scan_frames += 1
+            self._scan_frames.append(msg)
+            self._cv.notify_all()
+        else:
+            self._counters.late_acks += 1
 
 
 def _cancel_read(ser: serial.SerialBase) -> None:

@@ -2,10 +2,17 @@
  *
  * Usage (hex strings without separators, one item per stdin line):
  *   test_header info              sizes, ids, schema bytes, CRC check value
- *   test_header crc    < hex      CRC-16/MCRF4XX of each line
+ *   test_header crc    < hex      CRC-32C of each line
  *   test_header cobs   < hex      COBS encoding of each line (and checks it decodes back)
- *   test_header decode < hex      decode each wire frame: "ERR <code>" or "<id> <seq> <fields>"
+ *   test_header decode < hex      decode each wire frame (no field checks):
+ *                                 "ERR <code>" or "<id> <seq> <fields>"
  *                                 (floats printed as their 32-bit pattern in hex)
+ *   test_header check  < hex      field checks of each payload line "<id> <payload hex>":
+ *                                 the rule number dv_check_<name> returns (0: valid)
+ *   test_header stream FILE       a receiver fed FILE byte by byte, with the field checks: one
+ *                                 line per frame ("OK <id> <seq> <fields>" or
+ *                                 "ERR <code> <rule>"), then "TOTAL ok cobs length unknown crc
+ *                                 field"
  *   test_header encode_step_done SEQ SCAN_ID FRAME_INDEX STATUS POSITION   wire frame in hex
  */
 #include <stdio.h>
@@ -60,7 +67,8 @@ static void print_fields(uint8_t id, const uint8_t *payload)
         dv_pose_t m;
         memcpy(&m, payload, sizeof m);
         U(m.capture_time_us); U(m.age_us); U(m.frame); F(m.x_c_mm); F(m.y_c_mm); F(m.x_b_mm);
-        F(m.y_b_mm); F(m.heading_deg); F(m.v_b_mm_s); F(m.x_a_mm); U(m.status);
+        F(m.y_b_mm); F(m.heading_deg); F(m.v_b_mm_s); F(m.x_a_mm); U(m.status); F(m.z_c_mm);
+        F(m.z_b_mm); F(m.pitch_deg); U(m.height_status);
         break;
     }
     case DV_MSG_PROFILE: {
@@ -85,7 +93,9 @@ static void print_fields(uint8_t id, const uint8_t *payload)
     case DV_MSG_SCAN_CTRL: {
         dv_scan_ctrl_t m;
         memcpy(&m, payload, sizeof m);
-        U(m.scan_id); U(m.command);
+        U(m.scan_id); U(m.command); U(m.mode); I(m.start_position_usteps); U(m.dark_frames);
+        U(m.frames); U(m.coarse_frames); U(m.coarse_step_usteps); U(m.fine_step_usteps);
+        U(m.frame_period_ms); U(m.exposure_us);
         break;
     }
     case DV_MSG_NACK: {
@@ -103,8 +113,10 @@ static int info(void)
 {
     static const uint8_t check[] = "123456789";
     printf("version %d\n", DV_PROTOCOL_VERSION);
-    printf("crc_check %04x\n", dv_crc16_mcrf4xx(check, 9));
+    printf("crc_check %08lx %d\n", (unsigned long)dv_crc32c(check, 9),
+           dv_crc32c(check, 9) == DV_CRC32C_CHECK);
     printf("max %d %d %d\n", DV_MAX_BODY_SIZE, DV_MAX_ENCODED_SIZE, DV_MAX_WIRE_SIZE);
+    printf("link %d %d\n", DV_HEARTBEAT_PERIOD_MS, DV_LINK_LOST_MS);
 #define MSG(NAME, T)                                                                         \
     printf("%s %u %zu %d %d %d\n", #NAME, (unsigned)DV_MSG_##NAME, sizeof(T),                \
            dv_payload_size(DV_MSG_##NAME), dv_schema_byte(DV_MSG_##NAME), DV_##NAME##_WIRE_SIZE)
@@ -119,14 +131,36 @@ static int info(void)
     return 0;
 }
 
+/* The field-check rule number of one payload: the same dispatch as dv_field_check. */
+static int check_payload(uint8_t id, const uint8_t *payload, size_t n)
+{
+    uint8_t body[DV_MAX_BODY_SIZE] = {0};
+    int rule = -1, rc;
+    if (n + DV_HEADER_SIZE > sizeof body) return -100;
+    body[0] = id;
+    memcpy(body + DV_HEADER_SIZE, payload, n);
+    rc = dv_field_check(body, DV_HEADER_SIZE + n, &rule);
+    if (rc != DV_OK && rc != DV_ERR_FIELD) return rc * 100;
+    return rule;
+}
+
 static int each_line(int mode)
 {
     static char line[LINE_MAX_CHARS];
     static uint8_t in[LINE_MAX_CHARS / 2], enc[LINE_MAX_CHARS], dec[LINE_MAX_CHARS];
     while (fgets(line, sizeof line, stdin)) {
+        if (mode == 'k') {
+            unsigned id;
+            char *sp = strchr(line, ' ');
+            size_t n;
+            if (sp == NULL || sscanf(line, "%u", &id) != 1) return 6;
+            n = parse_hex(sp + 1, in, sizeof in);
+            printf("%d\n", check_payload((uint8_t)id, in, n));
+            continue;
+        }
         size_t n = parse_hex(line, in, sizeof in);
         if (mode == 'c') {
-            printf("%04x\n", dv_crc16_mcrf4xx(in, n));
+            printf("%08lx\n", (unsigned long)dv_crc32c(in, n));
         } else if (mode == 'o') {
             size_t m = dv_cobs_encode(in, n, enc, sizeof enc), k = 0;
             if (m == 0 || memchr(enc, 0, m) != NULL) return 2;
@@ -153,6 +187,59 @@ static int each_line(int mode)
     return 0;
 }
 
+/* A receiver as PC1 would write it: bytes up to the next 0x00, skipping an empty chunk,
+ * dropping a chunk longer than any frame, then COBS, length, CRC and field checks. */
+static long totals[6]; /* ok, cobs, length, unknown id, crc, field */
+
+static void frame_result(const uint8_t *enc, size_t n)
+{
+    uint8_t body[DV_MAX_BODY_SIZE];
+    size_t len = 0;
+    int rule = 0;
+    int rc = dv_cobs_decode(enc, n, body, sizeof body, &len);
+    if (rc == DV_OK) rc = dv_frame_check(body, len);
+    if (rc == DV_OK) rc = dv_field_check(body, len, &rule);
+    if (rc != DV_OK) {
+        totals[-rc]++;
+        printf("ERR %d %d\n", rc, rule);
+        return;
+    }
+    totals[0]++;
+    printf("OK %u %u", (unsigned)body[0], (unsigned)dv_frame_seq(body));
+    print_fields(body[0], body + DV_HEADER_SIZE);
+    printf("\n");
+}
+
+static int stream(const char *path)
+{
+    static uint8_t enc[DV_MAX_ENCODED_SIZE];
+    size_t n_enc = 0;
+    int discarding = 1, c;
+    FILE *f = fopen(path, "rb");
+    if (f == NULL) return 7;
+    while ((c = fgetc(f)) != EOF) {
+        if (c != DV_FRAME_DELIMITER) {
+            if (discarding) continue;
+            if (n_enc < sizeof enc) {
+                enc[n_enc++] = (uint8_t)c;
+            } else { /* longer than any frame: a length error, dropped up to the next 0x00 */
+                totals[-DV_ERR_LENGTH]++;
+                printf("ERR %d 0\n", DV_ERR_LENGTH);
+                discarding = 1;
+                n_enc = 0;
+            }
+            continue;
+        }
+        if (!discarding && n_enc > 0) frame_result(enc, n_enc);
+        n_enc = 0;
+        discarding = 0;
+    }
+    fclose(f);
+    printf("TOTAL %ld %ld %ld %ld %ld %ld\n", totals[0], totals[1], totals[2], totals[3],
+           totals[4], totals[5]);
+    return 0;
+}
+
 static int encode_step_done(char **argv)
 {
     dv_step_done_t m;
@@ -175,6 +262,8 @@ int main(int argc, char **argv)
     if (argc >= 2 && strcmp(argv[1], "crc") == 0) return each_line('c');
     if (argc >= 2 && strcmp(argv[1], "cobs") == 0) return each_line('o');
     if (argc >= 2 && strcmp(argv[1], "decode") == 0) return each_line('d');
+    if (argc >= 2 && strcmp(argv[1], "check") == 0) return each_line('k');
+    if (argc == 3 && strcmp(argv[1], "stream") == 0) return stream(argv[2]);
     if (argc == 7 && strcmp(argv[1], "encode_step_done") == 0) return encode_step_done(argv + 2);
     fprintf(stderr, "usage: see the comment at the top of test_header.c\n");
     return 1;

@@ -26,6 +26,11 @@ Every problem with the file raises :class:`~dozervision.errors.UserError` with a
 that names the file and the key, e.g.
 ``calib/rig.toml: [targets] height: expected a length (nm, um, mm, cm, m), got '190 deg'``.
 
+A few dimensional keys also accept ``"auto"`` (``[laser] axis_x``, ``start_angle``,
+``start_stripe_x``: derived from the others, :data:`LASER_START_RULES`), loaded as None. The
+height-map grid (``[heightmap]`` cell size and extent) must fit in :data:`GRID_MAX_BYTES` of
+memory.
+
 The schema is the single declarative table :data:`SCHEMA` (section -> key -> :class:`Key`) plus
 the cross-field rules :data:`CROSS_CHECKS`; a new key is one row there plus one field in its
 section's dataclass (checked at import). :func:`describe_schema` lists the rows, and
@@ -55,6 +60,9 @@ __all__ = [
     "PLAIN_KINDS",
     "DEFAULT_RIG_PATH",
     "DIMENSIONS",
+    "GRID_BYTES_PER_CELL",
+    "GRID_MAX_BYTES",
+    "LASER_START_RULES",
     "SCHEMA",
     "HeightmapConfig",
     "Key",
@@ -163,9 +171,18 @@ class LaserConfig:
 
     Height in mm, wavelength in mm (see :attr:`wavelength_nm`), start angle in deg, beam width in
     px; step counts in microsteps; ``threshold_fraction`` is a fraction of the beam's peak.
+
+    Where the scanner is (world frame, what a tape measures): the stepper axis at height
+    ``height_above_floor_mm`` and world X ``axis_x_mm``; the plane's angle from vertical at
+    microstep 0 ``start_angle_deg``; where microstep 0's stripe meets the floor,
+    ``start_stripe_x_mm`` (world X). ``None`` is ``"auto"`` in the file: derived from the
+    others (:func:`dozervision.laser.plane.LaserGeometry.from_rig`; :data:`LASER_START_RULES`).
     """
 
     height_above_floor_mm: float
+    axis_x_mm: float | None
+    start_angle_deg: float | None
+    start_stripe_x_mm: float | None
     microsteps_per_rev: int
     frames: int
     coarse_frames: int
@@ -176,7 +193,6 @@ class LaserConfig:
     stripe_orientation: str
     stripe_estimator: str
     wavelength_mm: float
-    start_angle_deg: float
     triangulation: str
 
     @property
@@ -209,19 +225,42 @@ class LaserConfig:
 class HeightmapConfig:
     """The height-map grid. Cell size in mm; ``bridge_gaps``: how many local stripe spacings
     (plus a cell) a gap along the sweep may span to be interpolated and flagged filled (0: off;
-    :func:`dozervision.laser.heightmap.bridge_sweep_gaps`)."""
+    :func:`dozervision.laser.heightmap.bridge_sweep_gaps`). The grid covers world X
+    ``x_min_mm``..``x_max_mm`` and Y ``y_min_mm``..``y_max_mm`` (outer cell edges, mm; the
+    last cell reaches past the upper end when the extent is not a whole number of cells)."""
 
     cell_size_mm: float
     bridge_gaps: float
+    x_min_mm: float
+    x_max_mm: float
+    y_min_mm: float
+    y_max_mm: float
+
+    @property
+    def grid_cells(self) -> tuple[int, int]:
+        """(nx, ny): the grid's cells along X and Y."""
+        return (_cells(self.x_max_mm - self.x_min_mm, self.cell_size_mm),
+                _cells(self.y_max_mm - self.y_min_mm, self.cell_size_mm))
+
+
+def _cells(length_mm: float, cell_mm: float) -> int:
+    """Cells of ``cell_mm`` covering ``length_mm`` (a whole number within 1e-6 of a cell is
+    that number; else rounded up), at least 1. The rule of
+    :meth:`dozervision.laser.heightmap.GridSpec.from_ranges`."""
+    n = length_mm / cell_mm
+    return max(1, round(n) if abs(n - round(n)) < 1e-6 else math.ceil(n))
 
 
 @dataclass(frozen=True)
 class SerialConfig:
-    """The serial line to PC1. Baud rate in bit/s, acknowledgement timeout in s."""
+    """The serial line to PC1. Baud rate in bit/s, acknowledgement timeout in s;
+    ``pc1_lost_s``: PC2 declares PC1 lost after this long without a frame from it, s (PC1 must
+    send heartbeats at least every third of it)."""
 
     port: str
     baud: int
     ack_timeout_s: float
+    pc1_lost_s: float
 
 
 @dataclass(frozen=True)
@@ -402,7 +441,23 @@ SCHEMA: dict[str, Section] = {
     }),
     "laser": Section(LaserConfig, "Line laser on a stepper motor; stripe extraction.", {
         "height_above_floor": Key(
-            "height_above_floor_mm", "length", "Laser height h_L above the floor.", **_POS
+            "height_above_floor_mm", "length",
+            "Height h_L of the stepper axis (the laser's emitting point) above the floor.", **_POS
+        ),
+        "axis_x": Key(
+            "axis_x_mm", "length",
+            "World X of the stepper axis (along the floor board's first row from its first "
+            "inner corner), or 'auto': derived (see the rules below).", choices=("auto",),
+        ),
+        "start_angle": Key(
+            "start_angle_deg", "angle",
+            "Laser-plane angle from vertical at microstep 0 (positive: the stripe towards +X), "
+            "or 'auto': derived.", gt=-90.0, lt=90.0, choices=("auto",),
+        ),
+        "start_stripe_x": Key(
+            "start_stripe_x_mm", "length",
+            "World X where microstep 0's stripe meets the floor, or 'auto': derived.",
+            choices=("auto",),
         ),
         "microsteps_per_rev": Key(
             "microsteps_per_rev", "int", "Stepper microsteps per revolution.", ge=1,
@@ -441,11 +496,6 @@ SCHEMA: dict[str, Section] = {
             choices=ESTIMATOR_NAMES,
         ),
         "wavelength": Key("wavelength_mm", "length", "Laser wavelength.", **_POS),
-        "start_angle": Key(
-            "start_angle_deg", "angle",
-            "Nominal laser-plane angle from vertical at the first frame (a calibration guess).",
-            gt=-90.0, lt=90.0,
-        ),
         "triangulation": Key(
             "triangulation", "str",
             "Height model: 'ray_plane' (exact) or 'reference' (A.24-A.30).",
@@ -459,12 +509,21 @@ SCHEMA: dict[str, Section] = {
             "Interpolate (flagged filled) across gaps along the sweep of up to this many local "
             "stripe spacings plus a cell; 0 keeps only measured cells.", ge=0.0, le=10.0,
         ),
+        "x_min": Key("x_min_mm", "length", "Lower edge of the grid along world X."),
+        "x_max": Key("x_max_mm", "length", "Upper edge of the grid along world X."),
+        "y_min": Key("y_min_mm", "length", "Lower edge of the grid along world Y."),
+        "y_max": Key("y_max_mm", "length", "Upper edge of the grid along world Y."),
     }),
     "serial": Section(SerialConfig, "Serial line to PC1.", {
         "port": Key("port", "str", "Serial device."),
         "baud": Key("baud", "int", "Baud rate.", ge=1, unit="bit/s"),
         "ack_timeout": Key(
             "ack_timeout_s", "time", "Longest wait for PC1's acknowledgement.", **_POS
+        ),
+        "pc1_lost_after": Key(
+            "pc1_lost_s", "time",
+            "PC2 declares PC1 lost after this long without a frame from it; PC1 must send "
+            "heartbeats at least every third of it.", **_POS
         ),
     }),
 }
@@ -487,7 +546,30 @@ CROSS_CHECKS: tuple[CrossCheck, ...] = (
     CrossCheck("targets", "centre_to_blade_tolerance", "<", "targets", "centre_to_blade"),
     CrossCheck("targets", "height", "<", "tracking_camera", "height_above_floor"),
     CrossCheck("laser", "coarse_frames", "<=", "laser", "frames"),
+    CrossCheck("heightmap", "x_min", "<", "heightmap", "x_max"),
+    CrossCheck("heightmap", "y_min", "<", "heightmap", "y_max"),
 )
+
+#: The rules of ``[laser] axis_x``, ``start_angle`` and ``start_stripe_x`` (h_L is
+#: ``height_above_floor``; stripe X = axis X + h_L tan(angle)): (which are given, not 'auto';
+#: what follows). :func:`dozervision.laser.plane.LaserGeometry.from_rig` applies them.
+LASER_START_RULES: tuple[tuple[str, str], ...] = (
+    ("axis_x, start_angle", "start_stripe_x = axis_x + h_L tan(start_angle)"),
+    ("axis_x, start_stripe_x", "start_angle = atan((start_stripe_x - axis_x) / h_L)"),
+    ("start_angle, start_stripe_x", "axis_x = start_stripe_x - h_L tan(start_angle)"),
+    ("start_stripe_x or axis_x alone",
+     "start_angle such that the frame schedule's sweep covers [task_space] scanned_length on "
+     "the floor (the reference rig's derivation: 46.37 deg); the other from it"),
+    ("all three, or start_angle alone, or none", "an error: the geometry needs two of them, "
+     "or axis_x or start_stripe_x"),
+)
+
+#: The most memory a height-map grid may cost, bytes (about :data:`GRID_BYTES_PER_CELL` per
+#: cell while ``reprocess`` grids, bridges and draws it; measured: 125-135)
+GRID_MAX_BYTES = 2 * 1024**3
+#: Memory per grid cell while ``reprocess`` works on a map, bytes (per-cell sums, counts and
+#: frame indices of the merged grid and of a chunk's, the map, the bridges' index arrays)
+GRID_BYTES_PER_CELL = 150
 
 
 def _check_schema() -> None:
@@ -581,7 +663,49 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
         )
     for check in CROSS_CHECKS:
         _cross_check(check, values, source)
+    _check_laser_start(sections["laser"], source)
+    _check_grid_memory(sections["heightmap"], source)
     return RigConfig(**sections, source=source)
+
+
+def _check_laser_start(laser: LaserConfig, source: str) -> None:
+    """The rules of :data:`LASER_START_RULES`: two of axis_x, start_angle, start_stripe_x, or
+    axis_x or start_stripe_x alone."""
+    given = [name for name, v in (("axis_x", laser.axis_x_mm),
+                                  ("start_angle", laser.start_angle_deg),
+                                  ("start_stripe_x", laser.start_stripe_x_mm)) if v is not None]
+    if len(given) == 3:
+        raise UserError(f"{source}: [laser] axis_x, start_angle, start_stripe_x: all three "
+                        "given, which over-determines the laser (stripe X = axis X + h_L "
+                        "tan(angle)); set one of them to 'auto'")
+    if given in ([], ["start_angle"]):
+        raise UserError(f"{source}: [laser] axis_x, start_stripe_x: both 'auto'; give the "
+                        "axis's X or where microstep 0's stripe meets the floor (a tape "
+                        "measure's X from the floor board's first inner corner)")
+
+
+def _check_grid_memory(hm: HeightmapConfig, source: str) -> None:
+    """A grid must fit in :data:`GRID_MAX_BYTES` at :data:`GRID_BYTES_PER_CELL`."""
+    nx, ny = hm.grid_cells
+    need = nx * ny * GRID_BYTES_PER_CELL
+    if need <= GRID_MAX_BYTES:
+        return
+    area = (hm.x_max_mm - hm.x_min_mm) * (hm.y_max_mm - hm.y_min_mm)
+    smallest = math.sqrt(area * GRID_BYTES_PER_CELL / GRID_MAX_BYTES)
+    raise UserError(
+        f"{source}: [heightmap] cell_size: {hm.cell_size_mm:g} mm makes a grid of {nx} x "
+        f"{ny} cells over X {hm.x_min_mm:g}..{hm.x_max_mm:g}, Y {hm.y_min_mm:g}..{hm.y_max_mm:g}"
+        f" mm, about {_bytes(need)} of memory; at most {_bytes(GRID_MAX_BYTES)} (a cell of at "
+        f"least {math.ceil(smallest * 100) / 100:g} mm here)")
+
+
+def _bytes(n: float) -> str:
+    """``n`` bytes in words: '2 GiB', '56 TiB'."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
 
 
 def _parse_toml(text: str, source: str) -> dict[str, Any]:
@@ -631,7 +755,8 @@ def _expected(key: Key) -> str:
     """What a key needs, in words: 'a length (nm, um, mm, cm, m)', 'an integer', ..."""
     if key.kind in DIMENSIONS:
         dim = DIMENSIONS[key.kind]
-        return f"{dim.noun} ({_units_of(dim)}), e.g. '1 {dim.canonical}'"
+        words = "".join(f"'{c}' or " for c in key.choices)
+        return f"{words}{dim.noun} ({_units_of(dim)}), e.g. '1 {dim.canonical}'"
     if key.kind == "int":
         base = "an integer"
         if key.ge is not None and key.le is not None:
@@ -658,7 +783,10 @@ def _dimension_of_unit(unit: str) -> Dimension | None:
 def _convert(value: Any, key: Key, where: str) -> Any:
     """Check one raw TOML value against its key; return it in canonical units."""
     if key.kind in DIMENSIONS:
-        result: Any = _convert_quantity(value, DIMENSIONS[key.kind], where)
+        if isinstance(value, str) and value in key.choices:
+            return None  # 'auto': derived from other keys
+        result: Any = _convert_quantity(value, DIMENSIONS[key.kind], where,
+                                        " or ".join(f"'{c}'" for c in key.choices))
         _check_range(result, key, where, value)
         return result
     if key.kind == "int":
@@ -693,9 +821,12 @@ def _convert(value: Any, key: Key, where: str) -> Any:
     return value
 
 
-def _convert_quantity(value: Any, dim: Dimension, where: str) -> float:
-    """Parse a quantity string of dimension ``dim``; return it in the canonical unit."""
+def _convert_quantity(value: Any, dim: Dimension, where: str, alternatives: str = "") -> float:
+    """Parse a quantity string of dimension ``dim``; return it in the canonical unit.
+    ``alternatives``: the words also accepted (``'auto'``), for the messages."""
     expected = f"expected {dim.noun} ({_units_of(dim)})"
+    if alternatives:
+        expected = f"expected {alternatives} or {dim.noun} ({_units_of(dim)})"
     what = f"units of {dim.noun}: {_units_of(dim)}"
     if isinstance(value, int | float) and not isinstance(value, bool):
         raise UserError(f"{where}: needs a unit, e.g. '{value} {dim.canonical}' ({what})")
@@ -809,6 +940,8 @@ def _allowed_text(key: Key) -> str:
     choices = ", ".join(f"`{c}`" for c in key.choices)
     if rule and choices:
         return f"{rule}, or {choices}"
+    if key.kind in DIMENSIONS and choices:
+        return f"any {key.kind}, or {choices}"
     if key.kind == "str" and not choices:
         return "non-empty"
     return rule or choices

@@ -1,4 +1,12 @@
-"""Reading image sets given as paths or globs, with one-line errors for every bad input."""
+"""Image files: reading sets given as paths or globs, decoding with the decoder's complaints
+heard, writing pictures safely; one-line errors for every bad input.
+
+A decoder that meets damaged data (a truncated JPEG: "Premature end of JPEG file"; a PNG with
+a bad checksum) often still returns an image, grey where the data ended, and prints its
+complaint on stderr. :func:`decode_image` captures that complaint
+(:mod:`dozervision.native`), so that such an image is never used as if it were whole and the
+message names the file.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +19,11 @@ import cv2
 import numpy as np
 
 from dozervision.errors import UserError
+from dozervision.native import captured, damage_report
+from dozervision.outputs import write_bytes
+
+#: the suffixes OpenCV can encode a picture to (and the project writes)
+PICTURE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 
 
 def expand_images(patterns: Iterable[str]) -> list[Path]:
@@ -36,12 +49,54 @@ def expand_images(patterns: Iterable[str]) -> list[Path]:
     return out
 
 
+def decode_image(path: Path | str, flags: int = cv2.IMREAD_GRAYSCALE
+                 ) -> tuple[np.ndarray | None, str | None]:
+    """Decode an image file with ``cv2.imread(path, flags)``, hearing the decoder out.
+
+    Returns the image (None if it could not be decoded) and what the decoder reported about
+    damaged data (None if nothing; libpng's warnings on ancillary chunks do not count). Never
+    prints: the native library's lines are captured.
+    """
+    with captured() as noise:
+        img = cv2.imread(str(path), flags)
+    return img, damage_report(noise)
+
+
 def read_grey(path: Path) -> np.ndarray:
-    """Read an image as 8-bit grey; an unreadable file is a one-line error naming it."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    """Read an image as 8-bit grey; an unreadable or damaged file is a one-line error naming it
+    (a damaged file is not used even when the decoder returned part of it)."""
+    img, damage = decode_image(path)
     if img is None:
-        raise UserError(f"{path}: cannot read image (corrupt or not an image)")
+        why = f": {damage}" if damage else ""
+        raise UserError(f"{path}: cannot read image (corrupt or not an image{why})")
+    if damage is not None:
+        raise UserError(f"{path}: damaged image, the decoder reported '{damage}';"
+                        " replace or remove it")
     return img
+
+
+def encode_picture(image: np.ndarray, suffix: str = ".png", what: str = "picture") -> bytes:
+    """``image`` encoded in the format of ``suffix`` (``.png``, ``.jpg``, ...), in memory.
+
+    Encoding needs no disk, so it cannot fail for a full one; a failure is a one-line error.
+    """
+    with captured() as noise:
+        ok, buf = cv2.imencode(suffix, image)
+    if not ok:
+        why = f" ({noise[0]})" if noise else ""
+        raise UserError(f"cannot encode the {what} as {suffix}{why}")
+    return buf.tobytes()
+
+
+def write_picture(path: Path | str, image: np.ndarray) -> Path:
+    """Write ``image`` to ``path`` in the format of its suffix, safely (encoded in memory, then
+    :func:`dozervision.outputs.write_bytes`: a temporary file, fsync, rename). Returns the
+    path; a failure is one line naming it."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in PICTURE_SUFFIXES:
+        raise UserError(f"{path}: a picture is written as {', '.join(PICTURE_SUFFIXES)}")
+    return write_bytes(path, encode_picture(image, suffix, what=str(path)))
 
 
 def check_same_size(paths: list[Path], sizes: list[tuple[int, int]]) -> None:

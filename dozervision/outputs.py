@@ -23,14 +23,13 @@ single image.
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import secrets
 import stat
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
-from dozervision.errors import UserError
+from dozervision.errors import UserError, os_reason
 
 __all__ = [
     "OutputSet",
@@ -44,16 +43,6 @@ __all__ = [
 ]
 
 TMP_SUFFIX = ".tmp"
-
-
-def _reason(exc: OSError) -> str:
-    if exc.errno == errno.ENOSPC:
-        return "no space left on the device"
-    if exc.errno == errno.EROFS:
-        return "read-only file system"
-    if exc.errno == errno.EDQUOT:
-        return "disk quota exceeded"
-    return exc.strerror or str(exc)
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -94,7 +83,7 @@ def _check_target(path: Path) -> None:
     except FileNotFoundError:
         st = None
     except OSError as exc:
-        raise UserError(f"{path}: cannot write ({_reason(exc)})") from None
+        raise UserError(f"{path}: cannot write ({os_reason(exc)})") from None
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
             raise UserError(f"{path}: is a directory; give a file name")
@@ -159,7 +148,7 @@ def write_with(path: str | os.PathLike[str], writer: Callable[[Path], object], *
             check(tmp)
         _commit(tmp, path)
     except OSError as exc:
-        raise UserError(f"{path}: cannot write ({_reason(exc)})") from None
+        raise UserError(f"{path}: cannot write ({os_reason(exc)})") from None
     finally:
         tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
@@ -233,7 +222,7 @@ class OutputSet:
             finally:
                 os.close(fd)
         except OSError as exc:
-            raise UserError(f"{final}: cannot write ({_reason(exc)})") from None
+            raise UserError(f"{final}: cannot write ({os_reason(exc)})") from None
 
     def write_bytes(self, name: str, data: bytes) -> None:
         def write(tmp: Path) -> None:
@@ -256,7 +245,7 @@ class OutputSet:
                 os.replace(tmp, self.path(name))
                 done.append(self.path(name))
         except OSError as exc:
-            raise UserError(f"{self.path(name)}: cannot write ({_reason(exc)})") from None
+            raise UserError(f"{self.path(name)}: cannot write ({os_reason(exc)})") from None
         self._staged.clear()
         _fsync_dir(self.directory)
         return done

@@ -70,6 +70,7 @@ def _microsteps(scan) -> list[int]:
 
 def test_exact_model_from_the_floor_recovers_the_true_planes(floor_scan, tmp_path):
     out = tmp_path / "calib" / "laser.yaml"
+    out.parent.mkdir()
     proc = run_cli("calibrate-laser", str(floor_scan), "--camera",
                    str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -204,11 +205,13 @@ def test_calibrate_from_scans_in_process(beams_scan, tmp_path):
     after the residual lines, and the file is not written."""
     cam = beams_scan / "truth" / "scan_camera.yaml"
     out = tmp_path / "sub" / "laser.yaml"
+    out.parent.mkdir()
     req = LaserCalibrationRequest(scans=(beams_scan,), known_heights_mm=(6.35, 12.7, 19.05, 25.4),
                                   camera=cam, output=out)
     lines = list(calibrate_from_scans(req))
     assert lines[0] == f"camera {cam}" and lines[-1] == f"wrote {out}"
-    assert lines[1].startswith("exact model from 0 floor scan(s) and 1 known-height scan(s)")
+    assert lines[1].startswith("start (the rig ") and "axis X -1133.0 mm" in lines[1]
+    assert lines[2].startswith("exact model from 0 floor scan(s) and 1 known-height scan(s)")
     assert sum(ln.startswith("fitted ") for ln in lines) == 5
     doc = json.loads(out.read_text())
     assert doc["format"] == "dozervision-laser-exact" and doc["fit"]["fit_known"] is True
@@ -237,3 +240,115 @@ def test_request_checks_and_residual_checks(beams_scan):
     assert mae_problems(good, "6.35 mm", 0.1) == ["6.35 mm: mean abs residual 0.133 mm > 0.1 mm"]
     assert mae_problems(LevelStats.of(30.0, np.array([])), "30 mm", 0.5) == [
         "no points found at 30 mm"]
+
+
+def _rig_file(tmp_path, **laser: str):
+    """The packaged rig with some [laser] keys set (TOML strings), as a file."""
+    from dozervision.config import DEFAULT_RIG_PATH
+
+    head, rest = DEFAULT_RIG_PATH.read_text().split("[laser]\n")
+    section, tail = rest.split("\n[heightmap]")
+    for key, value in laser.items():
+        section, n = re.subn(rf'(?m)^{key} = "[^"]*"', f'{key} = "{value}"', section)
+        assert n == 1, key
+    path = tmp_path / "other_rig.toml"
+    path.write_text(f"{head}[laser]\n{section}\n[heightmap]{tail}")
+    return path
+
+
+def test_the_fit_starts_from_what_the_rig_file_says(floor_scan, tmp_path):
+    """A rig measured with a tape (axis X and height, the angle at microstep 0): the fit
+    starts there, says so, records it, and reaches the true planes."""
+    from dozervision.config import load_rig
+
+    rig = _rig_file(tmp_path, axis_x="-1147 mm", height_above_floor="1083.5 mm",
+                    start_angle="46.7 deg", start_stripe_x="auto")
+    out = tmp_path / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(floor_scan), "--rig", str(rig), "--camera",
+                   str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert (f"start (the rig {rig}): axis X -1147.0 mm, 1083.5 mm above the floor; 46.700 deg"
+            in proc.stdout), proc.stdout
+    doc = json.loads(out.read_text())
+    assert doc["fit"]["start"] == LaserGeometry.from_rig(load_rig(rig)).to_json()
+    ang, dx = _plane_errors(load_laser_geometry(out), _truth(floor_scan), _microsteps(floor_scan))
+    assert ang < 0.01 and dx < 0.05, (ang, dx)
+
+
+def test_outputs_are_checked_before_any_scan_is_read(floor_scan, tmp_path, char_device):
+    """A directory, a device, a missing directory, an input: refused in one line at once."""
+    cam = str(floor_scan / "truth" / "scan_camera.yaml")
+    cases = [(tmp_path, "is a directory"),
+             (char_device, "not a regular file"),
+             (tmp_path / "no" / "laser.yaml", "does not exist"),
+             (floor_scan / "frame_0003.png", "is also an input")]
+    for out, needle in cases:
+        proc = run_cli("calibrate-laser", str(floor_scan), "--camera", cam, "-o", str(out))
+        assert_one_line_error(proc, str(out), needle)
+        assert proc.stdout == ""  # nothing read, nothing fitted
+    assert char_device.is_char_device()
+
+
+def test_a_read_only_directory_is_refused_before_the_fit(floor_scan, readonly_dir):
+    mnt, make_readonly = readonly_dir
+    (mnt / "laser.yaml").write_text("the old calibration\n")
+    make_readonly()
+    proc = run_cli("calibrate-laser", str(floor_scan), "--camera",
+                   str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(mnt / "laser.yaml"))
+    assert_one_line_error(proc, str(mnt / "laser.yaml"), "not writable")
+    assert proc.stdout == "" and (mnt / "laser.yaml").read_text() == "the old calibration\n"
+
+
+def test_a_full_disk_keeps_the_old_file(floor_scan, small_fs):
+    from conftest import fill_fs
+
+    out = small_fs / "laser.yaml"
+    out.write_text("the old calibration\n")
+    fill_fs(small_fs)
+    proc = run_cli("calibrate-laser", str(floor_scan), "--camera",
+                   str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out))
+    assert_one_line_error(proc, str(out), "no space left")
+    assert "floor scan residuals" in proc.stdout  # the fit ran; only its file could not be kept
+    assert out.read_text() == "the old calibration\n"
+    assert sorted(p.name for p in small_fs.iterdir()) == [".filler", "laser.yaml"]
+
+
+def test_scans_without_a_laser_off_image(floor_scan, tmp_path):
+    """The message names the option that works, and calibrate-laser accepts it."""
+    scan = tmp_path / "scan"
+    scan.mkdir()
+    for p in floor_scan.iterdir():
+        if p.name != "laser_off.png":
+            (scan / p.name).symlink_to(p)
+    cam = str(floor_scan / "truth" / "scan_camera.yaml")
+    out = tmp_path / "laser.yaml"
+    proc = run_cli("calibrate-laser", str(scan), "--camera", cam, "-o", str(out))
+    assert_one_line_error(proc, "laser_off.png", "--no-laser-off")
+    proc = run_cli("calibrate-laser", str(scan), "--camera", cam, "-o", str(out),
+                   "--no-laser-off")
+    assert proc.returncode == 0, proc.stderr
+    assert "background: estimated from each frame" in proc.stdout
+    ang, dx = _plane_errors(load_laser_geometry(out), _truth(floor_scan), _microsteps(floor_scan))
+    assert ang < 0.02 and dx < 0.1, (ang, dx)
+
+
+def test_ctrl_c_exits_130_and_keeps_the_old_file(floor_scan, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "laser.yaml"
+    out.write_text("the old calibration\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dozervision", "calibrate-laser", str(floor_scan), "--camera",
+         str(floor_scan / "truth" / "scan_camera.yaml"), "-o", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert proc.stdout.readline().startswith("camera ")  # the scans are read; the fit begins
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert out.read_text() == "the old calibration\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["laser.yaml"]

@@ -176,7 +176,7 @@ def test_detect_views_reads_in_order_and_checks_sizes(tmp_path, calib_set, calib
 
 
 def test_calibrate_images_writes_the_camera_files_and_summary(tmp_path, calib_set, calib_truth):
-    out, ros = tmp_path / "cam" / "c.yaml", tmp_path / "ros.yaml"
+    out, ros = tmp_path / "c.yaml", tmp_path / "ros.yaml"
     res = calibrate_images([str(calib_set / "view_0*.png")], (9, 6), 30.0, out, ros=ros)
     true = camera_from_json(calib_truth["camera"])
     assert abs(res.camera.fx / true.fx - 1) < 0.002 and len(res.used) == 10

@@ -14,6 +14,7 @@ from dozervision.camera.files import camera_from_json, load_camera
 
 def test_calibrate_then_floor_end_to_end(tmp_path, calib_set, calib_truth, floor_dir):
     out = tmp_path / "calib" / "tracking_camera.yaml"
+    out.parent.mkdir()  # an output's directory must exist (docs/errors.md)
     ros = tmp_path / "camera_info.yaml"
     proc = run_cli("calibrate", "--pattern", "9x6", "--square", "30", "-o", str(out),
                    "--ros", str(ros), "--json", "--report", str(tmp_path / "report"),

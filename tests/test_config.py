@@ -123,21 +123,81 @@ def test_default_values_are_the_reference_rig() -> None:
     assert ls.wavelength_mm == pytest.approx(635e-6)
     assert ls.wavelength_nm == pytest.approx(635.0)
     assert ls.triangulation == "ray_plane"
-    assert -90.0 < ls.start_angle_deg < 90.0
+    assert (ls.axis_x_mm, ls.start_angle_deg, ls.start_stripe_x_mm) == (None, None, 0.0)
 
-    assert rig.heightmap.cell_size_mm == 2.0
+    hm = rig.heightmap
+    assert hm.cell_size_mm == 2.0
+    assert (hm.x_min_mm, hm.x_max_mm, hm.y_min_mm, hm.y_max_mm) == (0.0, 1200.0, -500.0, 0.0)
+    assert hm.grid_cells == (600, 250)
     assert (rig.serial.port, rig.serial.baud) == ("/dev/ttyUSB0", 115200)
     assert rig.serial.ack_timeout_s == 1.0
+    assert rig.serial.pc1_lost_s == 0.6
     assert Path(rig.source) == DEFAULT_RIG_PATH
 
 
-def test_default_start_angle_is_consistent_with_the_scan_geometry() -> None:
-    """The nominal start angle puts the 335-microstep sweep across ~1200 mm of floor."""
-    ls = default_rig().laser
-    start = math.radians(ls.start_angle_deg)
-    end = math.radians(ls.start_angle_deg + ls.frame_microsteps()[-1] * ls.microstep_deg)
+def test_default_laser_geometry_sweeps_the_scanned_length() -> None:
+    """The reference rig's file gives microstep 0's stripe at X = 0 and nothing else: the angle
+    is the one whose 334-microstep sweep covers scanned_length (1200 mm) of floor."""
+    from dozervision.laser.plane import LaserGeometry
+
+    rig = default_rig()
+    ls = rig.laser
+    geom = LaserGeometry.from_rig(rig)
+    start = math.radians(geom.angle0_deg)
+    end = math.radians(geom.angle0_deg + ls.frame_microsteps()[-1] * ls.microstep_deg)
     covered = ls.height_above_floor_mm * (math.tan(end) - math.tan(start))
-    assert covered == pytest.approx(default_rig().task_space.scanned_length_mm, rel=0.05)
+    assert covered == pytest.approx(rig.task_space.scanned_length_mm, abs=1e-6)
+    assert float(geom.floor_x(0.0, -250.0)) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("keys", "needle"),
+    [
+        ({"axis_x": '"-1100 mm"', "start_angle": '"46 deg"'}, "all three given"),
+        ({"start_stripe_x": '"auto"'}, "both 'auto'"),
+        ({"start_stripe_x": '"auto"', "start_angle": '"46 deg"'}, "both 'auto'"),
+        ({"axis_x": '"far"'}, "expected 'auto' or a length"),
+        ({"start_angle": '"46 mm"'}, "expected 'auto' or an angle"),
+    ],
+)
+def test_laser_position_rules(tmp_path: Path, keys: dict, needle: str) -> None:
+    text = DEFAULT_TEXT
+    for key, value in keys.items():
+        text = re.sub(rf'(?m)^{key} = "[^"]*"', f"{key} = {value}", text)
+    message = error_of(tmp_path, text)
+    assert "[laser]" in message and needle in message, message
+
+
+def test_auto_and_a_length_are_accepted_for_the_laser_position(tmp_path: Path) -> None:
+    text = re.sub(r'(?m)^axis_x = "auto"', 'axis_x = "-1.1 m"', DEFAULT_TEXT)
+    text = re.sub(r'(?m)^start_stripe_x = "0 mm"', 'start_stripe_x = "auto"', text)
+    ls = load_text(tmp_path, text).laser
+    assert (ls.axis_x_mm, ls.start_angle_deg, ls.start_stripe_x_mm) == (-1100.0, None, None)
+
+
+@pytest.mark.parametrize("cell", ['"0.001 mm"', '"50 um"', '"1 nm"'])
+def test_a_grid_too_big_for_memory_is_one_line(tmp_path: Path, cell: str) -> None:
+    message = error_of(tmp_path, edited("heightmap", "cell_size", cell))
+    assert "[heightmap] cell_size:" in message and "of memory; at most 2 GiB" in message
+    assert "a cell of at least 0.21 mm here" in message, message
+
+
+def test_the_grid_bound_scales_with_the_extent(tmp_path: Path) -> None:
+    """0.25 mm cells fit over the reference task space; over four times the area they do not."""
+    rig = load_text(tmp_path, edited("heightmap", "cell_size", '"0.25 mm"'))
+    nx, ny = rig.heightmap.grid_cells
+    assert (nx, ny) == (4800, 2000)
+    assert nx * ny * config.GRID_BYTES_PER_CELL <= config.GRID_MAX_BYTES
+    text = edited("heightmap", "cell_size", '"0.25 mm"').replace('x_max = "1200 mm"',
+                                                                 'x_max = "4800 mm"')
+    assert "19200 x 2000 cells" in error_of(tmp_path, text)
+
+
+def test_the_grid_origin_and_extent_are_read(tmp_path: Path) -> None:
+    text = DEFAULT_TEXT.replace('x_min = "0 mm"', 'x_min = "-100 mm"').replace(
+        'y_max = "0 mm"', 'y_max = "5 cm"')
+    hm = load_text(tmp_path, text).heightmap
+    assert (hm.x_min_mm, hm.y_max_mm, hm.grid_cells) == (-100.0, 50.0, (650, 275))
 
 
 def test_frame_schedule() -> None:
@@ -186,6 +246,8 @@ def test_the_two_rig_files_are_byte_identical() -> None:
         ("tracking_camera", "frame_rate", '"0.016 kHz"', "frame_rate_hz", 16.0),
         ("serial", "ack_timeout", '"250 ms"', "ack_timeout_s", 0.25),
         ("serial", "ack_timeout", '"1500 us"', "ack_timeout_s", 0.0015),
+        ("serial", "pc1_lost_after", '"450 ms"', "pc1_lost_s", 0.45),
+        ("heightmap", "y_min", '"-0.6 m"', "y_min_mm", -600.0),
         ("robot", "max_speed", '"0.092 m/s"', "max_speed_mm_per_s", 92.0),
         ("robot", "max_speed", '"9.2 cm/s"', "max_speed_mm_per_s", 92.0),
         ("laser", "max_beam_width", '"4.5 px"', "max_beam_width_px", 4.5),
@@ -344,6 +406,8 @@ def test_out_of_range(tmp_path: Path, section: str, key: str, value: str, needle
         ("task_space", "stone_size_min", '"12 mm"', "<= [task_space] stone_size_max (10 mm)"),
         ("targets", "centre_to_blade_tolerance", '"200 mm"', "< [targets] centre_to_blade"),
         ("targets", "height", '"3 m"', "< [tracking_camera] height_above_floor (2370 mm)"),
+        ("heightmap", "x_min", '"1.3 m"', "must be < [heightmap] x_max (1200 mm), got 1300 mm"),
+        ("heightmap", "y_min", '"0 mm"', "must be < [heightmap] y_max (0 mm)"),
     ],
 )
 def test_cross_field_checks(
@@ -444,7 +508,9 @@ def test_rig_keys_markdown_has_every_key_with_type_bounds_and_default() -> None:
     assert rows["targets", "height"][2:5] == ["length (mm)", "> 0 mm", "`190 mm`"]
     assert rows["tracking_camera", "threshold"][2:5] == [
         "int", ">= 0 and <= 255, or `auto`", "`auto`"]
-    assert rows["laser", "start_angle"][2:4] == ["angle (deg)", "> -90 deg and < 90 deg"]
+    assert rows["laser", "start_angle"][2:4] == ["angle (deg)",
+                                                 "> -90 deg and < 90 deg, or `auto`"]
+    assert rows["laser", "axis_x"][2:5] == ["length (mm)", "any length, or `auto`", "`auto`"]
     assert rows["laser", "wavelength"][4] == "`635 nm`"
     assert rows["laser", "stripe_orientation"][3] == "`columns`, `rows`, `auto`"
     assert rows["serial", "baud"][2:5] == ["int (bit/s)", ">= 1", "`115200`"]

@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, fill_fs, run_cli
 
 from dozervision.errors import UserError
 from dozervision.laser.height_diff import diff_height_maps
@@ -81,7 +81,14 @@ def test_diff_errors_are_one_line(scans, tmp_path):
     assert_one_line_error(run_cli("diff", other, post), other, "not a height map")
     text = tmp_path / "text.npz"
     text.write_text("hello\n")
-    assert_one_line_error(run_cli("diff", pre, str(text)), str(text), "not a height map")
+    proc = run_cli("diff", pre, str(text))
+    assert_one_line_error(proc, str(text), "not a height map", "it is a text file")
+    assert "allow_pickle" not in proc.stderr
+    objects = tmp_path / "objects.npz"
+    np.savez(objects, height_mm=np.array([{"a": 1}], dtype=object))
+    proc = run_cli("diff", pre, str(objects))
+    assert_one_line_error(proc, str(objects), "it holds Python objects, not arrays of numbers")
+    assert "allow_pickle" not in proc.stderr
     coarse = str(scans / "coarse.npz")
     assert_one_line_error(run_cli("diff", pre, coarse), pre, coarse, "different grids",
                           "cell 2 mm vs 3 mm")
@@ -139,3 +146,47 @@ def test_diff_height_maps_in_process(scans, tmp_path):
     assert quiet.pictures == () and quiet.change.added_cm3 == 0.0  # 5 mm changes <= 6 mm
     with pytest.raises(UserError, match="different grids"):
         diff_height_maps(scans / "pre.npz", scans / "coarse.npz", pictures=False)
+
+
+def _pictures(d):
+    return {n: (d / n).read_bytes() for n in ("diff.png", "diff_mean_height.png")}
+
+
+def test_pictures_on_a_read_only_directory(scans, readonly_dir):
+    mnt, make_readonly = readonly_dir
+    pre, post = str(scans / "pre.npz"), str(scans / "post.npz")
+    assert run_cli("diff", pre, post, "-o", str(mnt)).returncode == 0
+    old = _pictures(mnt)
+    make_readonly()
+    proc = run_cli("diff", pre, post, "-o", str(mnt), "--threshold", "1")
+    assert_one_line_error(proc, str(mnt / "diff.png"), "not writable")
+    assert proc.stdout == "" and _pictures(mnt) == old  # checked before the comparison
+    assert run_cli("diff", pre, post, "-o", str(mnt), "--no-picture").returncode == 0
+
+
+def test_pictures_on_a_full_disk(scans, small_fs):
+    pre, post = str(scans / "pre.npz"), str(scans / "post.npz")
+    assert run_cli("diff", pre, post, "-o", str(small_fs)).returncode == 0
+    old = _pictures(small_fs)
+    fill_fs(small_fs, leave_bytes=4096)
+    proc = run_cli("diff", pre, post, "-o", str(small_fs), "--threshold", "1")
+    assert_one_line_error(proc, str(small_fs), "no space left on the device")
+    assert _pictures(small_fs) == old
+    assert sorted(p.name for p in small_fs.iterdir()) == [
+        ".filler", "diff.png", "diff_mean_height.png"]
+
+
+def test_pictures_directory_that_is_a_file_or_an_input(scans, tmp_path):
+    pre, post = str(scans / "pre.npz"), str(scans / "post.npz")
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    assert_one_line_error(run_cli("diff", pre, post, "-o", str(a_file)), str(a_file),
+                          "not a directory")
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    (maps / "diff.png").write_bytes((scans / "post.npz").read_bytes())
+    assert_one_line_error(run_cli("diff", pre, str(maps / "diff.png"), "-o", str(maps)),
+                          str(maps / "diff.png"), "is also an input")
+    new = tmp_path / "new" / "pass3"  # a directory that does not exist yet is made
+    assert run_cli("diff", pre, post, "-o", str(new)).returncode == 0
+    assert (new / "diff.png").is_file()

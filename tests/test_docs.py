@@ -364,8 +364,9 @@ def _section(text: str, heading: str) -> str:
     return "\n".join(lines[start:end])
 
 
-@pytest.mark.parametrize("enum", [p.Node, p.RigState, p.PoseStatus, p.StepStatus,
-                                  p.ScanCommand, p.NackReason, p.ProfileValid])
+@pytest.mark.parametrize("enum", [p.Node, p.RigState, p.PoseStatus, p.HeightStatus,
+                                  p.StepStatus, p.ScanCommand, p.ScanMode, p.NackReason,
+                                  p.ProfileValid])
 def test_wire_protocol_enum_tables_match_the_enums(enum: type) -> None:
     section = _section(_text("wire-protocol.md"), f"### `{enum.__name__}`")
     rows = re.findall(r"^\| (\d+) \| `(\w+)` \|", section, flags=re.MULTILINE)
@@ -376,14 +377,15 @@ def test_wire_protocol_example_frame_is_what_the_encoder_sends() -> None:
     text = _text("wire-protocol.md")
     msg, seq = p.StepReq(scan_id=7, frame_index=3, target_position_usteps=6), 3
     body = bytes([msg.MSG_ID]) + seq.to_bytes(2, "little") + msg.pack()
-    crc = p.crc16_mcrf4xx(body + bytes([msg.SCHEMA]))
+    crc = p.frame_crc(msg.SCHEMA, body)
+    assert crc == p.crc32c(bytes([msg.SCHEMA]) + body)
 
     def shown(data: bytes) -> str:
         return "`" + data.hex(" ").upper() + "`"
 
     assert shown(msg.pack()) in text
     assert shown(body) in text
-    assert f"0x{crc:04X}, sent as {shown(crc.to_bytes(2, 'little'))}" in text
+    assert f"0x{crc:08X}, sent as {shown(crc.to_bytes(4, 'little'))}" in text
     assert f"schema byte 0x{msg.SCHEMA:02X}" in text
     assert shown(p.encode(msg, seq)) in text
     assert p.decode(p.encode(msg, seq)) == p.Frame(msg, seq)
@@ -391,7 +393,7 @@ def test_wire_protocol_example_frame_is_what_the_encoder_sends() -> None:
     assert f"`{layout}` and the\n  byte 0x{msg.SCHEMA:02X}" in text
     fields = [(f.name, f.wire_type) for f in p.StepReq.FIELDS]
     assert p.schema_byte("STEP_REQ", fields) == msg.SCHEMA
-    assert p.crc16_mcrf4xx(b"123456789") == 0x6F91 and "0x6F91" in text
+    assert p.crc32c(b"123456789") == 0xE3069283 and "0xE3069283" in text
 
 
 def test_serial_link_budget_table_matches_the_protocol() -> None:

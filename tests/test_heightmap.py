@@ -305,6 +305,74 @@ def test_sweep_gaps_beyond_the_limit_stay_unknown():
         bridge_sweep_gaps(hm, limit, axis="z")
 
 
+def _striped_frames(spacing_mm: float, missing: set[int], cell: float = 2.0):
+    """:func:`_striped`'s ramp, stripe k measured by frame k unless k is in ``missing``: the
+    gridded partial grid (tracking frames), the stripes' X and the missing flags."""
+    xs = np.arange(1.3, 200 * cell, spacing_mm)
+    ys = np.arange(-500.0 + 0.25, -500.0 + 30 * cell, 0.5)
+    x, y = (a.ravel() for a in np.meshgrid(xs, ys))
+    frame = np.broadcast_to(np.arange(xs.size), (ys.size, xs.size)).ravel()
+    keep = ~np.isin(frame, sorted(missing))
+    pts = np.column_stack([x, y, 4.0 + 0.02 * x + 0.01 * y])[keep]
+    part = accumulate(pts, GridSpec(0.0, -500.0, 200, 30, cell), frame[keep])
+    return part, xs, np.isin(np.arange(xs.size), sorted(missing))
+
+
+def test_cells_keep_the_frames_that_measured_them():
+    part, xs, _ = _striped_frames(4.4, set())
+    frames = part.frames()
+    col = np.floor(xs / 2.0).astype(int)
+    np.testing.assert_array_equal(frames.first[0, col], np.arange(xs.size))
+    assert (frames.first[part.count == 0] == np.iinfo(np.int32).max).all()
+    assert (frames.last[part.count == 0] == -1).all()
+    # split into two sparse halves and merged back: the same sums, counts and frames
+    pts_all = part  # the whole, cut into two halves by X
+    a = PartialGrid.empty(part.grid, True)
+    for half in (slice(0, 100), slice(100, 200)):
+        sub = PartialGrid(part.grid, np.zeros(part.grid.shape), np.zeros(part.grid.shape, int),
+                          0, np.full(part.grid.shape, np.iinfo(np.int32).max, np.int32),
+                          np.full(part.grid.shape, -1, np.int32))
+        sub.sum_mm[:, half] = pts_all.sum_mm[:, half]
+        sub.count[:, half] = pts_all.count[:, half]
+        sub.frame_first[:, half] = pts_all.frame_first[:, half]
+        sub.frame_last[:, half] = pts_all.frame_last[:, half]
+        a.add_sparse(sub.sparse())
+    np.testing.assert_array_equal(a.count, part.count)
+    np.testing.assert_array_equal(a.frame_first, part.frame_first)
+    np.testing.assert_array_equal(a.frame_last, part.frame_last)
+    np.testing.assert_allclose(a.sum_mm, part.sum_mm)
+    m = merge([part, a])
+    assert m.tracks_frames and int(m.count.sum()) == 2 * int(part.count.sum())
+    assert not merge([part, accumulate(np.zeros((0, 3)), part.grid)]).tracks_frames
+    with pytest.raises(ValueError, match="frames"):
+        part.add(np.zeros((1, 3)))
+
+
+def test_no_bridge_spans_a_missing_frame():
+    """Frames 20 and 21 missing: the gap from stripe 19 to stripe 22 stays unknown, though
+    the limit (two spacings plus a cell, from the listed frames) would bridge one lost stripe
+    elsewhere; every other gap is bridged."""
+    part, xs, missing = _striped_frames(4.4, {20, 21, 50})
+    hm = part.to_heightmap()
+    limit = sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm)
+    plain = bridge_sweep_gaps(hm, limit)
+    out = bridge_sweep_gaps(hm, limit, frames=part.frames(), missing=missing)
+    cx, _ = hm.centres()
+    gap_50 = (cx > xs[49] + 1.0) & (cx < xs[51] - 1.0)
+    gap_20 = (cx > xs[19] + 1.0) & (cx < xs[22] - 1.0)
+    assert plain.known[gap_50].all() and not out.known[gap_50].any()
+    assert not out.known[gap_20].any()
+    rest = (cx > xs[0]) & (cx < xs[-1]) & ~gap_50 & ~gap_20
+    assert out.known[rest].all()
+    np.testing.assert_array_equal(out.filled & ~gap_50, plain.filled & ~gap_50)
+    # along Y (the transposed map) the same
+    t = HeightMap(hm.height_mm.T, hm.y_mm + 500.0, hm.x_mm - 500.0, hm.count.T, hm.filled.T,
+                  hm.cell_mm)
+    out_t = bridge_sweep_gaps(t, limit, axis="y", frames=part.frames().transposed(),
+                              missing=missing)
+    np.testing.assert_array_equal(out_t.filled, out.filled.T)
+
+
 def test_bridges_do_not_start_from_filled_cells():
     h = np.full((3, 12), np.nan)
     h[:, 0] = 1.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -76,18 +77,41 @@ def test_default_schedule_covers_the_task_space() -> None:
                                                   abs=0.1)
 
 
-def test_from_rig_start_angle_options() -> None:
-    rig = default_rig()
-    ms = np.array(rig.laser.frame_microsteps())
-    g_rig = LaserGeometry.from_rig(rig, start_angle_deg="rig")
-    assert g_rig.angle0_deg == rig.laser.start_angle_deg == 46.0
-    x = g_rig.floor_x(ms, -250.0)
-    assert x[0] == pytest.approx(0.0, abs=1e-6)
-    assert 1150.0 < x[-1] < 1200.0
-    g50 = LaserGeometry.from_rig(rig, start_angle_deg=50.0, axis_y_mm=-100.0)
+def _rig_with(**laser: str):
+    """The packaged rig with some [laser] keys replaced (values as TOML strings)."""
+    from dozervision.config import DEFAULT_RIG_PATH, parse_rig
+
+    text = DEFAULT_RIG_PATH.read_text()
+    for key, value in laser.items():
+        text, n = re.subn(rf'(?m)^{key} = "[^"]*"', f'{key} = "{value}"', text)
+        assert n == 1, key
+    return parse_rig(text, "edited.toml")
+
+
+@pytest.mark.parametrize(("keys", "axis_x", "angle"), [
+    ({"axis_x": "-1000 mm", "start_angle": "40 deg", "start_stripe_x": "auto"}, -1000.0, 40.0),
+    ({"axis_x": "-1000 mm", "start_stripe_x": "-93.7 mm"}, -1000.0,
+     math.degrees(math.atan2(906.3, 1080.0))),
+    ({"start_angle": "40 deg", "start_stripe_x": "-93.7 mm"},
+     -93.7 - 1080.0 * math.tan(math.radians(40.0)), 40.0),
+    ({"axis_x": "-1150 mm", "start_stripe_x": "auto"}, -1150.0, 46.37201110703012),
+])
+def test_from_rig_follows_what_the_rig_file_says(keys, axis_x, angle) -> None:
+    """Two of axis X, the angle at microstep 0 and its floor stripe's X (a tape's figures),
+    or a position alone with the angle whose sweep covers scanned_length."""
+    geom = LaserGeometry.from_rig(_rig_with(**keys))
+    assert geom.axis_point_mm[0] == pytest.approx(axis_x, abs=1e-9)
+    assert geom.angle0_deg == pytest.approx(angle, abs=1e-9)
+    assert geom.axis_point_mm[2] == 1080.0
+    stripe = float(geom.floor_x(0.0, -250.0))
+    assert stripe == pytest.approx(axis_x + 1080.0 * math.tan(math.radians(angle)), abs=1e-9)
+    assert f"axis X {axis_x:.1f} mm" in geom.describe()
+
+
+def test_from_rig_with_another_start_angle_and_axis_y() -> None:
+    g50 = LaserGeometry.from_rig(default_rig(), start_angle_deg=50.0, axis_y_mm=-100.0)
     assert g50.angle0_deg == 50.0 and g50.axis_point_mm[1] == -100.0
-    with pytest.raises(ValueError):
-        LaserGeometry.from_rig(rig, start_angle_deg="nominal")
+    assert float(g50.floor_x(0.0, -100.0)) == pytest.approx(0.0, abs=1e-9)  # the rig's stripe
 
 
 def test_nominal_start_angle() -> None:

@@ -70,7 +70,8 @@ def replace_file(path: Path, data: bytes | np.ndarray) -> None:
 def test_outputs_written_and_readable(done, beams):
     proc, out = done
     lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
-    assert len(lines) == 1 and f"{BEAM_FRAMES} frames" in lines[0] and "% coverage" in lines[0]
+    assert len(lines) == 1 and f"{BEAM_FRAMES} frames" in lines[0]
+    assert "% of the scanned area known" in lines[0]
     rep = json.loads((out / "reprocess.json").read_text())
     assert rep["frames_processed"] == BEAM_FRAMES and rep["frames_listed"] == BEAM_FRAMES
     assert rep["frames_missing"] == [] and rep["frames_extra"] == []
@@ -159,12 +160,15 @@ def test_missing_extra_and_stripeless_frames_are_listed(beams, tmp_path):
     assert rep["points_per_frame"]["frame_0005.png"] == 0 and rep["points"] > 7 * 700
 
 
-@pytest.mark.parametrize("case", ["corrupt", "size"])
+@pytest.mark.parametrize("case", ["corrupt", "truncated", "size"])
 def test_bad_image_is_one_line_naming_it(beams, tmp_path, case):
+    """libpng's own line about a truncated file is captured: one line, ours, naming it."""
     scan = link_scan(beams, tmp_path / "scan")
     bad = scan / "frame_0004.png"
-    replace_file(bad, b"not a png at all" if case == "corrupt"
-                 else np.zeros((384, 512), np.uint8))
+    data = {"corrupt": b"not a png at all",
+            "truncated": (beams / "frame_0004.png").read_bytes()[:20000],
+            "size": np.zeros((384, 512), np.uint8)}[case]
+    replace_file(bad, data)
     proc = run_cli("reprocess", str(scan), "-o", str(tmp_path / "out"), *truth_args(beams),
                    "--no-ply", "--jobs", "2")
     assert_one_line_error(proc, str(bad))
@@ -255,7 +259,7 @@ def test_gaps_between_stripes_are_bridged_unless_measured_only(done, beams, tmp_
                    "--measured-only")
     assert proc.returncode == 0, proc.stderr
     only = load_npz(tmp_path / beams.name / "heightmap.npz")
-    assert not only.filled.any() and "coverage (measured)" in proc.stdout
+    assert not only.filled.any() and "% of the scanned area measured" in proc.stdout
     np.testing.assert_array_equal(only.count, hm.count)
 
 
@@ -299,7 +303,8 @@ def test_reprocess_scans_in_process(beams, tmp_path):
     done = events[-1]
     out = tmp_path / "out" / "scan"
     assert done.out == out and done.line.startswith(f"{scan}: 9 frames, ")
-    assert "[1 missing]" in done.line and f"-> {out}" in done.line
+    assert "[1 missing, left as unknown gaps: frame_0004.png]" in done.line
+    assert f"-> {out}" in done.line
     rep = json.loads((out / sp.REPORT_NAME).read_text())
     assert rep == done.report and rep["scan_id"] == 10 and rep["frames_missing"] == [
         "frame_0004.png"]
@@ -307,10 +312,10 @@ def test_reprocess_scans_in_process(beams, tmp_path):
     assert rep["outputs"] == ["heightmap.npz", "heightmap.png", "mean_height.png"]
     assert rep["cloud_points"] is None and not (out / "cloud.ply").exists()
     assert sorted(p.name for p in out.iterdir()) == [
-        "heightmap.npz", "heightmap.png", "mean_height.png", "reprocess.json"]
+        ".reprocess.lock", "heightmap.npz", "heightmap.png", "mean_height.png", "reprocess.json"]
     assert load_npz(out / "heightmap.npz").n_points == rep["points_gridded"]
-    assert sp.up_to_date(out, scan / "manifest.json", rep["inputs"])
-    assert not sp.up_to_date(out, scan / "manifest.json", {**rep["inputs"], "estimator": "x"})
+    assert sp.up_to_date(out, rep["inputs"])
+    assert not sp.up_to_date(out, {**rep["inputs"], "estimator": "x"})
     again = list(sp.reprocess_scans([scan], options))
     assert len(again) == 1 and "up to date" in again[0].text and not again[0].warning
     forced = list(sp.reprocess_scans([scan], dataclasses.replace(options, force=True)))

@@ -12,6 +12,7 @@ the first and last frame's floor stripe, inside the camera's view).
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from dozervision.camera.files import load_camera
@@ -109,6 +110,77 @@ def test_volume_of_the_pile_from_two_scans(pile, floor):
     measured_only = volume_change(hm_p, hm_f)
     assert measured_only.fraction_compared < 0.5
     assert measured_only.removed_cm3 < 0.5 * true_cm3
+
+
+DROPPED = tuple(range(10, 200, 9))  # 22 frames across the pile, one at a time
+
+
+def _reprocess(scan, out):
+    """``reprocess`` of ``scan`` with the true camera and laser, in this process; (summary
+    line, report, height map)."""
+    from dozervision.laser import scan_pipeline as sp
+    from dozervision.laser.heightmap_files import load_npz
+
+    truth = scan_set("pile") / "truth"
+    opts = sp.ReprocessOptions(output=out, camera=truth / "scan_camera.yaml",
+                               laser=truth / "laser.json", jobs=2, ply=False)
+    done = [e for e in sp.reprocess_scans([scan], opts) if isinstance(e, sp.ScanDone)]
+    return done[0].line, done[0].report, load_npz(done[0].out / "heightmap.npz")
+
+
+@pytest.fixture(scope="module")
+def pile_reprocessed(tmp_path_factory):
+    """The pile reprocessed whole, and with the frames of DROPPED missing (their images
+    deleted from a copy: the manifest still lists them)."""
+    from dozervision.laser.scandir import read_scan, write_manifest
+
+    src = scan_set("pile")
+    scan = read_scan(src)
+    work = tmp_path_factory.mktemp("pile")
+    damaged = work / "pile_with_gaps"
+    damaged.mkdir()
+    for name in ["laser_off.png"] + [f.file for f in scan.frames if f.index not in DROPPED]:
+        (damaged / name).symlink_to(src / name)
+    write_manifest(damaged, scan.frames, scan_id=scan.scan_id, start_time=scan.start_time,
+                   rig=scan.rig, image_size=scan.image_size)
+    return _reprocess(src, work / "out"), _reprocess(damaged, work / "out"), scan
+
+
+def test_reprocess_reports_the_coverage_of_the_scanned_area(pile_reprocessed):
+    """The same area and fractions as the synthetic evaluation (true laser and camera)."""
+    (line, rep, hm), _, _ = pile_reprocessed
+    truth = read_scan_truth(scan_set("pile"))
+    e = heightmap_errors(hm, truth)
+    assert rep["scanned_cells"] == e.scanned_cells
+    assert rep["scanned_known_fraction"] == pytest.approx(e.known, abs=1e-12)
+    assert rep["scanned_coverage"] == pytest.approx(e.measured, abs=1e-12)
+    assert rep["scanned_known_fraction"] > 0.95 and rep["known_fraction"] < e.known
+    assert f"{100 * e.known:.1f} % of the scanned area known" in line
+
+
+def test_no_bridge_across_frames_missing_from_the_scan(pile_reprocessed):
+    """A missing frame leaves an unknown gap, named in the summary: the cells only it would
+    have measured are not filled from its neighbours (before: 5585 of 5761 filled, up to
+    4.06 mm off the truth; now 9, between two frames both present, up to 1.9 mm)."""
+    from dozervision.laser import scan_pipeline as sp
+    from dozervision.synth.evaluate import true_cell_means
+
+    _, (line, rep, hm), scan = pile_reprocessed
+    assert rep["frames_missing"] == [f"frame_{i:04d}.png" for i in DROPPED]
+    assert "[22 missing, left as unknown gaps: frame_0010.png, frame_0019.png" in line
+    truth = read_scan_truth(scan_set("pile"))
+    cam = load_camera(scan_set("pile") / "truth" / "scan_camera.yaml")
+    only = sp.process_chunk(scan, list(DROPPED), cam, truth.laser, hm.grid, truth.orientation,
+                            "centroid", {"threshold_fraction": 0.15, "max_beam_width_px": 5.0},
+                            False).partial
+    seen = np.zeros(hm.shape, bool)
+    seen.ravel()[only.cells] = True
+    seen &= ~hm.measured  # cells only the missing frames would have measured
+    assert seen.sum() > 5000
+    filled = seen & hm.filled
+    assert filled.sum() <= 0.005 * seen.sum(), filled.sum()
+    err = np.abs(hm.height_mm - true_cell_means(truth, hm))[filled]
+    assert err.size == 0 or err.max() < 2.5, err.max()
 
 
 if __name__ == "__main__":

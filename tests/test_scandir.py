@@ -173,7 +173,7 @@ def test_malformed_json(tmp_path: Path) -> None:
         (lambda m: (m.pop("scan_id"), m.pop("complete")), ("missing key(s): scan_id, complete",)),
         (lambda m: m["frames"][1].pop("microstep"), ("frames[1]", "missing key(s): microstep")),
         (lambda m: m["frames"][2].update(microstep="104"), ("frames[2]", "integer")),
-        (lambda m: m["frames"][0].update(t_s=None), ("frames[0]", "t_s", "finite number")),
+        (lambda m: m["frames"][0].update(t_s="later"), ("frames[0]", "t_s", "finite number")),
         (lambda m: m["frames"][0].update(file="../x.png"), ("frames[0]", "plain file name")),
         (lambda m: m["frames"][1].update(file="frame_0000.png"), ("listed twice",)),
         (lambda m: m.update(version=3), ("version 3 is newer",)),
@@ -194,6 +194,26 @@ def test_bad_manifest_keys(tmp_path: Path, edit, needles) -> None:
     with pytest.raises(UserError) as exc:
         read_scan(d)
     _one_line(exc, "manifest.json", *needles)
+
+
+def test_a_manifest_without_capture_times_is_read(tmp_path: Path) -> None:
+    """A recording without times: no ``t_s`` anywhere (or null) is accepted; times are NaN."""
+    d = make_scan(tmp_path / "scan")
+
+    def drop_times(m: dict) -> None:
+        for row in m["frames"]:
+            row.pop("t_s")
+        m["frames"][1]["t_s"] = None
+        m["laser_off"].pop("t_s")
+
+    _edit(d, drop_times)
+    scan = read_scan(d)
+    assert len(scan.frames) == 4 and np.all(np.isnan(scan.times_s))
+    assert scan.laser_off_t_s is None
+    write_manifest(tmp_path / "scan", scan.frames, scan_id=1, start_time=scan.start_time)
+    doc = json.loads((d / "manifest.json").read_text())
+    assert all("t_s" not in row for row in doc["frames"])
+    assert np.all(np.isnan(read_scan(d).times_s))
 
 
 def test_non_increasing_microsteps(tmp_path: Path) -> None:

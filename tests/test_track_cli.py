@@ -82,7 +82,7 @@ def test_bad_source_and_unwritable_log_are_one_line_errors(tmp_path, true_camera
     (tmp_path / "adir").mkdir()
     proc = run_cli("track", "--source", "synth", "--camera", str(true_camera_file),
                    "--log", str(tmp_path / "adir"), "--max-frames", "1")
-    assert_one_line_error(proc, "adir", "pose log")
+    assert_one_line_error(proc, "adir", "is a directory", "--log")
     proc = run_cli("track", "--source", "synth", "--preview", str(tmp_path / "x.gif"),
                    "--max-frames", "1", "--no-realtime")
     assert_one_line_error(proc, "x.gif")

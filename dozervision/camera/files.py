@@ -23,7 +23,9 @@ import cv2
 import numpy as np
 
 from dozervision.camera.model import CalibrationInfo, CameraModel
-from dozervision.errors import UserError
+from dozervision.errors import UserError, full_disk_note
+from dozervision.native import captured
+from dozervision.outputs import write_text, write_with
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
                    "s1", "s2", "s3", "s4", "tx", "ty")
@@ -66,17 +68,21 @@ def _is_ros_text(text: str) -> bool:
     return "distortion_model" in text and "%YAML:1.0" not in text
 
 
-def load_camera(path: str | os.PathLike, image_size: tuple[int, int] | None = None) -> CameraModel:
+def load_camera(path: str | os.PathLike, image_size: tuple[int, int] | None = None, *,
+                missing_hint: str = "") -> CameraModel:
     """Read a camera file (OpenCV YAML or ROS camera_info, detected from its content).
 
     ``image_size`` (width, height), when given, must match the calibration; a mismatch, a
-    missing or malformed key is a :class:`UserError` naming the file.
+    missing or malformed key, a file cut short is a :class:`UserError` naming the file.
+    ``missing_hint`` is added to the message of a file that does not exist (say which option
+    gives the file, e.g. ``"give it with --camera"``).
     """
     path = Path(path)
     try:
         text = path.read_text(errors="replace")
     except FileNotFoundError:
-        raise UserError(f"{path}: camera file not found") from None
+        hint = f"; {missing_hint}" if missing_hint else ""
+        raise UserError(f"{path}: camera file not found{hint}") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot read camera file ({exc.strerror})") from None
     cam = _load_ros(path, text) if _is_ros_text(text) else _load_opencv(path)
@@ -85,76 +91,94 @@ def load_camera(path: str | os.PathLike, image_size: tuple[int, int] | None = No
     return cam
 
 
+def _check_camera_matrix(path: Path, k: np.ndarray) -> None:
+    """fx, fy > 0, finite, last row 0 0 1 (a camera matrix that maps rays to pixels)."""
+    if (not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0
+            or not np.allclose(k[2], [0, 0, 1])):
+        raise UserError(f"{path}: camera_matrix is not a valid camera matrix (fx, fy must be"
+                        " positive, the last row 0 0 1)")
+
+
 def _load_opencv(path: Path) -> CameraModel:
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
-    except (cv2.error, SystemError):
-        raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)") from None
-    if not fs.isOpened():
-        raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)")
-    try:
-        def node(key: str, required: bool = True) -> cv2.FileNode | None:
-            n = fs.getNode(key)
-            if n.empty() or n.isNone():
-                if required:
-                    raise UserError(f"{path}: missing key '{key}'")
-                return None
-            return n
-
-        def number(key: str, required: bool = True) -> float | None:
-            n = node(key, required)
-            if n is None:
-                return None
-            if not (n.isReal() or n.isInt()):
-                raise UserError(f"{path}: key '{key}' must be a number")
-            return float(n.real())
-
-        def matrix(key: str, shape: tuple[int, ...] | None, required: bool = True):
-            n = node(key, required)
-            if n is None:
-                return None
-            m = n.mat()
-            if m is None:
-                raise UserError(f"{path}: key '{key}' must be an !!opencv-matrix")
-            m = np.asarray(m, dtype=np.float64)
-            if shape is not None and m.size != int(np.prod(shape)):
-                raise UserError(
-                    f"{path}: key '{key}' must have {int(np.prod(shape))} elements, "
-                    f"has {m.size}"
-                )
-            if not np.all(np.isfinite(m)):
-                raise UserError(f"{path}: key '{key}' holds non-finite values")
-            return m.reshape(shape) if shape is not None else m.ravel()
-
-        width, height = number("image_width"), number("image_height")
-        if width <= 0 or height <= 0 or width != int(width) or height != int(height):
-            raise UserError(f"{path}: image_width/image_height must be positive integers")
-        k = matrix("camera_matrix", (3, 3))
-        if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0, 0, 1]):
-            raise UserError(f"{path}: camera_matrix is not a valid camera matrix")
-        dist = matrix("distortion_coefficients", None)
-        if dist.size not in (4, 5, 8, 12, 14):
-            raise UserError(
-                f"{path}: distortion_coefficients must have 4, 5, 8, 12 or 14 elements, "
-                f"has {dist.size}"
-            )
-        rot = matrix("rotation_matrix", (3, 3), required=False)
-        trans = matrix("translation_vector", (3,), required=False)
-        if (rot is None) != (trans is None):
-            raise UserError(
-                f"{path}: floor pose needs both 'rotation_matrix' and 'translation_vector'"
-            )
-        if rot is not None and (
-            not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0
-        ):
-            raise UserError(f"{path}: 'rotation_matrix' is not a rotation matrix")
-        info = _read_info(fs, path)
+    """An OpenCV FileStorage camera file; OpenCV's own errors on a file cut short or damaged
+    (raised while a node is read, not only when the file is opened) are one line."""
+    with captured():  # the parser's complaints are said in our message
         try:
-            return CameraModel((int(width), int(height)), k, dist, rot, trans, info)
-        except ValueError as exc:
-            raise UserError(f"{path}: {exc}") from None
-    finally:
-        fs.release()
+            fs = cv2.FileStorage(str(path),
+                                 cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+        except (cv2.error, SystemError):
+            raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)") from None
+        if not fs.isOpened():
+            raise UserError(f"{path}: not an OpenCV YAML camera file (cannot parse)")
+        try:
+            return _read_opencv(path, fs)
+        except (cv2.error, SystemError):
+            raise UserError(f"{path}: cannot parse the camera file (cut short or damaged?)"
+                            ) from None
+        finally:
+            fs.release()
+
+
+def _read_opencv(path: Path, fs: cv2.FileStorage) -> CameraModel:
+    def node(key: str, required: bool = True) -> cv2.FileNode | None:
+        n = fs.getNode(key)
+        if n.empty() or n.isNone():
+            if required:
+                raise UserError(f"{path}: missing key '{key}'")
+            return None
+        return n
+
+    def number(key: str, required: bool = True) -> float | None:
+        n = node(key, required)
+        if n is None:
+            return None
+        if not (n.isReal() or n.isInt()):
+            raise UserError(f"{path}: key '{key}' must be a number")
+        return float(n.real())
+
+    def matrix(key: str, shape: tuple[int, ...] | None, required: bool = True):
+        n = node(key, required)
+        if n is None:
+            return None
+        m = n.mat()
+        if m is None:
+            raise UserError(f"{path}: key '{key}' must be an !!opencv-matrix")
+        m = np.asarray(m, dtype=np.float64)
+        if shape is not None and m.size != int(np.prod(shape)):
+            raise UserError(
+                f"{path}: key '{key}' must have {int(np.prod(shape))} elements, "
+                f"has {m.size}"
+            )
+        if not np.all(np.isfinite(m)):
+            raise UserError(f"{path}: key '{key}' holds non-finite values")
+        return m.reshape(shape) if shape is not None else m.ravel()
+
+    width, height = number("image_width"), number("image_height")
+    if width <= 0 or height <= 0 or width != int(width) or height != int(height):
+        raise UserError(f"{path}: image_width/image_height must be positive integers")
+    k = matrix("camera_matrix", (3, 3))
+    _check_camera_matrix(path, k)
+    dist = matrix("distortion_coefficients", None)
+    if dist.size not in (4, 5, 8, 12, 14):
+        raise UserError(
+            f"{path}: distortion_coefficients must have 4, 5, 8, 12 or 14 elements, "
+            f"has {dist.size}"
+        )
+    rot = matrix("rotation_matrix", (3, 3), required=False)
+    trans = matrix("translation_vector", (3,), required=False)
+    if (rot is None) != (trans is None):
+        raise UserError(
+            f"{path}: floor pose needs both 'rotation_matrix' and 'translation_vector'"
+        )
+    if rot is not None and (
+        not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0
+    ):
+        raise UserError(f"{path}: 'rotation_matrix' is not a rotation matrix")
+    info = _read_info(fs, path)
+    try:
+        return CameraModel((int(width), int(height)), k, dist, rot, trans, info)
+    except ValueError as exc:
+        raise UserError(f"{path}: {exc}") from None
 
 
 def _read_info(fs: cv2.FileStorage, path: Path) -> CalibrationInfo:
@@ -189,12 +213,47 @@ def _read_info(fs: cv2.FileStorage, path: Path) -> CalibrationInfo:
 
 
 def save_camera(cam: CameraModel, path: str | os.PathLike) -> None:
-    """Write ``cam`` as an OpenCV FileStorage YAML file (``%YAML:1.0``)."""
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.yaml")
-    fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+    """Write ``cam`` as an OpenCV FileStorage YAML file (``%YAML:1.0``), safely: a temporary
+    file beside ``path``, read back and compared with ``cam``, then renamed over ``path``
+    (:func:`dozervision.outputs.write_with`); on any failure the old file is untouched and the
+    error is one line naming ``path``."""
+    write_with(path, lambda tmp: write_camera_yaml(cam, tmp),
+               check=camera_file_check(cam, Path(path)))
+
+
+def camera_file_check(cam: CameraModel, target: Path):
+    """A check for :func:`~dozervision.outputs.write_with`: the written file must read back as
+    ``cam`` (the same image size, camera matrix, distortion and floor pose, exactly), so a
+    file cut short by a full disk is never put in place of ``target``."""
+
+    def failed(what: str) -> UserError:
+        kept = "the old file is untouched" if target.exists() else "nothing was written"
+        return UserError(f"{target}: cannot write the camera file ({what}"
+                         f"{full_disk_note(target)}); {kept}")
+
+    def check(tmp: Path) -> None:
+        try:
+            back = _load_opencv(tmp)
+        except UserError:
+            raise failed("the file written does not read back") from None
+        same = back.image_size == tuple(cam.image_size) and all(
+            (a is None and b is None) or (a is not None and b is not None
+                                          and np.array_equal(np.asarray(a), np.asarray(b)))
+            for a, b in ((back.camera_matrix, cam.camera_matrix),
+                         (back.dist_coeffs, np.ravel(cam.dist_coeffs)),
+                         (back.rotation, cam.rotation),
+                         (back.translation_mm, cam.translation_mm)))
+        if not same:
+            raise failed("the file written reads back other values")
+
+    return check
+
+
+def write_camera_yaml(cam: CameraModel, path: Path) -> None:
+    """Write ``cam`` to ``path`` as OpenCV FileStorage YAML, directly (no temporary file: the
+    writer for :func:`save_camera` and for sets of files committed together)."""
+    with captured():
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
     if not fs.isOpened():
         raise UserError(f"{path}: cannot write camera file")
     info = cam.info
@@ -231,14 +290,16 @@ def save_camera(cam: CameraModel, path: str | os.PathLike) -> None:
         if info.floor_error_mm:
             fs.writeComment("floor corners at Z=0: mean|dX| sd|dX| mean|dY| sd|dY|, mm")
             fs.write("floor_world_error_mm", np.array(info.floor_error_mm).reshape(-1, 1))
-    fs.release()
+    with captured():
+        fs.release()
     # OpenCV 5 writes "%YAML 1.2"; the header of OpenCV 4 and of its sample files, which
     # both versions read, is "%YAML:1.0"
-    text = tmp.read_text()
+    text = path.read_text()
     first, _, rest = text.partition("\n")
     if first.startswith("%YAML") and first != "%YAML:1.0":
-        tmp.write_text("%YAML:1.0\n" + rest)
-    os.replace(tmp, path)
+        with open(path, "w") as fh:
+            fh.write("%YAML:1.0\n" + rest)
+            fh.flush()
 
 
 # --- ROS camera_info ------------------------------------------------------------------------
@@ -280,15 +341,29 @@ def _load_ros(path: Path, text: str) -> CameraModel:
     model = get("distortion_model")
     if model not in ("plumb_bob", "rational_polynomial"):
         raise UserError(f"{path}: distortion_model '{model}' is not supported")
+    if width <= 0 or height <= 0:
+        raise UserError(f"{path}: image_width/image_height must be positive integers")
     k = mat("camera_matrix", 3, 3)
+    _check_camera_matrix(path, k)
     dist = mat("distortion_coefficients", None, None).ravel()
     if dist.size not in (4, 5, 8, 12, 14):
         raise UserError(f"{path}: distortion_coefficients has {dist.size} elements")
-    return CameraModel((width, height), k, dist)
+    if not np.all(np.isfinite(dist)):
+        raise UserError(f"{path}: key 'distortion_coefficients' holds non-finite values")
+    try:
+        return CameraModel((width, height), k, dist)
+    except ValueError as exc:
+        raise UserError(f"{path}: {exc}") from None
 
 
 def save_ros_camera_info(cam: CameraModel, path: str | os.PathLike, name: str = "camera") -> None:
-    """Write the intrinsics as a ROS ``camera_info`` YAML (monocular: R = I, P = [K | 0])."""
+    """Write the intrinsics as a ROS ``camera_info`` YAML (monocular: R = I, P = [K | 0]),
+    safely (:func:`dozervision.outputs.write_text`)."""
+    write_text(path, ros_camera_info_text(cam, path, name))
+
+
+def ros_camera_info_text(cam: CameraModel, path: str | os.PathLike, name: str = "camera") -> str:
+    """The ROS ``camera_info`` YAML text of ``cam`` (``path`` names the file in errors)."""
     import yaml
 
     dist = np.asarray(cam.dist_coeffs)
@@ -316,4 +391,4 @@ def save_ros_camera_info(cam: CameraModel, path: str | os.PathLike, name: str = 
         "rectification_matrix": m(np.eye(3)),
         "projection_matrix": m(p),
     }
-    Path(path).write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)

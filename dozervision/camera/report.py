@@ -1,22 +1,39 @@
-"""Calibration report: annotated corner images and a figure of per-view errors and coverage."""
+"""Calibration report: annotated corner images and a figure of per-view errors and coverage.
+
+The pictures are made in memory (PNG bytes); :mod:`dozervision.camera.calibration_run` writes
+them with the camera file, all committed together.
+"""
 
 from __future__ import annotations
 
+import io
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from dozervision.camera.calibration import CalibrationResult
-from dozervision.images import read_grey
+from dozervision.images import encode_picture, read_grey
+
+SUMMARY_NAME = "calibration_report.png"
 
 
-def write_calibration_report(
-    out_dir: Path, paths: list[Path], detections: list, result: CalibrationResult,
-    pattern: tuple[int, int],
-) -> Path:
-    """Write ``<view>_corners.png`` for every view and ``calibration_report.png``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+def corner_picture_name(view: Path) -> str:
+    """The report's annotated picture of the view image ``view``."""
+    return f"{view.stem}_corners.png"
+
+
+def report_names(paths: list[Path]) -> list[str]:
+    """Every file name the report of the views ``paths`` writes, in order."""
+    return [corner_picture_name(p) for p in paths] + [SUMMARY_NAME]
+
+
+def calibration_report(
+    paths: list[Path], detections: list, result: CalibrationResult, pattern: tuple[int, int],
+) -> Iterator[tuple[str, bytes]]:
+    """(file name, PNG bytes) of ``<view>_corners.png`` for every view (corners drawn, corner
+    0 circled, the view's RMS) and of ``calibration_report.png``."""
     for path, det, view in zip(paths, detections, result.views, strict=True):
         img = cv2.cvtColor(read_grey(path), cv2.COLOR_GRAY2BGR)
         if det.found:
@@ -27,8 +44,13 @@ def write_calibration_report(
             cv2.circle(img, c0, 8, (0, 0, 255), 2)  # corner 0: the board's origin
         text = (f"rms {view.rms_px:.3f} px" if view.used else (view.dropped or "not used"))
         cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2)
-        cv2.imwrite(str(out_dir / f"{path.stem}_corners.png"), img)
+        name = corner_picture_name(path)
+        yield name, encode_picture(img, ".png", what=name)
+    yield SUMMARY_NAME, summary_figure(result)
 
+
+def summary_figure(result: CalibrationResult) -> bytes:
+    """PNG bytes of the figure of per-view fit and held-out errors and the coverage grid."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,7 +78,7 @@ def write_calibration_report(
     ax2.set_ylabel("v (px)")
     fig.colorbar(im, ax=ax2, shrink=0.8)
     fig.tight_layout()
-    out = out_dir / "calibration_report.png"
-    fig.savefig(out, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
-    return out
+    return buf.getvalue()

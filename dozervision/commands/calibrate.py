@@ -33,7 +33,11 @@ def parse_pattern(text: str) -> tuple[int, int]:
     return cols, rows
 
 
-positive_mm = number("a length in mm", low=0, low_open=True)
+#: a board's square edge, mm: beyond these bounds the calibration's numbers lose precision
+#: (at 1e-20 mm OpenCV fails; at 1e4 mm its standard deviations are already wrong)
+SQUARE_MM = (0.01, 2000.0)
+square_mm = number("a square edge in mm", low=SQUARE_MM[0], high=SQUARE_MM[1])
+jobs_count = number("a whole number of threads", integer=True, low=1, high=256)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -44,9 +48,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("images", nargs="+", metavar="IMAGES", help="image paths or globs")
     p.add_argument("--pattern", type=parse_pattern, required=True,
                    help="inner corners, columns x rows, e.g. 9x6")
-    p.add_argument("--square", type=positive_mm, required=True, help="square edge, mm")
-    p.add_argument("-o", "--output", type=Path, required=True, help="camera file to write (YAML)")
-    p.add_argument("--ros", type=Path, metavar="FILE", help="also write a ROS camera_info YAML")
+    p.add_argument("--square", type=square_mm, required=True,
+                   help=f"square edge, mm ({SQUARE_MM[0]:g} to {SQUARE_MM[1]:g})")
+    p.add_argument("-o", "--output", type=Path, required=True,
+                   help="camera file to write (.yaml or .yml)")
+    p.add_argument("--ros", type=Path, metavar="FILE",
+                   help="also write a ROS camera_info YAML (.yaml or .yml)")
     p.add_argument("--detector", choices=DETECTORS, default="classic",
                    help="classic: findChessboardCorners + adaptive cornerSubPix (default); "
                         "sb: findChessboardCornersSB")
@@ -59,7 +66,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write annotated corner images and a summary figure here")
-    p.add_argument("--jobs", type=int, default=2, help="parallel detection threads (default 2)")
+    p.add_argument("--jobs", type=jobs_count, default=2,
+                   help="parallel detection threads, 1 or more (default 2)")
     p.set_defaults(func=run_calibrate)
 
     f = sub.add_parser(
@@ -71,8 +79,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--camera", type=Path, required=True, help="calibrated camera file")
     f.add_argument("--pattern", type=parse_pattern, required=True,
                    help="inner corners, columns x rows, e.g. 7x5")
-    f.add_argument("--square", type=positive_mm, required=True, help="square edge, mm")
-    f.add_argument("-o", "--output", type=Path, required=True, help="camera file to write")
+    f.add_argument("--square", type=square_mm, required=True,
+                   help=f"square edge, mm ({SQUARE_MM[0]:g} to {SQUARE_MM[1]:g})")
+    f.add_argument("-o", "--output", type=Path, required=True,
+                   help="camera file to write (.yaml or .yml; the --camera file is fine)")
+    f.add_argument("--rig", type=Path, default=None,
+                   help="rig configuration the floor pose is checked against (default: "
+                        "packaged)")
     f.add_argument("--detector", choices=DETECTORS, default="classic")
     f.add_argument("--json", action="store_true", help="print a machine-readable summary")
     f.set_defaults(func=run_calibrate_floor)
@@ -129,8 +142,11 @@ def _warn(message: str) -> None:
 
 
 def run_calibrate_floor(args: argparse.Namespace) -> int:
+    from dozervision.config import load_rig
+
     res = calibrate_floor_images(args.images, args.camera, args.pattern, args.square,
-                                 args.output, detector=args.detector, warn=_warn)
+                                 args.output, detector=args.detector, warn=_warn,
+                                 rig=load_rig(args.rig))
     if args.json:
         print(json.dumps(floor_summary(res, args.output), indent=2))
         return 0
@@ -141,4 +157,6 @@ def run_calibrate_floor(args: argparse.Namespace) -> int:
     print(f"floor resolution {res.resolution_mm_per_px:.3f} mm/px; camera "
           f"{res.camera_height_mm:.1f} mm above the floor")
     print(f"wrote {args.output}")
+    for w in res.warnings:
+        _warn(w)
     return 0

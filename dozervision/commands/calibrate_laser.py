@@ -3,7 +3,8 @@
 Without ``--known-height`` the scans are of the bare floor (exact model); with it they are of
 objects of those heights, and ``--floor`` adds bare-floor scans. The engine, its checks and
 its files are :mod:`dozervision.laser.calibration_run`'s; a fit that fails its checks exits 2
-after printing its residuals, the file not written unless ``--force``.
+after printing its residuals, the file not written unless ``--force``. The output is checked
+before any scan is read.
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         f"{DEFAULT_MAX_RESIDUAL_MM:g})")
     p.add_argument("--force", action="store_true",
                    help="write the output file even when the fit fails the checks")
+    p.add_argument("--no-laser-off", action="store_true",
+                   help="estimate the background of each frame instead of subtracting the "
+                        "laser-off image (for scans without one)")
     p.set_defaults(func=run)
 
 
@@ -75,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         floor_scans=tuple(args.floor), model=args.model, camera=args.camera, rig=args.rig,
         output=args.output, start=args.start, fit_known=args.fit_known,
         fit_deg_per_microstep=args.fit_deg_per_microstep, f_degree=args.f_degree,
-        max_residual_mm=args.max_residual, force=args.force)
+        max_residual_mm=args.max_residual, force=args.force, no_laser_off=args.no_laser_off)
     for line in calibrate_from_scans(request):
         print(line)
     return 0

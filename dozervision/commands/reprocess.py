@@ -31,8 +31,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "reprocess", help="height maps of recorded scan directories (offline)",
         description="Extract, triangulate and grid every frame of each scan directory: "
                     "heightmap.npz, heightmap.png, mean_height.png, cloud.ply and "
-                    "reprocess.json in OUT/<scan name>/ (default: the scan directory). Scans "
-                    "already processed with the same inputs are skipped unless --force.",
+                    "reprocess.json in OUT/<scan name>/ (default: the scan directory), written "
+                    "together or not at all. Scans already processed with the same inputs (the "
+                    "frame images present, the manifest, camera, laser and rig files, the "
+                    "options) are skipped unless --force; a scan another reprocess is working "
+                    "on is refused.",
     )
     p.add_argument("scans", nargs="+", type=Path, metavar="SCAN_DIR", help="scan directories")
     p.add_argument("-o", "--output", type=Path, default=None, metavar="OUT",

@@ -9,9 +9,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dozervision.commands.argtypes import number
 from dozervision.errors import UserError
+
+if TYPE_CHECKING:
+    from dozervision.tracking.session import SessionResult
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -44,6 +48,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         "URL, e.g. /dev/ttyUSB0, socket://host:port); baud from the rig config")
     p.add_argument("--serial-log", type=Path, default=None, metavar="FILE.jsonl",
                    help="JSON-lines log of every frame sent to and received from PC1")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="record the frames as they come (grey PNGs and timestamps.csv) into "
+                        "a new or empty DIR; --source DIR replays them exactly")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
@@ -52,19 +59,40 @@ _positive_int = number("a whole number", integer=True, low=1)
 
 
 def run(args: argparse.Namespace) -> int:
-    from dozervision.tracking.session import run_session
+    """Exit 0; 1 when the run gave no result (the camera gave up, every frame lost); 2 when it
+    was stopped by a bad frame or an output that failed (the summary is printed first)."""
+    from dozervision.tracking.session import SessionStopped, run_session
 
-    result = run_session(
-        args.source, camera_path=args.camera, rig_path=args.rig, log_path=args.log,
-        preview_path=args.preview, max_frames=args.max_frames, fps=args.fps,
-        timestamps_path=args.timestamps, realtime=args.realtime, serial_port=args.serial,
-        serial_log_path=args.serial_log)
-    if not args.quiet:
-        for line in result.lines():
-            print(line)
+    try:
+        result = run_session(
+            args.source, camera_path=args.camera, rig_path=args.rig, log_path=args.log,
+            preview_path=args.preview, max_frames=args.max_frames, fps=args.fps,
+            timestamps_path=args.timestamps, realtime=args.realtime, serial_port=args.serial,
+            serial_log_path=args.serial_log, record_path=args.record,
+            ctrl_c_ends_run=getattr(args, "ctrl_c_ends_run", True))
+    except SessionStopped as stopped:
+        if stopped.result.summary.frames:
+            _report(stopped.result, args.quiet)
+        raise UserError(str(stopped)) from None
+    _report(result, args.quiet)
     if result.failure is not None:
         print(f"dozervision: error: {result.failure}", file=sys.stderr)
         return 1
-    if result.summary.frames == 0:
+    if result.summary.frames == 0 and not result.interrupted:
         raise UserError(f"{args.source}: the source delivered no frames")
+    if result.all_lost:
+        print(f"dozervision: error: {args.source}: the targets were found in none of the "
+              f"{result.summary.frames} frames; check the camera file, the rig's target sizes,"
+              " height and threshold, and the source", file=sys.stderr)
+        return 1
     return 0
+
+
+def _report(result: SessionResult, quiet: bool) -> None:
+    """The summary on stdout (unless ``quiet``), then the warnings on stderr."""
+    if not quiet:
+        for line in result.lines():
+            print(line)
+    sys.stdout.flush()
+    for w in result.warnings():
+        print(f"warning: {w}", file=sys.stderr)

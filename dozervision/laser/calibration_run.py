@@ -20,7 +20,15 @@ within 3 %): a fit figure, not an independent validation.
 
 Outputs (:mod:`dozervision.laser.laser_files`): the exact model's file has the format
 ``dozervision-laser-exact``, the reference model's ``dozervision-reference-model``; both are
-JSON, which is also YAML.
+JSON, which is also YAML. The output is checked before any scan is read
+(:func:`dozervision.outputs.check_outputs`: not a directory or device, not one of the inputs,
+in an existing writable directory) and written atomically (an interrupted or failed write
+leaves the old file as it was).
+
+The exact fit starts from ``start`` or the rig's nominal geometry,
+:meth:`~dozervision.laser.plane.LaserGeometry.from_rig` (``[laser] axis_x``, ``start_angle``,
+``start_stripe_x``, ``height_above_floor``: what a tape measures), and says so. Scans without
+a laser-off image are accepted with ``no_laser_off`` (each frame's background estimated).
 
 The fit fails (a one-line :class:`UserError` after the residual lines, the file not written
 unless ``force``) when the optimiser does not converge, a known height has no points on it, or
@@ -81,7 +89,8 @@ class LaserCalibrationRequest:
     geometry); ``fit_known``: the known-height scans join the exact fit (else they only check
     it); ``fit_deg_per_microstep``: fit the angle per microstep too; ``f_degree``: degree of the
     reference model's f(p); ``max_residual_mm``: the largest accepted mean absolute residual;
-    ``force``: write the file even when the fit fails the checks.
+    ``force``: write the file even when the fit fails the checks; ``no_laser_off``: estimate
+    each frame's background instead of subtracting the laser-off image (scans without one).
     """
 
     scans: tuple[Path, ...]
@@ -97,6 +106,7 @@ class LaserCalibrationRequest:
     f_degree: int = 2
     max_residual_mm: float = DEFAULT_MAX_RESIDUAL_MM
     force: bool = False
+    no_laser_off: bool = False
 
 
 @dataclass(frozen=True)
@@ -176,12 +186,14 @@ def exact_calibration(req: LaserCalibrationRequest, rig: RigConfig, camera: Came
 
     start = (load_laser_geometry(req.start) if req.start is not None
              else LaserGeometry.from_rig(rig))
+    origin = str(req.start) if req.start is not None else f"the rig {rig.source}"
     heights = req.known_heights_mm
     floor, known = (floor_extra, main_scans) if heights else (main_scans, [])
     cal = calibrate_laser(floor, camera, start, known_scans=known, known_heights_mm=heights,
                           fit_known=req.fit_known,
                           fit_deg_per_microstep=req.fit_deg_per_microstep)
-    lines = [f"exact model from {len(floor)} floor scan(s) and {len(known)} known-height "
+    lines = [f"start ({origin}): {start.describe()}",
+             f"exact model from {len(floor)} floor scan(s) and {len(known)} known-height "
              f"scan(s); fitted {', '.join(cal.fitted)}", *cal.report()]
     problems = []
     if not cal.success:
@@ -317,15 +329,35 @@ def accept(run: CalibrationRun, output: Path, force: bool) -> Iterator[str]:
     if run.problems and not force:
         raise UserError(f"{output}: not written, the {run.what} fit failed: {problems} (check "
                         "the scans and --known-height; --force writes anyway)")
-    try:
-        output.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{output.parent}: cannot create the output directory "
-                        f"({exc.strerror or exc})") from None
     write_laser_file(run.document, output)
     if run.problems:
         yield f"warning: the {run.what} fit failed: {problems}"
     yield f"wrote {output}"
+
+
+def _read(directory: Path, no_laser_off: bool) -> Scan:
+    """A scan directory; without its laser-off image when ``no_laser_off``."""
+    import dataclasses
+
+    from dozervision.laser.scandir import read_scan
+
+    scan = read_scan(directory, allow_no_laser_off=no_laser_off)
+    return dataclasses.replace(scan, laser_off=None) if no_laser_off else scan
+
+
+def check_output(req: LaserCalibrationRequest, scans: Sequence[Scan],
+                 *more_inputs: str | Path | None) -> None:
+    """Refuse an output that cannot be written (:func:`dozervision.outputs.check_outputs`)
+    or that is one of the inputs: the scans' manifests and images, the camera, the start
+    file, the rig file and ``more_inputs``."""
+    from dozervision.outputs import check_outputs
+
+    inputs: list[Path | str | None] = [req.camera, req.start, req.rig, *more_inputs]
+    for d in (*req.scans, *req.floor_scans):
+        inputs.append(Path(d) / "manifest.json")
+    for s in scans:
+        inputs += [s.laser_off, *(f.path for f in s.frames)]
+    check_outputs([req.output], inputs)
 
 
 def calibrate_from_scans(req: LaserCalibrationRequest) -> Iterator[str]:
@@ -334,14 +366,17 @@ def calibrate_from_scans(req: LaserCalibrationRequest) -> Iterator[str]:
     that fails its checks raises a one-line UserError after its figures (unless
     ``req.force``)."""
     from dozervision.config import load_rig
-    from dozervision.laser.scandir import read_scan
 
     check_request(req)
+    check_output(req, ())
     rig = load_rig(req.rig)
-    main_scans = [read_scan(d) for d in req.scans]
-    floor_extra = [read_scan(d) for d in req.floor_scans]
+    main_scans = [_read(d, req.no_laser_off) for d in req.scans]
+    floor_extra = [_read(d, req.no_laser_off) for d in req.floor_scans]
     camera, cam_path = scan_camera(req.camera, rig, main_scans + floor_extra)
+    check_output(req, main_scans + floor_extra, cam_path, rig.source)
     yield f"camera {cam_path}"
+    if req.no_laser_off:
+        yield "background: estimated from each frame (--no-laser-off); no laser-off image used"
     for s in main_scans + floor_extra:
         if not s.frames:
             raise UserError(f"{s.manifest_path}: the scan has no frame to calibrate from")

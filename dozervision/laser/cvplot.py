@@ -250,6 +250,8 @@ def legend(img: np.ndarray, right: int, top: int, labels: Sequence[str],
         put_text(img, s, x0 + 42, yc, va="centre")
 
 
-def write_png(img: np.ndarray, path) -> bool:
-    """``cv2.imwrite`` of a PNG (fast compression: these are small, flat pictures)."""
-    return bool(cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 3]))
+def encode_png(img: np.ndarray) -> bytes | None:
+    """``img`` as PNG bytes (fast compression: these are small, flat pictures); None if the
+    encoder fails. Written by the caller through :mod:`dozervision.outputs`."""
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    return buf.tobytes() if ok else None

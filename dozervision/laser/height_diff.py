@@ -7,6 +7,11 @@ the cells known in both (measured, or filled between two stripes unless ``measur
 (post - pre per cell, :func:`~dozervision.laser.heightmap_files.save_difference_png`) and
 ``diff_mean_height.png`` (the mean height along X before and after,
 :func:`~dozervision.laser.heightmap_files.plot_mean_height_along_x`). World frame, mm.
+
+The pictures' directory is created if need be and both pictures are checked before either map
+is read (:func:`dozervision.outputs.check_outputs`: not a directory or a device, not PRE or
+POST, the directory writable), then written together (:class:`dozervision.outputs.OutputSet`):
+on a full disk neither old picture is replaced.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from dozervision.errors import UserError
+from dozervision.errors import UserError, os_reason
 from dozervision.laser.heightmap import GridMismatchError, HeightMap, VolumeChange, volume_change
 
 __all__ = ["DIFF_MEAN_HEIGHT_NAME", "DIFF_NAME", "HeightDiff", "diff_height_maps"]
@@ -64,6 +69,9 @@ def diff_height_maps(
     from dozervision.laser.heightmap_files import load_npz
 
     pre_path, post_path = Path(pre_path), Path(post_path)
+    out = Path(picture_dir) if picture_dir is not None else post_path.parent
+    if pictures and pre_path.is_file() and post_path.is_file():  # else load_npz says why
+        _check_pictures(out, (pre_path, post_path))
     pre, post = load_npz(pre_path), load_npz(post_path)
     use_filled = not measured_only
     try:
@@ -73,16 +81,31 @@ def diff_height_maps(
                         "cell size and task space (the rig config's heightmap.cell_size)") from None
     if vc.cells_compared == 0:
         raise UserError(f"{pre_path} and {post_path}: no cell is known in both height maps")
-    written: list[Path] = []
+    written: tuple[Path, ...] = ()
     if pictures:
-        from dozervision.laser.heightmap_files import plot_mean_height_along_x, save_difference_png
+        from dozervision.laser.heightmap_files import difference_png, mean_height_png
+        from dozervision.outputs import OutputSet
 
-        out = Path(picture_dir) if picture_dir is not None else post_path.parent
         title = (f"{pre_path.name} -> {post_path.name}: removed {vc.removed_cm3:.1f} cm^3, "
                  f"added {vc.added_cm3:.1f} cm^3, net {vc.net_cm3:+.1f} cm^3")
-        written.append(save_difference_png(pre, post, out / DIFF_NAME, title, use_filled))
-        written.append(plot_mean_height_along_x(
-            [pre, post], out / DIFF_MEAN_HEIGHT_NAME,
-            labels=[f"pre ({pre_path.name})", f"post ({post_path.name})"],
-            title="mean height across Y, per X, before and after"))
-    return HeightDiff(pre_path, post_path, pre, post, vc, bool(measured_only), tuple(written))
+        with OutputSet(out) as files:
+            files.write_bytes(DIFF_NAME, difference_png(pre, post, title, use_filled))
+            files.write_bytes(DIFF_MEAN_HEIGHT_NAME, mean_height_png(
+                [pre, post], labels=[f"pre ({pre_path.name})", f"post ({post_path.name})"],
+                title="mean height across Y, per X, before and after"))
+        written = (out / DIFF_NAME, out / DIFF_MEAN_HEIGHT_NAME)
+    return HeightDiff(pre_path, post_path, pre, post, vc, bool(measured_only), written)
+
+
+def _check_pictures(out: Path, inputs: tuple[Path, ...]) -> None:
+    """Create the pictures' directory ``out`` if need be and check both pictures can be
+    written there (one-line UserError otherwise)."""
+    from dozervision.outputs import check_outputs
+
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: not a directory (-o names the directory of the pictures)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out}: cannot create the directory ({os_reason(exc)})") from None
+    check_outputs([out / DIFF_NAME, out / DIFF_MEAN_HEIGHT_NAME], inputs)

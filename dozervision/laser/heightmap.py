@@ -22,7 +22,11 @@ reference rig, so with 2 mm cells about half the cells lie between two stripes),
 
 Gridding is vectorised (``np.bincount``) and splits into :func:`accumulate` (per-cell sums and
 counts, a :class:`PartialGrid`) and :func:`merge`, so a caller can grid frame by frame or in
-parallel workers and combine the partial grids exactly.
+parallel workers and combine the partial grids exactly (a worker sends only the cells it
+touched, :meth:`PartialGrid.sparse`). A partial grid may also keep which frames measured each
+cell (:class:`CellFrames`), so that the bridges never span a frame missing from the scan: its
+gap stays unknown. :func:`scanned_area` is the part of the grid a scan swept and its camera
+sees, over which coverage is reported.
 """
 
 from __future__ import annotations
@@ -151,11 +155,11 @@ class GridSpec:
 
 
 def task_space_grid(rig: RigConfig) -> GridSpec:
-    """The height-map grid of a rig: X 0..scanned_length, Y -width..0, cells of cell_size (mm)."""
-    ts = rig.task_space
-    return GridSpec.from_ranges(
-        rig.heightmap.cell_size_mm, (0.0, ts.scanned_length_mm), (-ts.width_mm, 0.0)
-    )
+    """The height-map grid of a rig: ``[heightmap]`` X x_min..x_max, Y y_min..y_max (mm, world;
+    the reference rig's X 0..1200, Y -500..0), cells of ``cell_size``."""
+    hm = rig.heightmap
+    return GridSpec.from_ranges(hm.cell_size_mm, (hm.x_min_mm, hm.x_max_mm),
+                                (hm.y_min_mm, hm.y_max_mm))
 
 
 def grid_from_centres(x_mm: np.ndarray, y_mm: np.ndarray, cell_mm: float) -> GridSpec:
@@ -313,35 +317,118 @@ class HeightMap:
 # --------------------------------------------------------------------------------------------
 
 
+#: :attr:`CellFrames.first` of a cell without points
+NO_FIRST_FRAME = np.iinfo(np.int32).max
+
+
+@dataclass(frozen=True, eq=False)
+class CellFrames:
+    """Which frames measured each cell: the lowest (``first``) and highest (``last``) index of
+    the frames (in the scan's listed order, missing frames counted) whose points fell in it;
+    (ny, nx) int32, ``NO_FIRST_FRAME`` / -1 where none did. A bridge between two cells
+    (:func:`bridge_sweep_gaps`) spans the frames between them."""
+
+    first: np.ndarray
+    last: np.ndarray
+
+    def transposed(self) -> CellFrames:
+        return CellFrames(self.first.T, self.last.T)
+
+
 @dataclass(eq=False)
 class PartialGrid:
     """Per-cell sums of Z (mm, float64) and point counts on a grid: gridding not yet averaged.
 
     Add points with :meth:`add`, combine partial grids from frames or workers with :func:`merge`
-    (exact: sums and counts add), and average with :meth:`to_heightmap`. Picklable.
+    (exact: sums and counts add), and average with :meth:`to_heightmap`. Picklable. When made
+    with ``track_frames``, it also keeps the lowest and highest frame index of each cell's
+    points (``frame_first``, ``frame_last``: :meth:`frames`), given to :meth:`add` per point.
     """
 
     grid: GridSpec
     sum_mm: np.ndarray
     count: np.ndarray
     outside: int = 0
+    frame_first: np.ndarray | None = None
+    frame_last: np.ndarray | None = None
 
     @classmethod
-    def empty(cls, grid: GridSpec) -> PartialGrid:
+    def empty(cls, grid: GridSpec, track_frames: bool = False) -> PartialGrid:
         """No points yet."""
-        return cls(grid, np.zeros(grid.shape, np.float64), np.zeros(grid.shape, np.int64))
+        first = last = None
+        if track_frames:
+            first = np.full(grid.shape, NO_FIRST_FRAME, np.int32)
+            last = np.full(grid.shape, -1, np.int32)
+        return cls(grid, np.zeros(grid.shape, np.float64), np.zeros(grid.shape, np.int64),
+                   0, first, last)
 
-    def add(self, points_xyz_mm: np.ndarray) -> PartialGrid:
+    @property
+    def tracks_frames(self) -> bool:
+        return self.frame_first is not None
+
+    def add(self, points_xyz_mm: np.ndarray, frames: np.ndarray | None = None) -> PartialGrid:
         """Bin (N, 3) world points (X, Y, Z in mm) into this grid, in place; returns self.
 
         Points outside the grid or with a non-finite coordinate are not binned; they are counted
-        in ``outside``.
+        in ``outside``. ``frames`` (N,): the frame index of each point, needed when the grid
+        tracks frames.
         """
-        s, c, out = _bin(points_xyz_mm, self.grid)
+        if self.tracks_frames != (frames is not None):
+            raise ValueError("frames are given exactly when the grid tracks them")
+        s, c, out, flat, ok = _bin(points_xyz_mm, self.grid)
         self.sum_mm += s
         self.count += c
         self.outside += out
+        if frames is not None:
+            f = np.asarray(frames).reshape(-1)[ok].astype(np.int32)
+            np.minimum.at(self.frame_first.reshape(-1), flat, f)
+            np.maximum.at(self.frame_last.reshape(-1), flat, f)
         return self
+
+    def merge_in(self, part: PartialGrid) -> PartialGrid:
+        """Add another partial grid of the same grid into this one, in place (no copy of
+        either: a fine grid is big); returns self. The frames of the cells stay tracked only
+        if both track them. Raises :class:`GridMismatchError` if the grids differ."""
+        self.grid.check_same(part.grid)
+        self.sum_mm += part.sum_mm
+        self.count += part.count
+        self.outside += part.outside
+        if self.tracks_frames and part.tracks_frames:
+            np.minimum(self.frame_first, part.frame_first, out=self.frame_first)
+            np.maximum(self.frame_last, part.frame_last, out=self.frame_last)
+        else:
+            self.frame_first = self.frame_last = None
+        return self
+
+    def sparse(self) -> SparseGrid:
+        """The cells with points only (what a worker sends back: a chunk of frames touches a
+        small part of the grid)."""
+        flat = np.flatnonzero(self.count)
+        first = last = None
+        if self.tracks_frames:
+            first, last = self.frame_first.ravel()[flat], self.frame_last.ravel()[flat]
+        return SparseGrid(self.grid, flat, self.sum_mm.ravel()[flat], self.count.ravel()[flat],
+                          self.outside, first, last)
+
+    def add_sparse(self, part: SparseGrid) -> PartialGrid:
+        """Add a :class:`SparseGrid` of the same grid into this one, in place; returns self."""
+        self.grid.check_same(part.grid)
+        self.sum_mm.ravel()[part.cells] += part.sum_mm
+        self.count.ravel()[part.cells] += part.count
+        self.outside += part.outside
+        if self.tracks_frames and part.frame_first is not None:
+            f, la = self.frame_first.ravel(), self.frame_last.ravel()
+            f[part.cells] = np.minimum(f[part.cells], part.frame_first)
+            la[part.cells] = np.maximum(la[part.cells], part.frame_last)
+        else:
+            self.frame_first = self.frame_last = None
+        return self
+
+    def frames(self) -> CellFrames | None:
+        """The frames of each cell (None unless the grid tracks them)."""
+        if not self.tracks_frames:
+            return None
+        return CellFrames(self.frame_first, self.frame_last)
 
     def to_heightmap(self) -> HeightMap:
         """Mean Z of each cell; NaN where no point fell."""
@@ -352,14 +439,32 @@ class PartialGrid:
                          self.outside)
 
 
-def _bin(points_xyz_mm: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray, int]:
-    """Per-cell sums and counts of (N, 3) points, and how many were outside or not finite."""
+@dataclass(eq=False)
+class SparseGrid:
+    """A :class:`PartialGrid`'s cells that have points: their flat indices ``cells``
+    (``iy * nx + ix``, increasing) and, per cell, the sum of Z (mm), the count and (optionally)
+    the first and last frame. :meth:`PartialGrid.add_sparse` adds it into a grid."""
+
+    grid: GridSpec
+    cells: np.ndarray
+    sum_mm: np.ndarray
+    count: np.ndarray
+    outside: int = 0
+    frame_first: np.ndarray | None = None
+    frame_last: np.ndarray | None = None
+
+
+def _bin(points_xyz_mm: np.ndarray, grid: GridSpec
+         ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]:
+    """Per-cell sums and counts of (N, 3) points, how many were outside or not finite, the
+    flat cell index of each binned point and which points were binned (N,) bool."""
     p = np.asarray(points_xyz_mm)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must be an (N, 3) array of X, Y, Z in mm, got {p.shape}")
     n = grid.nx * grid.ny
     if p.shape[0] == 0:
-        return np.zeros(grid.shape), np.zeros(grid.shape, np.int64), 0
+        return (np.zeros(grid.shape), np.zeros(grid.shape, np.int64), 0,
+                np.empty(0, np.intp), np.zeros(0, bool))
     inv = 1.0 / grid.cell_mm
     # float64 even for float32 points, so a point is binned the same whatever its dtype
     fx = np.subtract(p[:, 0], grid.x0_mm, dtype=np.float64)
@@ -374,29 +479,30 @@ def _bin(points_xyz_mm: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndar
     flat += fx[ok].astype(np.intp)  # fx, fy >= 0 here, so truncation is floor
     s = np.bincount(flat, weights=z[ok], minlength=n).reshape(grid.shape)
     c = np.bincount(flat, minlength=n).reshape(grid.shape).astype(np.int64, copy=False)
-    return s, c, int(p.shape[0] - flat.size)
+    return s, c, int(p.shape[0] - flat.size), flat, ok
 
 
-def accumulate(points_xyz_mm: np.ndarray, grid: GridSpec) -> PartialGrid:
-    """Per-cell sums and counts of (N, 3) world points (mm) on ``grid``: a :class:`PartialGrid`."""
-    return PartialGrid.empty(grid).add(points_xyz_mm)
+def accumulate(points_xyz_mm: np.ndarray, grid: GridSpec,
+               frames: np.ndarray | None = None) -> PartialGrid:
+    """Per-cell sums and counts of (N, 3) world points (mm) on ``grid``: a :class:`PartialGrid`
+    (tracking the frames of the cells when ``frames``, each point's frame index, is given)."""
+    return PartialGrid.empty(grid, frames is not None).add(points_xyz_mm, frames)
 
 
 def merge(parts: Iterable[PartialGrid]) -> PartialGrid:
-    """Combine partial grids of the same grid (sums, counts and outside counts add).
+    """Combine partial grids of the same grid (sums, counts and outside counts add; the frames
+    of the cells are kept when every part tracks them). The parts are consumed one at a time,
+    so a generator of them never holds more than one besides the sum.
 
     Raises :class:`GridMismatchError` if the grids differ, ValueError if there is none.
     """
-    parts = list(parts)
-    if not parts:
-        raise ValueError("merge needs at least one partial grid")
-    grid = parts[0].grid
-    out = PartialGrid.empty(grid)
+    out: PartialGrid | None = None
     for part in parts:
-        grid.check_same(part.grid)
-        out.sum_mm += part.sum_mm
-        out.count += part.count
-        out.outside += part.outside
+        if out is None:
+            out = PartialGrid.empty(part.grid, part.tracks_frames)
+        out.merge_in(part)
+    if out is None:
+        raise ValueError("merge needs at least one partial grid")
     return out
 
 
@@ -481,7 +587,8 @@ def fill_small_holes(hm: HeightMap, max_hole_cells: int = DEFAULT_MAX_HOLE_CELLS
 
 
 def bridge_sweep_gaps(
-    hm: HeightMap, max_gap_mm: float | np.ndarray, axis: str = "x",
+    hm: HeightMap, max_gap_mm: float | np.ndarray, axis: str = "x", *,
+    frames: CellFrames | None = None, missing: np.ndarray | None = None,
 ) -> HeightMap:
     """Interpolate across the gaps the sweep leaves between neighbouring stripes; a new map.
 
@@ -497,6 +604,11 @@ def bridge_sweep_gaps(
     :func:`sweep_gap_limits_mm`), taken at the middle of the gap. Filled cells are flagged in
     ``filled`` and keep ``count == 0``; measured cells are never changed, and cells filled
     before (e.g. by :func:`fill_small_holes`) neither bound nor receive a bridge.
+
+    ``frames`` (which frames measured each cell) and ``missing`` (bool, one per frame in the
+    scan's listed order: the frame's image is absent): a bridge only joins stripes of frames
+    that are neighbours among those the scan took; one whose two cells' frames enclose a
+    missing frame is not made, and its gap stays unknown (the scan never saw it).
     """
     if axis not in ("x", "y"):
         raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
@@ -504,6 +616,7 @@ def bridge_sweep_gaps(
     h = hm.height_mm
     if axis == "y":
         measured, h = measured.T, h.T
+        frames = frames.transposed() if frames is not None else None
     n_lines, n = measured.shape
     limit = np.broadcast_to(np.asarray(max_gap_mm, dtype=np.float64), (n,))
     idx = np.arange(n)
@@ -515,6 +628,8 @@ def bridge_sweep_gaps(
     li, ri = np.where(cand, left, 0), np.where(cand, right, 0)
     mid = (li + ri) // 2
     cand &= (ri - li) * hm.cell_mm <= limit[mid] + 1e-9
+    if frames is not None and missing is not None and np.any(missing):
+        cand[cand] = ~_spans_missing(frames, missing, np.nonzero(cand), li[cand], ri[cand])
     if not cand.any():
         return hm
     rows = np.nonzero(cand)
@@ -528,6 +643,21 @@ def bridge_sweep_gaps(
     if axis == "y":
         height, filled = height.T, filled.T
     return HeightMap(height, hm.x_mm, hm.y_mm, hm.count, filled, hm.cell_mm, hm.points_outside)
+
+
+def _spans_missing(frames: CellFrames, missing: np.ndarray, rows: tuple[np.ndarray, ...],
+                   left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """For bridges from cell ``(line, left)`` to ``(line, right)`` (``rows[0]`` the lines):
+    whether a missing frame lies strictly between the lowest and highest frame of the two
+    cells (bool, one per bridge)."""
+    line = rows[0]
+    lo = np.minimum(frames.first[line, left], frames.first[line, right]).astype(np.int64)
+    hi = np.maximum(frames.last[line, left], frames.last[line, right]).astype(np.int64)
+    # before[k]: missing frames with an index < k
+    before = np.concatenate([[0], np.cumsum(np.asarray(missing, dtype=np.int64))])
+    n = len(missing)
+    lo, hi = np.clip(lo, 0, n - 1), np.clip(hi, 0, n - 1)
+    return (hi > lo + 1) & (before[hi] - before[np.minimum(lo + 1, n)] > 0)
 
 
 def sweep_gap_limits_mm(
@@ -555,19 +685,49 @@ def sweep_gap_limits_mm(
 
 def bridge_scan_gaps(
     hm: HeightMap, laser: LaserGeometry, microsteps: np.ndarray,
-    factor: float = DEFAULT_BRIDGE_FACTOR,
+    factor: float = DEFAULT_BRIDGE_FACTOR, *, frames: CellFrames | None = None,
+    missing: np.ndarray | None = None,
 ) -> HeightMap:
     """:func:`bridge_sweep_gaps` of a scan's map, with limits from its laser geometry.
 
-    The stripes of a scan lie on the floor at ``laser.floor_x(microsteps)`` (world X, mm, at the
-    grid's middle Y) and sweep along X; a gap may span ``factor`` local spacings plus a cell
-    (:func:`sweep_gap_limits_mm`). ``factor`` 0 returns ``hm`` unchanged.
+    ``microsteps``: the stepper position of every frame the scan lists (those whose image is
+    missing included, flagged in ``missing``, so that a missing frame does not widen the local
+    spacing); their stripes lie on the floor at ``laser.floor_x(microsteps)`` (world X, mm, at
+    the grid's middle Y) and sweep along X; a gap may span ``factor`` local spacings plus a
+    cell (:func:`sweep_gap_limits_mm`), and never a missing frame (with ``frames``, the frames
+    that measured each cell). ``factor`` 0 returns ``hm`` unchanged.
     """
     if factor <= 0 or len(microsteps) < 2:
         return hm
     y_mid = float(np.mean(hm.y_mm))
     xs = laser.floor_x(np.asarray(microsteps, dtype=np.float64), y_mid)
-    return bridge_sweep_gaps(hm, sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm, factor), "x")
+    return bridge_sweep_gaps(hm, sweep_gap_limits_mm(xs, hm.x_mm, hm.cell_mm, factor), "x",
+                             frames=frames, missing=missing)
+
+
+def scanned_area(grid: GridSpec, camera, laser: LaserGeometry,
+                 microsteps: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: the cells of ``grid`` the scan swept and the camera sees: between the
+    floor stripes of the first and last of ``microsteps`` (per grid row, at Z = 0), with the
+    cell centre at Z = 0 inside the image of ``camera`` (a
+    :class:`~dozervision.camera.model.CameraModel` with a floor pose)."""
+    ms = np.asarray(microsteps, dtype=np.float64)
+    out = np.zeros(grid.shape, bool)
+    if ms.size == 0:
+        return out
+    xs = laser.floor_x(ms[[0, -1]][:, None], grid.y_mm[None, :])
+    lo, hi = np.nanmin(xs, axis=0), np.nanmax(xs, axis=0)  # per grid row
+    w, h = camera.image_size
+    rows = max(1, 2**18 // grid.nx)  # a block of rows at a time: a fine grid is big
+    for r0 in range(0, grid.ny, rows):
+        y = grid.y_mm[r0:r0 + rows]
+        cx, cy = np.meshgrid(grid.x_mm, y)
+        swept = (cx >= lo[r0:r0 + rows, None]) & (cx <= hi[r0:r0 + rows, None])
+        uv = camera.world_to_pixel(np.stack([cx, cy, np.zeros_like(cx)], axis=-1))
+        seen = ((uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0)
+                & (uv[..., 1] <= h - 1))
+        out[r0:r0 + rows] = swept & seen
+    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -4,6 +4,11 @@ OpenCV (the pictures, :mod:`dozervision.laser.cvplot`) and open3d are imported i
 that need them, so importing this module (and the tracker) stays fast. Every bad file is a
 one-line :class:`UserError` naming it.
 
+Every file is written through :mod:`dozervision.outputs` (a temporary file, fsynced, renamed:
+on a full disk the old file stays). The ``*_bytes`` functions give a file's contents, for a
+caller that commits several files together (:class:`dozervision.outputs.OutputSet`); the
+``save_*`` functions write one file (creating its directory).
+
 The ``.npz`` format (numpy ``savez_compressed``, read without pickle):
 
 ====================  ===========  =======  =====================================================
@@ -23,6 +28,7 @@ key                   shape        dtype    meaning
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import zipfile
@@ -49,22 +55,58 @@ DIFF_CMAP = "RdBu"  # red: surface lowered (material removed), blue: raised (add
 # --------------------------------------------------------------------------------------------
 
 
-def save_npz(hm: HeightMap, path: str | os.PathLike[str]) -> Path:
-    """Write a height map to ``path`` (``.npz``, compressed; keys in the module docstring)."""
+def npz_bytes(hm: HeightMap) -> bytes:
+    """The ``.npz`` file of a height map (compressed; keys in the module docstring)."""
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf, height_mm=hm.height_mm, x_mm=hm.x_mm, y_mm=hm.y_mm, count=hm.count,
+        filled=hm.filled, cell_mm=np.float64(hm.cell_mm),
+        points_outside=np.int64(hm.points_outside), format=np.str_(FORMAT),
+        version=np.int64(VERSION),
+    )
+    return buf.getvalue()
+
+
+def _save(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` safely (:func:`dozervision.outputs.write_bytes`), creating
+    its directory; a problem is a UserError naming the file."""
+    from dozervision.outputs import write_bytes
+
     path = Path(path)
     if path.parent != Path():
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"{path}: cannot create its directory ({exc.strerror or exc})") \
+                from None
+    return write_bytes(path, data)
+
+
+def save_npz(hm: HeightMap, path: str | os.PathLike[str]) -> Path:
+    """Write a height map to ``path`` (``.npz``, compressed; keys in the module docstring)."""
+    return _save(path, npz_bytes(hm))
+
+
+#: how the files a height map could be mistaken for begin
+_ZIP_MAGIC = b"PK\x03\x04"
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _not_npz(head: bytes) -> str | None:
+    """What a file that begins with ``head`` is, when it cannot be an ``.npz`` (a zip archive
+    of ``.npy`` arrays): a message, or None when it may be one."""
+    if head.startswith(_ZIP_MAGIC):
+        return None
+    if head.startswith(_NPY_MAGIC):
+        return "not a height map (a bare .npy array, not an .npz)"
+    if not head:
+        return "not a height map (.npz): the file is empty"
     try:
-        with open(path, "wb") as f:  # an open file: numpy would otherwise append '.npz'
-            np.savez_compressed(
-                f, height_mm=hm.height_mm, x_mm=hm.x_mm, y_mm=hm.y_mm, count=hm.count,
-                filled=hm.filled, cell_mm=np.float64(hm.cell_mm),
-                points_outside=np.int64(hm.points_outside), format=np.str_(FORMAT),
-                version=np.int64(VERSION),
-            )
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write height map ({exc.strerror or exc})") from None
-    return path
+        head.decode("utf-8")
+        return ("not a height map (.npz, a zip archive of arrays): it is a text file; height "
+                "maps are written by `dozervision reprocess` (heightmap.npz)")
+    except UnicodeDecodeError:
+        return "not a height map (.npz): not a zip archive of arrays"
 
 
 def load_npz(path: str | os.PathLike[str]) -> HeightMap:
@@ -74,6 +116,14 @@ def load_npz(path: str | os.PathLike[str]) -> HeightMap:
         raise UserError(f"{path}: height map not found")
     if path.is_dir():
         raise UserError(f"{path}: is a directory, not a height map (.npz)")
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read height map ({exc.strerror or exc})") from None
+    problem = _not_npz(head)
+    if problem is not None:
+        raise UserError(f"{path}: {problem}")
     try:
         data = np.load(path, allow_pickle=False)
         if not isinstance(data, np.lib.npyio.NpzFile):
@@ -85,7 +135,7 @@ def load_npz(path: str | os.PathLike[str]) -> HeightMap:
     except OSError as exc:
         raise UserError(f"{path}: cannot read height map ({exc.strerror or exc})") from None
     except (ValueError, zipfile.BadZipFile, zlib.error, EOFError) as exc:
-        raise UserError(f"{path}: not a height map (.npz): {_first_line(exc)}") from None
+        raise UserError(f"{path}: not a height map (.npz): {_npz_problem(exc)}") from None
     missing = [k for k in REQUIRED_KEYS if k not in arrays]
     if missing:
         raise UserError(f"{path}: not a height map (missing {', '.join(missing)})")
@@ -108,6 +158,15 @@ def load_npz(path: str | os.PathLike[str]) -> HeightMap:
                          arrays["filled"], float(cell), int(outside))
     except (ValueError, TypeError) as exc:
         raise UserError(f"{path}: not a valid height map: {_first_line(exc)}") from None
+
+
+def _npz_problem(exc: BaseException) -> str:
+    """numpy's reason a zip is not an npz, in our words (numpy suggests ``allow_pickle``, which
+    would let a file run code: an array of Python objects is simply not a height map)."""
+    text = _first_line(exc)
+    if "allow_pickle" in text or "pickled" in text:
+        return "it holds Python objects, not arrays of numbers"
+    return text
 
 
 def _first_line(exc: BaseException) -> str:
@@ -204,20 +263,24 @@ def _draw_map(hm: HeightMap, values: np.ndarray, cmap_name: str, symmetric: bool
     return img
 
 
-def _write(img: np.ndarray, path: Path) -> Path:
+def png_bytes(img: np.ndarray, what: str = "picture") -> bytes:
+    """``img`` (BGR or grey, 8-bit) encoded as a PNG (fast compression: these are small, flat
+    pictures); an encoder failure is a UserError."""
     from dozervision.laser import cvplot
 
-    try:
-        if path.parent != Path():
-            path.parent.mkdir(parents=True, exist_ok=True)
-        ok = cvplot.write_png(img, path)
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write picture ({exc.strerror or exc})") from None
-    except Exception as exc:  # cv2.error: not a writable image path
-        raise UserError(f"{path}: cannot write picture ({_first_line(exc)})") from None
-    if not ok:
-        raise UserError(f"{path}: cannot write picture")
-    return path
+    data = cvplot.encode_png(img)
+    if data is None:
+        raise UserError(f"the {what} could not be encoded as a PNG")
+    return data
+
+
+def height_map_png(hm: HeightMap, title: str | None = None) -> bytes:
+    """The PNG of :func:`save_png`."""
+    filled = int(np.count_nonzero(hm.filled))
+    sub = (f"{100 * hm.coverage:.1f} % of cells measured"
+           + (f", {filled} filled" if filled else "") + ", grey: unknown")
+    return png_bytes(_draw_map(hm, hm.height_mm, HEIGHT_CMAP, False, "height Z (mm)", title,
+                               sub), "height map picture")
 
 
 def save_png(hm: HeightMap, path: str | os.PathLike[str], title: str | None = None) -> Path:
@@ -227,11 +290,16 @@ def save_png(hm: HeightMap, path: str | os.PathLike[str], title: str | None = No
     is the 0.5..99.5 percentile of the known heights; a triangle at an end of the bar shows
     that there are heights beyond it.
     """
-    filled = int(np.count_nonzero(hm.filled))
-    sub = (f"{100 * hm.coverage:.1f} % of cells measured"
-           + (f", {filled} filled" if filled else "") + ", grey: unknown")
-    img = _draw_map(hm, hm.height_mm, HEIGHT_CMAP, False, "height Z (mm)", title, sub)
-    return _write(img, Path(path))
+    return _save(path, height_map_png(hm, title))
+
+
+def difference_png(pre: HeightMap, post: HeightMap, title: str | None = None,
+                   use_filled: bool = False) -> bytes:
+    """The PNG of :func:`save_difference_png`."""
+    d = height_difference(pre, post, use_filled)
+    sub = "red: lowered (removed), blue: raised (added), grey: not known in both"
+    return png_bytes(_draw_map(pre, d, DIFF_CMAP, True, "height change post - pre (mm)", title,
+                               sub), "difference picture")
 
 
 def save_difference_png(
@@ -243,10 +311,7 @@ def save_difference_png(
     Red: the surface went down (material removed); blue: it went up (added). The colour range is
     symmetric, from the 0.5..99.5 percentile of the absolute change.
     """
-    d = height_difference(pre, post, use_filled)
-    sub = "red: lowered (removed), blue: raised (added), grey: not known in both"
-    img = _draw_map(pre, d, DIFF_CMAP, True, "height change post - pre (mm)", title, sub)
-    return _write(img, Path(path))
+    return _save(path, difference_png(pre, post, title, use_filled))
 
 
 MEAN_HEIGHT_SIZE_PX = (1100, 605)  # width, height
@@ -262,6 +327,12 @@ def plot_mean_height_along_x(
     panel: mean height of the known cells of each X column (gaps where none is known); lower
     panel: the percentage of each column's cells that are known.
     """
+    return _save(path, mean_height_png(maps, labels, title))
+
+
+def mean_height_png(maps: HeightMap | Sequence[HeightMap], labels: Sequence[str] | None = None,
+                    title: str | None = None) -> bytes:
+    """The PNG of :func:`plot_mean_height_along_x`."""
     from dozervision.laser import cvplot
 
     if isinstance(maps, HeightMap):
@@ -304,7 +375,7 @@ def plot_mean_height_along_x(
                       [c for _, c in named])
     cvplot.put_text(img, title or "mean height of the known cells across Y, per X",
                     left + upper.width / 2, 26, cvplot.LARGE, ha="centre")
-    return _write(img, Path(path))
+    return png_bytes(img, "mean-height chart")
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,11 +426,11 @@ def save_ply(
     default the 0.5..99.5 percentile of the heights). Written with open3d, imported here only;
     if open3d cannot be imported, a plain numpy writer produces the same file layout.
     """
+    from dozervision.outputs import write_with
+
     path = Path(path)
     pts = cloud_points(points_or_hm)
     rgb = height_colours(pts[:, 2], vmin, vmax)
-    if path.parent != Path():
-        path.parent.mkdir(parents=True, exist_ok=True)
     try:
         import open3d as o3d
     except Exception:  # ImportError, or OSError for a missing system library (libGL)
@@ -367,14 +438,31 @@ def save_ply(
     pcd = o3d.geometry.PointCloud()
     pcd.points = o3d.utility.Vector3dVector(pts)
     pcd.colors = o3d.utility.Vector3dVector(rgb)
-    if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False, print_progress=False):
-        raise UserError(f"{path}: cannot write point cloud")
-    return path
+
+    def write(tmp: Path) -> None:  # open3d reports a failed write only by its return value
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False, print_progress=False):
+            raise UserError(f"{path}: cannot write point cloud")
+
+    if path.parent != Path():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    return write_with(path, write, check=_ply_complete(len(pts)))
+
+
+def _ply_complete(n: int):
+    """A check that a binary PLY of ``n`` vertices (x y z double, RGB uchar) is whole."""
+    def check(tmp: Path) -> None:
+        if tmp.stat().st_size < 27 * n:
+            raise UserError(f"{tmp}: point cloud cut short")
+    return check
 
 
 def write_ply_numpy(points_mm: np.ndarray, rgb: np.ndarray, path: str | os.PathLike[str]) -> Path:
     """Binary little-endian PLY of (N, 3) points (float64) and (N, 3) RGB in 0..1 (uchar)."""
-    path = Path(path)
+    return _save(path, ply_bytes(points_mm, rgb))
+
+
+def ply_bytes(points_mm: np.ndarray, rgb: np.ndarray) -> bytes:
+    """The binary PLY of :func:`write_ply_numpy` (the same layout as open3d's)."""
     n = points_mm.shape[0]
     rec = np.empty(n, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
                              ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -386,10 +474,4 @@ def write_ply_numpy(points_mm: np.ndarray, rgb: np.ndarray, path: str | os.PathL
         f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    try:
-        with open(path, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(rec.tobytes())
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write point cloud ({exc.strerror or exc})") from None
-    return path
+    return header.encode("ascii") + rec.tobytes()

@@ -61,16 +61,13 @@ class ReferenceLaser:
 
 
 def write_laser_file(doc: dict, path: str | os.PathLike) -> Path:
-    """Write a laser file's document as indented JSON; returns the path.
-
-    An unwritable path is a one-line :class:`UserError` naming it.
+    """Write a laser file's document as indented JSON, atomically
+    (:func:`dozervision.outputs.write_text`: a full disk or an interruption leaves the old
+    file); returns the path. An unwritable path is a one-line :class:`UserError` naming it.
     """
-    p = Path(path)
-    try:
-        p.write_text(json.dumps(doc, indent=1) + "\n")
-    except OSError as exc:
-        raise UserError(f"{p}: cannot write laser calibration ({exc.strerror or exc})") from None
-    return p
+    from dozervision.outputs import write_text
+
+    return write_text(Path(path), json.dumps(doc, indent=1) + "\n")
 
 
 def save_laser_calibration(cal: LaserCalibration, path: str | os.PathLike) -> Path:

@@ -198,27 +198,27 @@ class LaserGeometry:
     # --- construction ---------------------------------------------------------------------------
     @classmethod
     def from_rig(
-        cls, rig: RigConfig | None = None, *, start_angle_deg: float | str | None = None,
+        cls, rig: RigConfig | None = None, *, start_angle_deg: float | None = None,
         axis_y_mm: float | None = None,
     ) -> LaserGeometry:
-        """The nominal geometry of a rig file (a starting point for calibration).
+        """The nominal geometry of a rig file: what it says the scanner is (the starting point
+        of ``calibrate-laser``).
 
-        The axis runs along world +Y at ``[laser] height_above_floor`` (h_L = 1080 mm), above the
-        middle of the task space's width (Y = -width/2, where the fan's apex is taken to be)
-        unless ``axis_y_mm`` is given. Microstep 0 is the first laser-on frame; its stripe lies
-        on the floor at X = 0, so the axis is at X = -h_L tan(theta0).
+        The axis runs along world +Y at ``[laser] height_above_floor`` (h_L), at world X
+        ``[laser] axis_x``, above the middle of the task space's width (Y = -width/2, where the
+        fan's apex is taken to be) unless ``axis_y_mm`` is given. Of ``axis_x``,
+        ``start_angle`` (theta0, at microstep 0) and ``start_stripe_x`` (where microstep 0's
+        stripe meets the floor), those set to ``"auto"`` are derived from the others
+        (:data:`dozervision.config.LASER_START_RULES`; stripe X = axis X + h_L tan(theta0)).
+        Given one of the two positions alone, theta0 is the angle at which the rig's frame
+        schedule (``[laser] frame_microsteps()``: 60 x 2 + 214 x 1 = 334 microsteps = 18.79 deg
+        by default) sweeps exactly ``[task_space] scanned_length`` (1200 mm) on the floor,
+        h_L (tan(theta0 + 18.79 deg) - tan(theta0)) = 1200 mm: theta0 = 46.37 deg. The packaged
+        rig gives the stripe at X = 0, so the axis is at X = -1133 mm; the stripe then moves
+        4.46 mm per frame at the start and 6.0 mm at the far end (A.6.2: < 7 mm).
 
-        ``start_angle_deg`` (theta0):
-
-        * ``None`` (default): derived so that the rig's frame schedule
-          (``[laser] frame_microsteps()``: 60 x 2 + 214 x 1 = 334 microsteps = 18.79 deg by
-          default) sweeps exactly ``[task_space] scanned_length`` (1200 mm) on the floor, i.e.
-          h_L (tan(theta0 + 18.79 deg) - tan(theta0)) = 1200 mm: theta0 = 46.37 deg, the axis at
-          X = -1133 mm. The stripe then moves 4.46 mm per frame at the start and 6.0 mm at the far
-          end (A.6.2: < 7 mm), and the 60 coarse frames cover the first ~310 mm;
-        * ``"rig"``: the rig file's ``[laser] start_angle`` (46 deg, the same derivation rounded;
-          it sweeps 1175 mm);
-        * a number: that angle, deg.
+        ``start_angle_deg``: this angle (deg) instead of the rig's, with the rig's axis X or
+        stripe X (the axis X when both are given).
         """
         from dozervision.config import default_rig
 
@@ -226,20 +226,29 @@ class LaserGeometry:
         las = rig.laser
         h = las.height_above_floor_mm
         step = las.microstep_deg
-        if start_angle_deg is None:
-            ms = las.frame_microsteps()
-            theta0 = nominal_start_angle_deg(h, (ms[-1] - ms[0]) * step,
-                                             rig.task_space.scanned_length_mm)
-        elif start_angle_deg == "rig":
-            theta0 = las.start_angle_deg
-        elif isinstance(start_angle_deg, str):
-            raise ValueError(f"start_angle_deg must be None, 'rig' or a number, got "
-                             f"{start_angle_deg!r}")
-        else:
-            theta0 = float(start_angle_deg)
-        x_axis = -h * math.tan(math.radians(theta0))
+        theta0 = las.start_angle_deg if start_angle_deg is None else float(start_angle_deg)
+        x_axis, x_stripe = las.axis_x_mm, las.start_stripe_x_mm
+        if theta0 is None:
+            if x_axis is not None and x_stripe is not None:
+                theta0 = math.degrees(math.atan2(x_stripe - x_axis, h))
+            else:
+                ms = las.frame_microsteps()
+                theta0 = nominal_start_angle_deg(h, (ms[-1] - ms[0]) * step,
+                                                 rig.task_space.scanned_length_mm)
+        if x_axis is None:
+            if x_stripe is None:
+                raise ValueError("the rig gives neither [laser] axis_x nor start_stripe_x")
+            x_axis = x_stripe - h * math.tan(math.radians(theta0))
         y_axis = -rig.task_space.width_mm / 2.0 if axis_y_mm is None else float(axis_y_mm)
         return cls((x_axis, y_axis, h), (0.0, 1.0, 0.0), theta0, step)
+
+    def describe(self) -> str:
+        """One line: the axis's X and height, the angle at microstep 0 and where that stripe
+        meets the floor (mm, deg, world frame)."""
+        x, y, z = self.axis_point_mm
+        stripe = float(self.floor_x(0.0, y))
+        return (f"axis X {x:.1f} mm, {z:.1f} mm above the floor; {self.angle0_deg:.3f} deg at "
+                f"microstep 0, its stripe at X {stripe:.1f} mm")
 
     # --- files ----------------------------------------------------------------------------------
     def to_json(self) -> dict:

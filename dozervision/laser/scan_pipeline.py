@@ -2,12 +2,12 @@
 
 For every scan directory (:mod:`dozervision.laser.scandir`): the stripe of every frame is
 extracted inside its search band, triangulated with the exact model (scan camera + laser
-geometry), binned by world X, Y on the rig's task-space grid, the gaps between neighbouring
-stripes bridged along the sweep (flagged filled; :func:`~dozervision.laser.heightmap.
-bridge_scan_gaps`, rig ``heightmap.bridge_gaps``, none with ``measured_only``), and written
-to ``OUT/<scan name>/`` (default: the scan directory itself). A reference-model calibration
-as the laser file gives the heights by A.26/A.30 instead
-(:func:`~dozervision.laser.reference_model.stripe_points`):
+geometry), binned by world X, Y on the rig's grid, the gaps between neighbouring stripes
+bridged along the sweep (flagged filled; :func:`~dozervision.laser.heightmap.
+bridge_scan_gaps`, rig ``heightmap.bridge_gaps``, none with ``measured_only``; never across a
+frame missing from the scan), and written to ``OUT/<scan name>/`` (default: the scan directory
+itself). A reference-model calibration as the laser file gives the heights by A.26/A.30
+instead (:func:`~dozervision.laser.reference_model.stripe_points`):
 
 =================  ==========================================================================
 file               contents
@@ -19,6 +19,14 @@ cloud.ply          every triangulated point, world mm, coloured by height (unles
 reprocess.json     inputs, counts, coverage, time, frames without stripe, missing/extra frames
 =================  ==========================================================================
 
+A scan's files are committed together or not at all (:class:`dozervision.outputs.OutputSet`,
+``reprocess.json`` last, the old one removed first and the renames done with Ctrl-C held
+back): an interrupted run or a full disk leaves the old files, and what an interrupted run
+left (temporary files) is removed by the next. Each output directory is locked
+(:data:`LOCK_NAME`, ``flock``) from the start of a run to the end of its scan: a second
+``reprocess`` of the same scan is refused in one line. Every output is checked before any
+work starts (:func:`dozervision.outputs.check_outputs`).
+
 Inputs: the camera from :attr:`ReprocessOptions.camera`, else the manifest's ``camera``
 (relative to the scan directory); the laser file (:func:`~dozervision.laser.laser_files.
 load_laser`) from :attr:`ReprocessOptions.laser`, else ``calib/laser.yaml`` (relative to the
@@ -27,14 +35,16 @@ the rig (default: packaged), which gives the grid and the stripe threshold, beam
 orientation.
 
 Parallel: frames are split into chunks (:func:`split_frames`) processed by ``jobs`` worker
-processes (forked, so they start with everything imported), each returning a
+processes (forked, so they start with everything imported; they ignore Ctrl-C, which this
+process handles by stopping them), each returning a
 :class:`~dozervision.laser.heightmap.PartialGrid` and its per-frame counts, merged exactly. The
 chunks of every scan are queued at once, so while the main process writes one scan's files the
 workers already extract the next.
 
-A scan is skipped when its ``heightmap.npz`` is newer than its ``manifest.json`` and its
-``reprocess.json`` records the same inputs (file contents of camera, laser and rig, estimator,
-background; :func:`up_to_date`) unless ``force``.
+A scan is skipped when its ``reprocess.json`` records the same inputs (:func:`up_to_date`):
+the contents of the manifest, camera, laser and rig files, the frame set (which frame images
+exist, with their sizes and modification times), the estimator, background and the other
+options, and every output it lists is there; unless ``force``.
 
 :func:`reprocess_scans` runs it all and yields :data:`Event` s for the caller to show; it
 prints nothing.
@@ -42,9 +52,11 @@ prints nothing.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import signal
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -52,7 +64,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dozervision.errors import UserError
+from dozervision.errors import UserError, os_reason
 from dozervision.laser.laser_files import DEFAULT_LASER_FILE, ReferenceLaser, load_laser
 
 if TYPE_CHECKING:  # imported when a scan is processed, not for the command's start-up
@@ -60,11 +72,13 @@ if TYPE_CHECKING:  # imported when a scan is processed, not for the command's st
 
     from dozervision.camera.model import CameraModel
     from dozervision.config import RigConfig
-    from dozervision.laser.heightmap import GridSpec, HeightMap, PartialGrid
+    from dozervision.laser.heightmap import GridSpec, HeightMap, PartialGrid, SparseGrid
     from dozervision.laser.plane import LaserGeometry
     from dozervision.laser.scandir import Scan
+    from dozervision.outputs import OutputSet
 
 __all__ = [
+    "LOCK_NAME",
     "MEAN_HEIGHT_NAME",
     "REPORT_NAME",
     "ChunkResult",
@@ -87,6 +101,10 @@ HEIGHTMAP_NAME = "heightmap.npz"
 HEIGHTMAP_PNG_NAME = "heightmap.png"
 MEAN_HEIGHT_NAME = "mean_height.png"
 CLOUD_NAME = "cloud.ply"
+#: the lock file of an output directory (held with flock while a run works on its scan)
+LOCK_NAME = ".reprocess.lock"
+#: what runs before the OutputSet left (an interrupted write): removed by the next run
+_OLD_PART = f".{HEIGHTMAP_NAME}.part"
 MIN_CHUNK_FRAMES = 8  # a chunk reloads the laser-off image and computes its bands: not fewer
 CHUNK_FRAMES = 40
 
@@ -184,23 +202,28 @@ class Settings:
 
 @dataclasses.dataclass
 class Job:
-    """One scan to process: its inputs, output directory and chunk futures."""
+    """One scan to process: its inputs, output directory, the lock on it (a file descriptor,
+    None while not held) and its chunk futures."""
 
     scan: Scan
     camera: CameraModel
     out: Path
     inputs: dict
     orientation: str
+    lock: int | None = None
     chunks: list[list[int]] = dataclasses.field(default_factory=list)
     futures: list[Future] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
 class ChunkResult:
-    """What a worker returns for a chunk of a scan's frames (indices ``frames``)."""
+    """What a worker returns for a chunk of a scan's frames (indices ``frames``): the cells it
+    measured (with the frames of each, as indices in the manifest's list; sparse, so that a
+    fine grid costs the main process one grid, not one per chunk), points per frame, and the
+    points themselves when a cloud is written."""
 
     frames: list[int]
-    partial: PartialGrid
+    partial: SparseGrid
     counts: np.ndarray
     points: np.ndarray | None  # float32 (N, 3), finite rows, only when a cloud is written
 
@@ -211,21 +234,26 @@ def process_chunk(scan: Scan, frames: list[int], camera: CameraModel,
     """Extract, triangulate and grid frames ``frames`` (indices into ``scan.frames``).
 
     ``laser``: a :class:`~dozervision.laser.plane.LaserGeometry` (the exact model) or a
-    :class:`~dozervision.laser.laser_files.ReferenceLaser`.
+    :class:`~dozervision.laser.laser_files.ReferenceLaser`. The partial grid keeps which
+    frames (:attr:`~dozervision.laser.scandir.ScanFrame.index`, the manifest's order) measured
+    each cell, so that no bridge is made across a missing frame.
     """
     from dozervision.laser.heightmap import accumulate
 
     sub = dataclasses.replace(scan, frames=tuple(scan.frames[i] for i in frames))
+    listed = np.array([f.index for f in sub.frames], dtype=np.int64)
     if isinstance(laser, ReferenceLaser):
         pts, counts = reference_points(sub, camera, laser.model, orientation, estimator,
                                        extract_kw)
+        point_frames = np.repeat(listed, counts)
     else:
         from dozervision.laser.triangulation import extract_scan
 
         stripes = extract_scan(sub, camera, laser, estimator=estimator,
                                orientation=orientation, **extract_kw)
         pts, counts = stripes.triangulate(camera, laser), stripes.counts
-    partial = accumulate(pts, grid)
+        point_frames = listed[stripes.frame]
+    partial = accumulate(pts, grid, point_frames).sparse()
     cloud = None
     if want_points:
         cloud = pts[np.all(np.isfinite(pts), axis=1)].astype(np.float32)
@@ -284,14 +312,31 @@ class _Inline:
         pass
 
 
-def _single_thread() -> None:
+def _worker_start(lock_fds: tuple[int, ...] = ()) -> None:
+    """A worker's start: one OpenCV thread (the workers are the parallelism), Ctrl-C left to
+    the main process, which stops the workers (a worker interrupted mid-task would print its
+    traceback and break the pool), and the output directories' locks closed (a forked worker
+    would otherwise hold them until it ends)."""
     import cv2
 
-    cv2.setNumThreads(1)  # the workers are the parallelism
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for fd in lock_fds:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    cv2.setNumThreads(1)
 
 
-def _executor(jobs: int):
-    """``jobs`` worker processes, or this process alone when ``jobs`` is 1."""
+def _stop(pool) -> None:
+    """Stop a pool's work now: queued tasks cancelled, running workers terminated."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            proc.terminate()
+
+
+def _executor(jobs: int, lock_fds: tuple[int, ...] = ()):
+    """``jobs`` worker processes (which close ``lock_fds``), or this process alone when
+    ``jobs`` is 1."""
     if jobs <= 1:
         return _Inline()
     import multiprocessing
@@ -306,8 +351,8 @@ def _executor(jobs: int):
 
     cv2.setNumThreads(1)
     ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                               initializer=_single_thread)
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_start,
+                               initargs=(lock_fds,))
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,6 +366,27 @@ def _digest(path: Path) -> str:
         return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     except OSError:
         return "unreadable"
+
+
+def frame_set(scan: Scan) -> dict:
+    """What the up-to-date check knows of a scan's images: how many frames are present, the
+    names of the missing ones, and a digest of every present image's name, size and
+    modification time (the laser-off image's too): a restored, added or replaced frame
+    changes it."""
+    import hashlib
+
+    h = hashlib.sha256()
+    files = [(f.file, f.path) for f in scan.frames]
+    if scan.laser_off is not None:
+        files.append((scan.laser_off.name, scan.laser_off))
+    for name, path in files:
+        try:
+            st = path.stat()
+            h.update(f"{name} {st.st_size} {st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{name} unreadable\n".encode())
+    return {"present": len(scan.frames), "missing": [f.file for f in scan.missing],
+            "sha256": h.hexdigest()[:16]}
 
 
 def _laser_path(options: ReprocessOptions) -> Path:
@@ -429,82 +495,183 @@ def plan_jobs(scan_dirs: Sequence[Path], options: ReprocessOptions, st: Settings
             raise UserError(f"{d} and {outs[out.resolve()]} would both write into {out}: "
                             "scan directories need distinct names with -o")
         outs[out.resolve()] = Path(d)
-        inputs = {"camera": {"path": str(key), "sha256": _digest(cpath)}, **st.inputs}
+        inputs = {"camera": {"path": str(key), "sha256": _digest(cpath)},
+                  "manifest": {"path": str(scan.manifest_path.resolve()),
+                               "sha256": _digest(scan.manifest_path)},
+                  "frames": frame_set(scan), **st.inputs}
         jobs.append(Job(scan, camera, out, inputs, _orientation(st, camera, scan)))
     return jobs
 
 
-def up_to_date(out: Path, manifest: Path, inputs: dict) -> bool:
-    """Whether ``out`` holds a height map newer than ``manifest`` made from ``inputs``."""
-    npz, rep = out / HEIGHTMAP_NAME, out / REPORT_NAME
+def up_to_date(out: Path, inputs: dict) -> bool:
+    """Whether ``out`` holds a scan's outputs made from ``inputs``: its ``reprocess.json``
+    records them, and every output that report lists is there."""
     try:
-        if npz.stat().st_mtime_ns <= manifest.stat().st_mtime_ns:
-            return False
-        old = json.loads(rep.read_text())
+        old = json.loads((out / REPORT_NAME).read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(old, dict) and old.get("inputs") == inputs
+    if not isinstance(old, dict) or old.get("inputs") != inputs:
+        return False
+    outputs = old.get("outputs")
+    return isinstance(outputs, list) and all(
+        isinstance(n, str) and (out / n).is_file() for n in outputs)
+
+
+def _outputs(ply: bool) -> list[str]:
+    """A scan's output files, the report (the one committed last) at the end."""
+    return [HEIGHTMAP_NAME, HEIGHTMAP_PNG_NAME, MEAN_HEIGHT_NAME] + ([CLOUD_NAME] if ply else []) \
+        + [REPORT_NAME]
+
+
+def _job_inputs(job: Job) -> list[Path]:
+    """Every file a job reads (no output may be one of them)."""
+    scan = job.scan
+    files = [scan.manifest_path, Path(job.inputs["camera"]["path"]),
+             Path(job.inputs["laser"]["path"]), Path(job.inputs["rig"]["path"])]
+    if scan.laser_off is not None:
+        files.append(scan.laser_off)
+    return files + [f.path for f in scan.frames]
+
+
+# --------------------------------------------------------------------------------------------
+# Output directories: create, lock, clean
+
+
+def prepare_output(job: Job) -> None:
+    """Create the job's output directory, take its lock (:data:`LOCK_NAME`) and remove what an
+    interrupted run left there. A directory that cannot be written is left unlocked (no run
+    can write it; :func:`dozervision.outputs.check_outputs` refuses it if there is work to
+    do); one another run holds is a one-line UserError."""
+    import fcntl
+
+    from dozervision.outputs import remove_stale_temporaries
+
+    out = job.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out}: cannot create the output directory ({os_reason(exc)})") \
+            from None
+    writable = True
+    try:
+        fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        try:  # another user's lock file: it locks read-only too (without our pid in it)
+            fd = os.open(out / LOCK_NAME, os.O_RDONLY)
+            writable = False
+        except OSError:
+            return  # no lock file and none can be made: nobody can be writing here either
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 32).decode("ascii", "replace").strip()
+        os.close(fd)
+        who = f" (process {holder})" if holder.isdigit() else ""
+        raise UserError(f"{job.scan.directory}: the scan is being processed by another "
+                        f"`dozervision reprocess`{who} writing into {out}; wait for it to end") \
+            from None
+    if writable:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+    job.lock = fd
+    remove_stale_temporaries(out)
+    with contextlib.suppress(OSError):  # also on a read-only directory, where nothing is left
+        (out / _OLD_PART).unlink(missing_ok=True)
+
+
+def release(job: Job) -> None:
+    """Release the job's lock (if held)."""
+    if job.lock is not None:
+        os.close(job.lock)  # closing the descriptor releases the flock
+        job.lock = None
 
 
 # --------------------------------------------------------------------------------------------
 # One scan's outputs
 
 
-def write_cloud(pts: np.ndarray, path: Path) -> int:
-    """cloud.ply of the points, coloured by height; the number of points."""
-    from dozervision.laser.heightmap_files import height_colours, write_ply_numpy
+def scan_map(scan: Scan, partial: PartialGrid, geometry: LaserGeometry, bridge: float
+             ) -> HeightMap:
+    """One scan's height map from its merged partial grid, the gaps between its stripes
+    bridged (``bridge`` spacings, 0: none; ``geometry`` places the stripes), never across a
+    frame the manifest lists but whose image is missing (those gaps stay unknown)."""
+    from dozervision.laser.heightmap import bridge_scan_gaps
 
-    pts = pts.astype(np.float64)
-    # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
-    write_ply_numpy(pts, height_colours(pts[:, 2]), path)
-    return int(len(pts))
-
-
-def merge_chunks(scan: Scan, results: list[ChunkResult], geometry: LaserGeometry,
-                 bridge: float) -> tuple[HeightMap, np.ndarray]:
-    """One scan's height map from its chunks, the gaps between its stripes bridged
-    (``bridge`` spacings, 0: none; ``geometry`` places the stripes), and its points per
-    frame."""
-    from dozervision.laser.heightmap import bridge_scan_gaps, merge
-
-    counts = np.zeros(len(scan.frames), np.int64)
-    for r in results:
-        counts[r.frames] = r.counts
-    hm = merge(r.partial for r in results).to_heightmap()
-    return bridge_scan_gaps(hm, geometry, scan.microsteps, bridge), counts
+    listed = scan.listed
+    gone = {f.index for f in scan.missing}
+    missing = np.array([f.index in gone for f in listed], dtype=bool)
+    ms = np.array([f.microstep for f in listed], dtype=np.int64)
+    return bridge_scan_gaps(partial.to_heightmap(), geometry, ms, bridge,
+                            frames=partial.frames(), missing=missing)
 
 
-def write_outputs(hm: HeightMap, pts: np.ndarray | None, out: Path, title: str) -> int | None:
-    """Write the height map (as ``.heightmap.npz.part``: renamed into place by the caller once
-    the report is written, so that an interrupted run is never taken for a finished one), its
-    pictures and, if ``pts`` is given, the cloud. Returns the cloud's points (None: none)."""
+def _file_contents(hm: HeightMap, pts: np.ndarray | None, title: str) -> dict[str, bytes]:
+    """Every output but the report, encoded side by side (zlib, PNG encoding and most of numpy
+    release the GIL): {file name: contents}."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from dozervision.laser.heightmap_files import plot_mean_height_along_x, save_npz, save_png
+    from dozervision.laser import heightmap_files as hf
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out}: cannot create output directory ({exc.strerror or exc})") \
-            from None
-    # written side by side: zlib, PNG encoding and most of numpy release the GIL
+    def cloud() -> bytes:
+        p = pts.astype(np.float64)
+        # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
+        return hf.ply_bytes(p, hf.height_colours(p[:, 2]))
+
     with ThreadPoolExecutor(max_workers=2) as side:
-        writing = [side.submit(save_npz, hm, out / f".{HEIGHTMAP_NAME}.part"),
-                   side.submit(plot_mean_height_along_x, hm, out / MEAN_HEIGHT_NAME,
-                               title=f"{title}: mean height of the known cells across Y, per X")]
-        cloud = None if pts is None else side.submit(write_cloud, pts, out / CLOUD_NAME)
-        save_png(hm, out / HEIGHTMAP_PNG_NAME, title=title)
-        for fut in writing:
-            fut.result()
-        return None if cloud is None else cloud.result()
+        jobs = {HEIGHTMAP_NAME: side.submit(hf.npz_bytes, hm),
+                MEAN_HEIGHT_NAME: side.submit(
+                    hf.mean_height_png, hm,
+                    title=f"{title}: mean height of the known cells across Y, per X")}
+        if pts is not None:
+            jobs[CLOUD_NAME] = side.submit(cloud)
+        png = hf.height_map_png(hm, title=title)
+        out = {name: fut.result() for name, fut in jobs.items()}
+    return {HEIGHTMAP_NAME: out[HEIGHTMAP_NAME], HEIGHTMAP_PNG_NAME: png,
+            **{k: v for k, v in out.items() if k != HEIGHTMAP_NAME}}
+
+
+@contextlib.contextmanager
+def _ctrl_c_held():
+    """Hold back Ctrl-C (SIGINT) and SIGTERM for the block (a few renames): they take effect
+    when it ends, so that a set of files is renamed whole. Only in the main thread."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def commit_outputs(files: OutputSet, out: Path, written: Sequence[str]) -> None:
+    """Put a scan's staged files in place together: the old report removed first (so that
+    nothing is taken as up to date if this is cut short), the others renamed, the report last;
+    a cloud of an older run that this one did not write is removed (it would belong to other
+    inputs). Ctrl-C is held back meanwhile."""
+    with _ctrl_c_held():
+        try:
+            (out / REPORT_NAME).unlink(missing_ok=True)
+            if CLOUD_NAME not in written:
+                (out / CLOUD_NAME).unlink(missing_ok=True)
+        except OSError as exc:
+            raise UserError(f"{out / REPORT_NAME}: cannot replace ({os_reason(exc)})") \
+                from None
+        files.commit()
 
 
 def scan_report(job: Job, hm: HeightMap, counts: np.ndarray, n_cloud: int | None,
-                jobs: int, elapsed_s: float, phases_s: dict) -> dict:
+                scanned: np.ndarray, jobs: int, elapsed_s: float, phases_s: dict) -> dict:
     """reprocess.json's contents for one scan: ``n_cloud`` points in cloud.ply (None: not
-    written), ``elapsed_s`` its time, ``phases_s`` the main process's phases (s)."""
+    written), ``scanned`` the cells of the scanned area
+    (:func:`~dozervision.laser.heightmap.scanned_area`), ``elapsed_s`` its time, ``phases_s``
+    the main process's phases (s)."""
     scan = job.scan
     n = len(scan.frames)
+    n_scanned = int(scanned.sum())
     return {
         "format": "dozervision-reprocess", "version": REPORT_VERSION,
         "scan": str(scan.directory), "scan_id": scan.scan_id, "manifest": str(scan.manifest_path),
@@ -518,6 +685,11 @@ def scan_report(job: Job, hm: HeightMap, counts: np.ndarray, n_cloud: int | None
         "cells": int(hm.count.size), "cells_measured": int(np.count_nonzero(hm.count)),
         "cells_filled": int(np.count_nonzero(hm.filled)),
         "coverage": hm.coverage, "known_fraction": hm.known_fraction,
+        "scanned_cells": n_scanned,
+        "scanned_coverage": (float((hm.measured & scanned).sum()) / n_scanned
+                             if n_scanned else 0.0),
+        "scanned_known_fraction": (float((hm.known & scanned).sum()) / n_scanned
+                                   if n_scanned else 0.0),
         "height_range_mm": ([float(np.nanmin(hm.height_mm)), float(np.nanmax(hm.height_mm))]
                             if hm.n_points else None),
         "points_per_frame": {f.file: int(c) for f, c in zip(scan.frames, counts, strict=True)},
@@ -529,49 +701,62 @@ def scan_report(job: Job, hm: HeightMap, counts: np.ndarray, n_cloud: int | None
         "time_s": round(elapsed_s, 3), "jobs": jobs,
         # wall time of the main process's phases (setup and import: the first scan only)
         "time_phases_s": {k: round(v, 3) for k, v in phases_s.items()},
-        "outputs": [HEIGHTMAP_NAME, HEIGHTMAP_PNG_NAME, MEAN_HEIGHT_NAME]
-        + ([CLOUD_NAME] if n_cloud is not None else []),
+        "outputs": _outputs(n_cloud is not None)[:-1],
     }
 
 
 def summary_line(scan: Scan, hm: HeightMap, report: dict, elapsed_s: float, out: Path) -> str:
-    """The one line that says how a scan went: frames, points, coverage, time, notes."""
+    """The one line that says how a scan went: frames, points, coverage of the scanned area
+    and of the grid, time, notes (missing frames by name)."""
+    from dozervision.laser.scandir import name_list
+
     notes = []
     if not scan.complete:
         notes.append("scan incomplete (manifest complete: false)")
     if report["frames_without_stripe"]:
         notes.append(f"{len(report['frames_without_stripe'])} frame(s) without stripe (gaps)")
     if scan.missing:
-        notes.append(f"{len(scan.missing)} missing")
+        notes.append(f"{len(scan.missing)} missing, left as unknown gaps: "
+                     + name_list([f.file for f in scan.missing], limit=4))
     if scan.extra:
         notes.append(f"{len(scan.extra)} extra ignored")
     if scan.laser_off is None:
         notes.append("background estimated")
     note = f" [{'; '.join(notes)}]" if notes else ""
-    cover = (f"{100 * hm.known_fraction:.1f} % coverage ({100 * hm.coverage:.1f} % measured, "
-             f"{100 * (hm.known_fraction - hm.coverage):.1f} % between stripes)"
-             if hm.filled.any() else f"{100 * hm.coverage:.1f} % coverage (measured)")
+    known, measured = report["scanned_known_fraction"], report["scanned_coverage"]
+    cover = (f"{100 * known:.1f} % of the scanned area known ({100 * measured:.1f} % measured, "
+             f"{100 * (known - measured):.1f} % between stripes), "
+             f"{100 * hm.known_fraction:.1f} % of the grid"
+             if hm.filled.any() else
+             f"{100 * measured:.1f} % of the scanned area measured, "
+             f"{100 * hm.coverage:.1f} % of the grid")
     return (f"{scan.directory}: {report['frames_processed']} frames, {report['points']} points, "
             f"{cover}, {elapsed_s:.2f} s -> {out}{note}")
 
 
-def finish_scan(job: Job, results: list[ChunkResult], st: Settings,
-                options: ReprocessOptions, t0: float, phases: dict) -> ScanDone:
-    """Merge one scan's chunks, write its files and report; ``t0``: when its time began
-    (perf_counter s), ``phases``: the main process's times so far (s)."""
+def finish_scan(job: Job, partial: PartialGrid, counts: np.ndarray, pts: np.ndarray | None,
+                st: Settings, options: ReprocessOptions, t0: float, phases: dict) -> ScanDone:
+    """Grid one scan's merged chunks into its map, write its files together and its report;
+    ``t0``: when its time began (perf_counter s), ``phases``: the main process's times so far
+    (s)."""
+    from dozervision.laser.heightmap import scanned_area
+    from dozervision.outputs import OutputSet
+
     t_written = time.perf_counter()
     scan, out = job.scan, job.out
-    hm, counts = merge_chunks(scan, results, st.geometry, st.bridge)
-    pts = np.concatenate([r.points for r in results]) if options.ply else None
-    n_cloud = write_outputs(hm, pts, out, title=f"{scan.directory.name} ({scan.scan_id})")
-    t_end = time.perf_counter()
-    report = scan_report(job, hm, counts, n_cloud, options.jobs, t_end - t0,
-                         {**phases, "writing_s": t_end - t_written})
-    try:
-        (out / REPORT_NAME).write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(out / f".{HEIGHTMAP_NAME}.part", out / HEIGHTMAP_NAME)
-    except OSError as exc:
-        raise UserError(f"{out / REPORT_NAME}: cannot write ({exc.strerror or exc})") from None
+    hm = scan_map(scan, partial, st.geometry, st.bridge)
+    contents = _file_contents(hm, pts, title=f"{scan.directory.name} ({scan.scan_id})")
+    scanned = scanned_area(hm.grid, job.camera, st.geometry,
+                           np.array([f.microstep for f in scan.listed]))
+    with OutputSet(out, last=REPORT_NAME) as files:
+        for name, data in contents.items():
+            files.write_bytes(name, data)
+        t_end = time.perf_counter()
+        n_cloud = None if pts is None else int(len(pts))
+        report = scan_report(job, hm, counts, n_cloud, scanned, options.jobs, t_end - t0,
+                             {**phases, "writing_s": t_end - t_written})
+        files.write_text(REPORT_NAME, json.dumps(report, indent=1) + "\n")
+        commit_outputs(files, out, list(contents))
     return ScanDone(summary_line(scan, hm, report, t_end - t0, out), report, out)
 
 
@@ -579,11 +764,33 @@ def finish_scan(job: Job, results: list[ChunkResult], st: Settings,
 # The run
 
 
+def _gather(job: Job) -> Iterator[FramesDone | tuple[PartialGrid, np.ndarray, np.ndarray | None]]:
+    """A job's chunk results as they come, merged into one partial grid (not kept apart: a
+    fine grid is big): a :class:`FramesDone` per chunk, then (partial, counts, points)."""
+    from dozervision.laser.heightmap import PartialGrid
+
+    merged = None
+    counts = np.zeros(len(job.scan.frames), np.int64)
+    clouds = []
+    for k, fut in enumerate(job.futures):
+        r = fut.result()
+        job.futures[k] = None  # the result goes with its future
+        if merged is None:
+            merged = PartialGrid.empty(r.partial.grid, r.partial.frame_first is not None)
+        merged.add_sparse(r.partial)
+        counts[r.frames] = r.counts
+        if r.points is not None:
+            clouds.append(r.points)
+        yield FramesDone(len(r.frames))
+    yield merged, counts, (np.concatenate(clouds) if clouds else None)
+
+
 def _run_jobs(todo: list[Job], st: Settings, options: ReprocessOptions, t_start: float
               ) -> Iterator[Event]:
-    """Queue every chunk of every scan on the workers, then finish the scans in order."""
+    """Queue every chunk of every scan on the workers, then finish the scans in order; each
+    scan's lock is released once its files are written."""
     phases = {"setup_s": time.perf_counter() - t_start}
-    pool = _executor(options.jobs)
+    pool = _executor(options.jobs, tuple(j.lock for j in todo if j.lock is not None))
     try:
         for job in todo:
             job.chunks = split_frames(len(job.scan.frames), options.jobs)
@@ -593,21 +800,40 @@ def _run_jobs(todo: list[Job], st: Settings, options: ReprocessOptions, t_start:
         yield FramesQueued(sum(len(j.scan.frames) for j in todo))  # after the workers' fork
         t_prev = t_start
         for job in todo:
-            results = []
             t_wait = time.perf_counter()
-            for fut in job.futures:
-                results.append(fut.result())
-                yield FramesDone(len(results[-1].frames))
+            for item in _gather(job):
+                if isinstance(item, FramesDone):
+                    yield item
+                else:
+                    partial, counts, pts = item
             yield ScanExtracted(job.scan.directory)
             phases["waiting_for_workers_s"] = time.perf_counter() - t_wait
-            done = finish_scan(job, results, st, options, t_prev, phases)
+            done = finish_scan(job, partial, counts, pts if options.ply else None, st, options,
+                               t_prev, phases)
+            release(job)
             t_prev = time.perf_counter()
             phases = {}
             yield done
     except BaseException:  # an error, an interrupt, or the caller closing the events
-        pool.shutdown(wait=False, cancel_futures=True)
+        _stop(pool)
         raise
     pool.shutdown()
+
+
+def _prepare(jobs: list[Job], options: ReprocessOptions) -> Iterator[Notice | Job]:
+    """Lock every job's output directory; a :class:`Notice` for each scan up to date (its
+    lock released at once), else the job, after checking its outputs."""
+    from dozervision.outputs import check_outputs
+
+    for job in jobs:
+        prepare_output(job)
+        if not options.force and up_to_date(job.out, job.inputs):
+            release(job)
+            yield Notice(f"{job.scan.directory}: up to date ({job.out / HEIGHTMAP_NAME}), "
+                         "skipped (--force to redo)")
+            continue
+        check_outputs([job.out / n for n in _outputs(options.ply)], _job_inputs(job))
+        yield job
 
 
 def reprocess_scans(scan_dirs: Sequence[str | os.PathLike], options: ReprocessOptions
@@ -618,26 +844,31 @@ def reprocess_scans(scan_dirs: Sequence[str | os.PathLike], options: ReprocessOp
     unless ``options.force``), then, if any scan is left, a notice of an estimated background
     and a warning per scan with missing or unlisted frames; :class:`FramesQueued` once the
     workers run, :class:`FramesDone` per chunk, and per scan :class:`ScanExtracted` then
-    :class:`ScanDone` once its files are written. Bad inputs are one-line :class:`UserError` s
-    raised before any work starts (and a bad image when it is read). Close the iterator
-    (``contextlib.closing``) to stop the workers early.
+    :class:`ScanDone` once its files are written. Bad inputs, an output that cannot be written
+    and a scan another run is processing are one-line :class:`UserError` s raised before any
+    work starts (and a bad image when it is read). Close the iterator
+    (``contextlib.closing``) to stop the workers early; an interrupted scan leaves its old
+    files as they were.
     """
     t_start = time.perf_counter()
     st = resolve_settings(options)
     jobs = plan_jobs([Path(d) for d in scan_dirs], options, st)
-    todo = []
-    for job in jobs:
-        if not options.force and up_to_date(job.out, job.scan.manifest_path, job.inputs):
-            yield Notice(f"{job.scan.directory}: up to date ({job.out / HEIGHTMAP_NAME}), "
-                         "skipped (--force to redo)")
-        else:
-            todo.append(job)
-    if not todo:
-        return
-    if options.no_laser_off:
-        yield Notice("background: estimated from each frame (--no-laser-off); no laser-off "
-                     "image used")
-    for job in todo:
-        if job.scan.problems():
-            yield Notice(f"warning: {job.scan.problems()}", warning=True)
-    yield from _run_jobs(todo, st, options, t_start)
+    try:
+        todo = []
+        for item in _prepare(jobs, options):
+            if isinstance(item, Notice):
+                yield item
+            else:
+                todo.append(item)
+        if not todo:
+            return
+        if options.no_laser_off:
+            yield Notice("background: estimated from each frame (--no-laser-off); no laser-off "
+                         "image used")
+        for job in todo:
+            if job.scan.problems():
+                yield Notice(f"warning: {job.scan.problems()}", warning=True)
+        yield from _run_jobs(todo, st, options, t_start)
+    finally:
+        for job in jobs:
+            release(job)

@@ -29,8 +29,11 @@ Manifest (format version 2)::
 (:mod:`dozervision.link.protocol`), so that a manifest names the scan PC1 stepped for; by default
 :func:`new_scan_id` derives it from the start time. ``microstep`` is the absolute stepper position
 (microsteps, as the laser geometry counts them) at which the frame was captured; ``t_s`` the
-capture time in s since ``start_time``. Relative paths (``camera``, ``rig.path``) are relative to
-the scan directory; image files must be plain names inside it.
+capture time in s since ``start_time``, optional (absent or null in a recording without capture
+times; nothing reads it to make a height map). Relative paths (``camera``, ``rig.path``) are
+relative to the scan directory; image files must be plain names inside it. ``rig`` is a record
+of the rig file used at capture: any object (or null), none of its keys is required or read
+(``reprocess`` and ``calibrate-laser`` take the rig from ``--rig``).
 
 Version 1 manifests (written before the id went to PC1) carry a free string as ``scan_id``;
 they are still read, and get the integer :func:`scan_id_from_text` of that string.
@@ -54,7 +57,6 @@ import datetime as _dt
 import json
 import math
 import os
-import tempfile
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, is_dataclass
@@ -149,17 +151,20 @@ class ScanFrame:
 
     ``index`` is its position in the manifest's frame list (0-based), ``path`` the file in the
     scan directory, ``microstep`` the absolute stepper position (microsteps), ``t_s`` the capture
-    time (s since the scan's start time).
+    time (s since the scan's start time; None for a recording without capture times).
     """
 
     index: int
     file: str
     path: Path
     microstep: int
-    t_s: float
+    t_s: float | None = None
 
     def to_json(self) -> dict:
-        return {"file": self.file, "microstep": int(self.microstep), "t_s": float(self.t_s)}
+        row: dict[str, Any] = {"file": self.file, "microstep": int(self.microstep)}
+        if self.t_s is not None:
+            row["t_s"] = float(self.t_s)
+        return row
 
 
 @dataclass(frozen=True)
@@ -194,24 +199,31 @@ class Scan:
     manifest: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
+    def listed(self) -> tuple[ScanFrame, ...]:
+        """Every frame the manifest lists, present or missing, in the manifest's order."""
+        return tuple(sorted(self.frames + self.missing, key=lambda f: f.index))
+
+    @property
     def microsteps(self) -> np.ndarray:
         """Absolute stepper positions of :attr:`frames` (int64 microsteps)."""
         return np.array([f.microstep for f in self.frames], dtype=np.int64)
 
     @property
     def times_s(self) -> np.ndarray:
-        """Capture times of :attr:`frames`, s since the start time."""
-        return np.array([f.t_s for f in self.frames], dtype=np.float64)
+        """Capture times of :attr:`frames`, s since the start time (NaN where the manifest
+        gives none)."""
+        return np.array([np.nan if f.t_s is None else f.t_s for f in self.frames],
+                        dtype=np.float64)
 
     def problems(self) -> str:
         """One line listing missing and unlisted frames ("" when there are none)."""
         parts = []
         if self.missing:
             parts.append(f"{len(self.missing)} listed frame(s) missing: "
-                         + _name_list(f.file for f in self.missing))
+                         + name_list(f.file for f in self.missing))
         if self.extra:
             parts.append(f"{len(self.extra)} frame file(s) not in the manifest (ignored): "
-                         + _name_list(p.name for p in self.extra))
+                         + name_list(p.name for p in self.extra))
         if not parts:
             return ""
         return f"{self.directory}: " + "; ".join(parts)
@@ -226,7 +238,8 @@ class Scan:
         return None if self.laser_off is None else load_grey(self.laser_off, self.image_size)
 
 
-def _name_list(names: Iterable[str], limit: int = 8) -> str:
+def name_list(names: Iterable[str], limit: int = 8) -> str:
+    """``a, b, c, ... (N more)``: at most ``limit`` names, then how many more."""
     names = list(names)
     shown = ", ".join(names[:limit])
     return shown + (f", ... ({len(names) - limit} more)" if len(names) > limit else "")
@@ -235,18 +248,26 @@ def _name_list(names: Iterable[str], limit: int = 8) -> str:
 def load_grey(path: str | os.PathLike, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an 8-bit grey image (H, W) uint8; ``expected_size`` is (width, height) px.
 
-    A colour image is converted to grey. Missing, unreadable or corrupt files, images of
-    another bit depth and images of the wrong size are one-line :class:`UserError` s naming the
-    file.
+    A colour image is converted to grey. Missing, unreadable or corrupt files (what the decoder
+    prints is captured, :mod:`dozervision.native`: a damaged image it decodes all the same is
+    refused too), images of another bit depth and images of the wrong size are one-line
+    :class:`UserError` s naming the file.
     """
+    from dozervision.native import captured, damage_report
+
     p = Path(path)
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    with captured() as noise:
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    damage = damage_report(noise)
     if img is None:
         if not p.exists():
             raise UserError(f"{p}: image file not found")
         if p.is_dir():
             raise UserError(f"{p}: is a directory, not an image")
-        raise UserError(f"{p}: cannot read image (corrupt or not an image)")
+        raise UserError(f"{p}: cannot read image (corrupt or not an image"
+                        + (f": {damage})" if damage else ")"))
+    if damage:
+        raise UserError(f"{p}: damaged image (the decoder says: {damage})")
     if img.dtype != np.uint8:
         raise UserError(f"{p}: {img.dtype} image; scan images must be 8-bit grey")
     if img.ndim == 3:
@@ -304,8 +325,12 @@ def write_manifest(
     scan_id = new_scan_id(start) if scan_id is None else _checked_scan_id(scan_id)
     rows = []
     for f in frames:
-        row = f.to_json() if isinstance(f, ScanFrame) else {
-            "file": str(f["file"]), "microstep": int(f["microstep"]), "t_s": float(f["t_s"])}
+        if isinstance(f, ScanFrame):
+            row = f.to_json()
+        else:
+            row = {"file": str(f["file"]), "microstep": int(f["microstep"])}
+            if f.get("t_s") is not None:
+                row["t_s"] = float(f["t_s"])
         rows.append(row)
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -326,16 +351,9 @@ def write_manifest(
             raise ValueError(f"extra keys clash with manifest keys: {sorted(clash)}")
         doc.update(extra)
     text = json.dumps(doc, indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=".manifest-", suffix=".json", dir=d)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide the manifest from other users
-        os.replace(tmp, d / MANIFEST_NAME)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return d / MANIFEST_NAME
+    from dozervision.outputs import write_text
+
+    return write_text(d / MANIFEST_NAME, text + "\n")
 
 
 def _plain_name(value: Any, where: str, manifest: Path) -> str:
@@ -446,8 +464,8 @@ def _listed_frames(rows: Any, d: Path, mpath: Path) -> list[ScanFrame]:
     for i, row in enumerate(rows):
         where = f"frames[{i}]"
         if not isinstance(row, dict):
-            raise UserError(f"{mpath}: {where}: expected an object with file, microstep, t_s")
-        lack = [k for k in ("file", "microstep", "t_s") if k not in row]
+            raise UserError(f"{mpath}: {where}: expected an object with file, microstep (and t_s)")
+        lack = [k for k in ("file", "microstep") if k not in row]
         if lack:
             raise UserError(f"{mpath}: {where}: missing key(s): {', '.join(lack)}")
         name = _plain_name(row["file"], where, mpath)
@@ -457,7 +475,7 @@ def _listed_frames(rows: Any, d: Path, mpath: Path) -> list[ScanFrame]:
         ms = row["microstep"]
         if isinstance(ms, bool) or not isinstance(ms, int):
             raise UserError(f"{mpath}: {where}: 'microstep' must be an integer, got {ms!r}")
-        t = _number(row["t_s"], f"{where}: 't_s'", mpath)
+        t = None if row.get("t_s") is None else _number(row["t_s"], f"{where}: 't_s'", mpath)
         if listed and ms <= listed[-1].microstep:
             raise UserError(f"{mpath}: {where}: microstep {ms} does not increase (previous "
                             f"frame at {listed[-1].microstep})")
@@ -480,7 +498,8 @@ def _laser_off(doc: dict, d: Path, mpath: Path, frame_names: set[str],
         if name in frame_names:
             raise UserError(f"{mpath}: laser_off: {name} is also listed as a frame")
         off_path = d / name
-        off_t = _number(off.get("t_s", 0.0), "laser_off: 't_s'", mpath)
+        off_t = (None if off.get("t_s") is None
+                 else _number(off["t_s"], "laser_off: 't_s'", mpath))
     if off_path is None or not off_path.is_file():
         if not allow_missing:
             what = (f"{off_path}: laser-off image not found" if off_path is not None

@@ -1,12 +1,38 @@
 """The demo of ``dozervision demo``: the main job on the built-in synthetic rig, each step run
-as its command would run it, with the truth beside the results."""
+as its command would run it, with the truth beside the results.
+
+Its output directory is created and every file it writes there checked
+(:func:`dozervision.outputs.check_outputs`) before anything is rendered: a read-only or
+missing place is one line, exit 2. The files (:data:`DEMO_FILES`): the tracking camera's
+calibration, ``poses.csv``, ``track.mp4``, the synthetic scan camera's calibration (the true
+one, copied from the rendered scans: ``scan_camera.yaml``), ``laser.yaml``, and the
+directories ``report/`` and ``scans/``.
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-__all__ = ["run_demo", "scan_demo"]
+__all__ = ["DEMO_FILES", "prepare_out", "run_demo", "scan_demo"]
+
+#: the files the demo writes into its output directory
+DEMO_FILES = ("tracking_camera.yaml", "poses.csv", "track.mp4", "scan_camera.yaml",
+              "laser.yaml")
+
+
+def prepare_out(out: Path) -> None:
+    """Create the demo's output directory and check that every file of :data:`DEMO_FILES`
+    can be written there; a one-line UserError otherwise."""
+    from dozervision.errors import UserError, os_reason
+    from dozervision.outputs import check_outputs
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out}: cannot create the output directory "
+                        f"({os_reason(exc)})") from None
+    check_outputs([out / name for name in DEMO_FILES])
 
 
 def run_demo(out: Path, *, seed: int = 1, views: int = 20, track_frames: int = 320,
@@ -20,7 +46,7 @@ def run_demo(out: Path, *, seed: int = 1, views: int = 20, track_frames: int = 3
     from dozervision.synth.evaluate import camera_errors
     from dozervision.synth.rigs import tracking_camera
 
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_out(out)
     print(f"== rendering the synthetic rig (seed {seed}; cached after the first run)")
     calib_dir = calibration_set(seed=seed, n_views=views)
     floor_dir = floor_set(seed=seed)
@@ -67,8 +93,11 @@ def scan_demo(out: Path) -> int:
     """The laser-scan half: calibrate the laser, reprocess a pile and a floor scan, diff."""
     from dozervision.cli import main
     from dozervision.laser.heightmap_files import load_npz
+    from dozervision.outputs import write_bytes
     from dozervision.synth.evaluate import heightmap_errors, true_volume_cm3
     from dozervision.synth.scan import read_scan_truth, scan_set
+
+    prepare_out(out)
 
     print("\n== rendering synthetic laser scans (scan camera 1024x768; cached after the first "
           "run)")
@@ -76,7 +105,10 @@ def scan_demo(out: Path) -> int:
     pile, floor = scan_set("pile"), scan_set("floor")
     print(f"   bare floor, 60 frames: {floor60}\n   stone pile, 275 frames: {pile}\n"
           f"   bare floor, 275 frames: {floor}")
-    cam = str(floor60 / "truth" / "scan_camera.yaml")  # the scan camera's true calibration
+    # the scan camera's calibration: the synthetic one's truth (as calib/scan_camera.yaml)
+    cam = str(write_bytes(out / "scan_camera.yaml",
+                          (floor60 / "truth" / "scan_camera.yaml").read_bytes()))
+    print(f"   scan camera (its true calibration): {cam}")
     laser = out / "laser.yaml"
     print("\n== dozervision calibrate-laser (bare floor, from the rig's nominal geometry)")
     rc = main(["calibrate-laser", str(floor60), "--camera", cam, "-o", str(laser)])

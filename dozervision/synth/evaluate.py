@@ -232,15 +232,12 @@ def smooth_cells(truth, hm, range_mm: float = SMOOTH_RANGE_MM,
 
 def scanned_cells(hm, camera: CameraModel, laser, microsteps: np.ndarray) -> np.ndarray:
     """(ny, nx) bool: cells between the first and last frame's floor stripe that the camera
-    sees (cell centre at Z = 0 inside the image)."""
-    xs = laser.floor_x(np.asarray(microsteps, dtype=np.float64)[:, None], hm.y_mm[None, :])
-    lo, hi = np.nanmin(xs, axis=0), np.nanmax(xs, axis=0)  # per grid row
-    cx, cy = hm.centres()
-    swept = (cx >= lo[:, None]) & (cx <= hi[:, None])
-    uv = camera.world_to_pixel(np.stack([cx, cy, np.zeros_like(cx)], axis=-1))
-    w, h = camera.image_size
-    seen = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
-    return swept & seen
+    sees (cell centre at Z = 0 inside the image):
+    :func:`dozervision.laser.heightmap.scanned_area`, the area ``reprocess`` reports its
+    coverage over too."""
+    from dozervision.laser.heightmap import scanned_area
+
+    return scanned_area(hm.grid, camera, laser, microsteps)
 
 
 def heightmap_errors(hm, truth, microsteps: np.ndarray | None = None) -> HeightMapErrors:

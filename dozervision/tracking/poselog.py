@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable
 from pathlib import Path
-from typing import TextIO
 
 from dozervision.errors import UserError
+from dozervision.streams import LineFile
 from dozervision.tracking.tracker import LOST, STATUSES, FrameResult, Pose
 
 #: the pose's columns and the decimals they are written with (mm to 1 um, heading to 1e-4 deg)
@@ -41,31 +42,42 @@ def format_row(result: FrameResult) -> list[str]:
 
 
 class PoseLogWriter:
-    """Appends one row per frame to a CSV file and flushes it, so a crash loses nothing."""
+    """Appends one row per frame to a CSV file, in the kernel at once, so a crash loses nothing.
+
+    The log is a stream (:class:`dozervision.streams.LineFile`): written where it is named
+    from its header on (so it can be followed while the tracker runs), after the path has been
+    checked. A write that fails (a full disk) is a :class:`UserError` naming the file; the rows
+    before it stay, whole (a torn row is cut off again).
+    """
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
+        self._file = LineFile(self.path, "the pose log")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh: TextIO = open(self.path, "w", newline="")  # noqa: SIM115 (kept open)
-        except OSError as exc:
-            raise UserError(f"{self.path}: cannot write the pose log: {exc.strerror}") from None
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(COLUMNS)
-        self._fh.flush()
+            self._file.append(_line(COLUMNS))
+        except UserError:
+            self._file.close()
+            self.path.unlink(missing_ok=True)  # not even the header fits: leave no empty log
+            raise
 
     def write(self, result: FrameResult) -> None:
-        self._csv.writerow(format_row(result))
-        self._fh.flush()
+        self._file.append(_line(format_row(result)))
 
     def close(self) -> None:
-        self._fh.close()
+        """Close the file (fsynced). Idempotent."""
+        self._file.close()
 
     def __enter__(self) -> PoseLogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _line(fields: Iterable[str]) -> str:
+    """One CSV line (the fields are numbers and status words: nothing to quote), ended as
+    Python's csv module ends them."""
+    return ",".join(fields) + "\r\n"
 
 
 def read_pose_log(path: Path | str) -> list[FrameResult]:

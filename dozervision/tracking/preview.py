@@ -1,17 +1,22 @@
 """The tracker's preview: the ROI, the fitted target edges and the heading arrow (Fig. A.6).
 
 :func:`draw` is pure (grey frame + result -> BGR image); :class:`PreviewWriter` writes the
-pictures to a directory of PNGs or to a video file.
+pictures to a directory of PNGs or to a video file, safely.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from dozervision.errors import UserError
+from dozervision.errors import UserError, full_disk_note
+from dozervision.images import write_picture
+from dozervision.native import captured, plain
+from dozervision.outputs import check_outputs, temporary_path, write_with
 from dozervision.tracking.tracker import FrameResult
 
 _ROI = (0, 200, 255)  # BGR: orange
@@ -59,40 +64,126 @@ def draw(grey: np.ndarray, result: FrameResult) -> np.ndarray:
 VIDEO_SUFFIXES = {".mp4": "mp4v", ".avi": "MJPG", ".mkv": "mp4v"}
 
 
+def check_preview_target(target: Path, inputs: Iterable[Path] = ()) -> None:
+    """Refuse, before any work, a ``--preview`` that cannot be written: a video file as
+    :func:`dozervision.outputs.check_outputs` says (not a directory, device or input; an
+    existing, writable directory), a directory that is a file, or a missing or read-only
+    parent. Another suffix than a video's is an error."""
+    suffix = target.suffix.lower()
+    if suffix in VIDEO_SUFFIXES:
+        check_outputs([target], inputs)
+        return
+    if suffix:
+        raise UserError(
+            f"{target}: --preview takes a directory or a video file "
+            f"({', '.join(sorted(VIDEO_SUFFIXES))})")
+    if target.exists():
+        if not target.is_dir():
+            raise UserError(f"{target}: --preview names a directory here, and this is a file")
+        if not os.access(target, os.W_OK | os.X_OK):
+            raise UserError(f"{target}: the preview directory is not writable")
+        return
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise UserError(f"{target}: the directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"{target}: the directory {parent} is not writable")
+
+
 class PreviewWriter:
-    """Writes preview pictures: DIR -> ``DIR/preview_000123.png``; FILE.mp4 or .avi -> a video."""
+    """Writes preview pictures: DIR -> ``DIR/preview_000123.png``; FILE.mp4 or .avi -> a video.
+
+    Every PNG is encoded in memory and written safely (a temporary file, fsync, rename). A
+    video is written to a temporary file beside its target and, at :meth:`close`, checked (it
+    must decode, with every frame written) and renamed into place; a video that fails is
+    removed, never left broken. What FFmpeg and libpng print is captured: a failure is one
+    :class:`UserError` line naming the file.
+    """
 
     def __init__(self, target: Path | str, fps: float, size: tuple[int, int]) -> None:
         self.target = Path(target)
+        self.frames = 0
         self._video = None
+        self._tmp: Path | None = None
+        check_preview_target(self.target)
         suffix = self.target.suffix.lower()
         if suffix in VIDEO_SUFFIXES:
-            self.target.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp = temporary_path(self.target)
             fourcc = cv2.VideoWriter_fourcc(*VIDEO_SUFFIXES[suffix])
-            self._video = cv2.VideoWriter(str(self.target), fourcc, max(fps, 1.0), size)
+            with captured() as noise:  # FFmpeg's notes on the codec tag
+                self._video = cv2.VideoWriter(str(self._tmp), fourcc, max(fps, 1.0), size)
             if not self._video.isOpened():
-                raise UserError(f"{self.target}: cannot write a {suffix} video here")
-        elif suffix:
-            raise UserError(
-                f"{self.target}: --preview takes a directory or a video file "
-                f"({', '.join(sorted(VIDEO_SUFFIXES))})")
+                self._discard()
+                why = f" ({plain(noise[-1])})" if noise else ""
+                raise UserError(f"{self.target}: cannot write a {suffix} video here{why}")
         else:
             try:
-                self.target.mkdir(parents=True, exist_ok=True)
+                self.target.mkdir(exist_ok=True)
             except OSError as exc:
                 raise UserError(f"{self.target}: cannot create the preview directory: "
                                 f"{exc.strerror}") from None
 
     def write(self, picture: np.ndarray, frame: int) -> None:
+        """Add the picture of frame number ``frame``; a failed write is a :class:`UserError`."""
         if self._video is not None:
-            self._video.write(picture)
+            with captured() as noise:
+                self._video.write(picture)
+            if noise:  # FFmpeg says nothing while frames are written well
+                self._discard()
+                raise UserError(f"{self.target}: cannot write the preview video "
+                                f"({plain(noise[-1])})"
+                                f"{full_disk_note(self.target)}")
         else:
-            path = self.target / f"preview_{frame:06d}.png"
-            if not cv2.imwrite(str(path), picture):
-                raise UserError(f"{path}: cannot write the preview image")
+            write_picture(self.target / f"preview_{frame:06d}.png", picture)
+        self.frames += 1
 
     def close(self) -> None:
-        if self._video is not None:
-            self._video.release()
-            self._video = None
+        """Finish the video: check it and put it in place (the PNGs are in place already)."""
+        if self._video is None:
+            return
+        video, tmp = self._video, self._tmp
+        self._video = None
+        with captured() as noise:
+            video.release()
+        if self.frames == 0:
+            self._discard()
+            return
+        assert tmp is not None
 
+        def check(path: Path) -> None:
+            n = _decodable_frames(path)
+            if n < self.frames:
+                why = f"{plain(noise[-1])}; " if noise else ""
+                raise UserError(f"{self.target}: cannot write the preview video ({why}"
+                                f"{n} of {self.frames} frames readable){full_disk_note(path)}")
+
+        try:
+            write_with(self.target, lambda dest: os.replace(tmp, dest), check=check)
+        finally:
+            self._discard()
+
+    def _discard(self) -> None:
+        if self._video is not None:
+            with captured():
+                self._video.release()
+            self._video = None
+        if self._tmp is not None:
+            self._tmp.unlink(missing_ok=True)
+
+
+def _decodable_frames(path: Path) -> int:
+    """How many frames the video file ``path`` holds, by its container, if its first and last
+    frames decode (0 if it does not open or they do not)."""
+    with captured():
+        cap = cv2.VideoCapture(str(path))
+        try:
+            if not cap.isOpened() or not cap.read()[0]:
+                return 0
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            if n > 1:
+                cap.set(cv2.CAP_PROP_POS_FRAMES, n - 1)
+                if not cap.read()[0]:
+                    return 0
+            return max(n, 1)
+        finally:
+            cap.release()

@@ -6,10 +6,13 @@ camera, opens the frame source and the outputs, tracks every frame and returns a
 
 Every frame's result goes, in order, to a list of outputs, each an object with
 ``write(arrived, result)`` and ``close()`` (:class:`Output`): the POSE message to PC1, the pose
-log, the summary, then the preview. A further per-frame output (the PROFILE message of the
-material variables) is one more object in that list. The summary takes a frame's processing
-time when its turn comes, so the time runs from the frame's arrival to its pose published and
-logged, and leaves out the preview's drawing.
+log, the summary, then the recording of the frame and the preview. A further per-frame output
+(the PROFILE message of the material variables) is one more object in that list. The summary
+takes a frame's processing time when its turn comes, so the time runs from the frame's arrival
+to its pose published and logged, and leaves out the recording and the preview's drawing.
+
+Every output is checked before the first frame (docs/errors.md): a failure during the run
+stops it, with the summary of what was done and one line (:class:`SessionStopped`).
 
 Clocks: ``time.perf_counter()`` for processing times; ``time.monotonic()`` for the link (a
 camera's ``t_s`` is on it too, so it is the POSE's capture time; a recorded frame's capture
@@ -21,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -34,7 +38,15 @@ from dozervision.camera.files import load_camera
 from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig, load_rig
 from dozervision.errors import UserError
-from dozervision.tracking.sources import Frame, FrameSource, open_source
+from dozervision.tracking.sources import (
+    IMAGE_SUFFIXES,
+    SIDECAR_NAME,
+    VIDEO_SUFFIXES,
+    Frame,
+    FrameSource,
+    open_source,
+    print_warning,
+)
 from dozervision.tracking.tracker import (
     LOST,
     REACQUIRED,
@@ -54,6 +66,7 @@ __all__ = [
     "Arrived",
     "Output",
     "SessionResult",
+    "SessionStopped",
     "Summary",
     "load_tracking_camera",
     "pose_message",
@@ -149,17 +162,27 @@ class Summary:
         return out
 
 
+#: more than this fraction of the frames lost: the summary warns (all lost: the run failed)
+MOST_LOST = 0.5
+
+
 @dataclass(frozen=True)
 class SessionResult:
     """How a session ended: its :class:`Summary`; ``interrupted`` by Ctrl-C; ``failure`` why
-    the source gave up (a camera that stopped delivering; None otherwise); the pose log's path
-    and the link's counters line, if there were a log and a link."""
+    the source gave up (a camera that stopped delivering; None otherwise); ``error`` the
+    one-line reason the run was stopped by an output or a frame (a full disk, a frame of
+    another size; None otherwise); the pose log's path, the recording's directory and the
+    link's counters line, if there were a log, a recording and a link; ``link_trouble`` why
+    the link never worked (the port never opened, no heartbeat from PC1), None if it did."""
 
     summary: Summary
     interrupted: bool = False
     failure: str | None = None
     log_path: Path | None = None
     link_report: str | None = None
+    error: str | None = None
+    record_dir: Path | None = None
+    link_trouble: str | None = None
 
     def lines(self) -> list[str]:
         """The report for the user, one line each."""
@@ -167,14 +190,36 @@ class SessionResult:
         out += self.summary.lines()
         if self.log_path is not None:
             out.append(f"pose log: {self.log_path}")
+        if self.record_dir is not None:
+            out.append(f"recording: {self.record_dir} (frames and {SIDECAR_NAME})")
         if self.link_report is not None:
             out.append(self.link_report)
+        if self.link_trouble is not None:
+            out.append(self.link_trouble)
         return out
 
+    @property
+    def all_lost(self) -> bool:
+        """Frames came, and the targets were found in none of them."""
+        s = self.summary
+        return s.frames > 0 and s.counts[LOST] == s.frames
 
-def load_tracking_camera(path: Path) -> CameraModel:
-    """The tracking camera; without a floor pose it cannot map pixels to the world."""
-    camera = load_camera(path)
+    def warnings(self) -> list[str]:
+        """What the user must hear about the run (one line each): most frames lost."""
+        s = self.summary
+        lost = s.counts[LOST]
+        if s.frames and not self.all_lost and lost > MOST_LOST * s.frames:
+            return [f"{lost} of {s.frames} frames lost ({100 * lost / s.frames:.0f} %): check "
+                    "the camera file, the rig's target sizes, height and threshold, and the "
+                    "source"]
+        return []
+
+
+def load_tracking_camera(path: Path, missing_hint: str = "give it with --camera"
+                         ) -> CameraModel:
+    """The tracking camera; without a floor pose it cannot map pixels to the world.
+    ``missing_hint`` ends the message of a file that does not exist."""
+    camera = load_camera(path, missing_hint=missing_hint)
     if not camera.has_floor_pose:
         raise UserError(
             f"{path}: the camera file has no floor pose; run `dozervision calibrate-floor` "
@@ -200,44 +245,136 @@ def run_session(
     log_path: Path | None = None, preview_path: Path | None = None,
     max_frames: int | None = None, fps: float | None = None, timestamps_path: Path | None = None,
     realtime: bool | None = None, serial_port: str | None = None,
-    serial_log_path: Path | None = None,
+    serial_log_path: Path | None = None, record_path: Path | None = None,
+    ctrl_c_ends_run: bool = True, warn: Callable[[str], None] | None = None,
 ) -> SessionResult:
     """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
-    options); Ctrl-C ends it too, with its result.
+    options).
 
     ``source``: the ``--source`` string (:func:`open_source`); ``camera_path``: tracking camera
     file with a floor pose (None: the rig's ``tracking_camera.calibration``); ``rig_path``: rig
     configuration (None: packaged); ``log_path``: pose log CSV; ``preview_path``: preview
     directory or video file; ``max_frames``: stop after this many; ``fps`` (Hz),
     ``timestamps_path``, ``realtime``: as for :func:`open_source`; ``serial_port``: publish
-    every POSE to PC1 there; ``serial_log_path``: JSON-lines log of the link. An output given
-    None is not made. Bad input (rig, camera, source, an output that cannot be written, a
-    frame of another size than the calibration) is a :class:`UserError`; everything opened is
-    closed either way.
+    every POSE to PC1 there; ``serial_log_path``: JSON-lines log of the link; ``record_path``:
+    a directory to record the frames into (:mod:`dozervision.tracking.record`). An output given
+    None is not made. ``ctrl_c_ends_run``: Ctrl-C is the run's normal end (the result says
+    ``interrupted``); False: it propagates, after every output is closed. ``warn`` receives
+    one-line warnings (default: stderr).
+
+    Bad input (rig, camera, source) and every output that cannot be written are a
+    :class:`UserError` before the first frame is tracked. A failure during the run (a full
+    disk, a frame of another size) stops it: everything opened is closed, then
+    :class:`SessionStopped` (a :class:`UserError`) says why and carries the result so far.
     """
+    warn = warn or print_warning
     rig = load_rig(rig_path)
-    camera = load_tracking_camera(camera_path or Path(rig.tracking_camera.calibration_path))
+    camera = load_tracking_camera(*_camera_to_load(camera_path, rig))
     model = TrackerModel.from_rig(camera, rig)
     frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
-                         timestamps=timestamps_path, realtime=realtime)
+                         timestamps=timestamps_path, realtime=realtime, warn=warn)
     summary = Summary()
     interrupted = False
-    with contextlib.ExitStack() as stack:
-        stack.callback(frames.close)
-        log = _open_log(log_path, stack)
-        link = _open_link(serial_port, serial_log_path, rig, stack)
-        outputs: list[Output] = [out for out in (link, log) if out is not None] + [summary]
-        open_preview = _preview_opener(
-            preview_path, fps or rig.tracking_camera.frame_rate_hz, stack)
-        start = time.perf_counter()
-        try:
-            _track_frames(model, frames, outputs, open_preview, max_frames)
-        except KeyboardInterrupt:
-            interrupted = True
-        summary.wall_s = time.perf_counter() - start
-    return SessionResult(
+    error = None
+    started = False
+    try:
+        with contextlib.ExitStack() as stack:
+            stack.callback(frames.close)
+            inputs = _source_files(frames)
+            _check_outputs(log_path, preview_path, serial_log_path, record_path, inputs + [
+                p for p in (camera_path, rig_path, timestamps_path) if p is not None])
+            log = _open_log(log_path, stack)
+            record = _open_record(record_path, stack)
+            link = _open_link(serial_port, serial_log_path, rig, stack, warn)
+            # the summary times a frame up to its pose published and logged: the recording
+            # and the preview come after it
+            outputs: list[Output] = [out for out in (link, log) if out is not None]
+            outputs += [summary] + ([record] if record is not None else [])
+            open_preview = _preview_opener(
+                preview_path, fps or rig.tracking_camera.frame_rate_hz, stack)
+            started = True
+            start = time.perf_counter()
+            try:
+                _track_frames(model, frames, outputs, open_preview, max_frames)
+            except KeyboardInterrupt:
+                if not ctrl_c_ends_run:
+                    raise
+                interrupted = True
+            except UserError as exc:
+                error = str(exc)
+            summary.wall_s = time.perf_counter() - start
+    except UserError as exc:  # an output that failed as it was closed (a video cut short)
+        if not started:
+            raise
+        error = error or str(exc)
+    link_report, trouble, log_error = (None, None, None) if link is None else link.report()
+    result = SessionResult(
         summary, interrupted, frames.end_reason if frames.failed else None, log_path,
-        None if link is None else f"serial link {serial_port}: {link.report()}")
+        link_report, error or log_error, record_path, trouble)
+    if result.error is not None:
+        raise SessionStopped(result.error, result)
+    return result
+
+
+class SessionStopped(UserError):
+    """A run stopped by a failure during it (a full disk, a frame of another size): one line,
+    and the :class:`SessionResult` of what was done before (``result``), so that its summary
+    can still be printed."""
+
+    def __init__(self, message: str, result: SessionResult) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+def _camera_to_load(camera_path: Path | None, rig: RigConfig) -> tuple[Path, str]:
+    """The tracking camera file and what to say if it does not exist."""
+    if camera_path is not None:
+        return camera_path, "give it with --camera"
+    default = Path(rig.tracking_camera.calibration_path)
+    return default, (f"it is the rig file's [tracking_camera] calibration, relative to the "
+                     f"working directory {Path.cwd()}; give the camera file with --camera")
+
+
+def _source_files(frames: FrameSource) -> list[Path]:
+    """The files a source reads (an image sequence and the sidecar beside it, a video), which
+    no output may replace."""
+    files = getattr(frames, "files", None)
+    if files is not None:
+        sidecar = files[0].parent / SIDECAR_NAME
+        return list(files) + ([sidecar] if sidecar.is_file() else [])
+    path = getattr(frames, "path", None)
+    return [path] if isinstance(path, Path) else []
+
+
+def _check_outputs(log_path: Path | None, preview_path: Path | None,
+                   serial_log_path: Path | None, record_path: Path | None,
+                   inputs: list[Path]) -> None:
+    """Every output checked before the first frame: writable, not a directory or a device,
+    not an input (``--log`` onto a frame), not named twice."""
+    from dozervision.outputs import check_outputs
+    from dozervision.tracking.preview import check_preview_target
+    from dozervision.tracking.record import check_record_dir
+
+    logs = ((log_path, "--log, the pose log"), (serial_log_path, "--serial-log, the link's log"))
+    for path, what in logs:
+        if path is None:
+            continue
+        if path.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES:
+            raise UserError(f"{path}: {what}, is a text file, not a {path.suffix} file (did a "
+                            "glob expand into the option?)")
+        try:
+            check_outputs([path], inputs)
+        except UserError as exc:
+            raise UserError(f"{exc} ({what})") from None
+    named = [p for p in (log_path, serial_log_path, preview_path, record_path) if p is not None]
+    keys = [os.path.abspath(p) for p in named]
+    for p, k in zip(named, keys, strict=True):
+        if keys.count(k) > 1:
+            raise UserError(f"{p}: named as two outputs")
+    if preview_path is not None:
+        check_preview_target(preview_path, inputs)
+    if record_path is not None:
+        check_record_dir(record_path, [p for p in inputs if p.suffix.lower() in IMAGE_SUFFIXES])
 
 
 def _track_frames(
@@ -304,9 +441,29 @@ class _LinkOutput:
     def close(self) -> None:
         self._link.close()
 
-    def report(self) -> str:
-        """The link's counters (after :meth:`close`, complete)."""
-        return self._link.stats().summary()
+    def report(self) -> tuple[str, str | None, str | None]:
+        """After :meth:`close`: the link's counters line, why it never worked (the port never
+        opened, no heartbeat from PC1; None if it did) and why its log stopped (``cannot write
+        FILE: why``, None if it did not)."""
+        stats = self._link.stats()
+        trouble = getattr(stats, "trouble", None)
+        if trouble is not None:
+            why = trouble()
+        elif stats.received.get("HEARTBEAT", 0) == 0 and stats.pc1 is None:
+            never_opened = (not stats.port_open and stats.reconnects == 0
+                            and stats.port_lost == 0 and stats.open_failures > 0)
+            why = f"serial link {stats.port}: " + (
+                "the port never opened" if never_opened else "no heartbeat from PC1 ever arrived")
+        else:
+            why = None
+        log_error = getattr(stats, "log_error", None)
+        if log_error and why and "frame log" in why:
+            why = None  # said as the run's error
+        return f"serial link {self._link.port}: {stats.summary()}", why, log_error
+
+    def open_error(self) -> str | None:
+        """Why the port could not be opened at start, when the link says (else None)."""
+        return getattr(self._link.stats(), "last_open_error", None)
 
 
 class _PreviewOutput:
@@ -325,13 +482,35 @@ class _PreviewOutput:
         self._writer.close()
 
 
+class _RecordOutput:
+    """Every frame as it came, into a recording directory (``--record``)."""
+
+    def __init__(self, directory: Path) -> None:
+        from dozervision.tracking.record import Recorder
+
+        self._recorder = Recorder(directory)
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self._recorder.add(arrived.frame.image, arrived.frame.t_s)
+
+    def close(self) -> None:
+        self._recorder.close()
+
+
 def _open_log(path: Path | None, stack: contextlib.ExitStack) -> _LogOutput | None:
     return None if path is None else stack.enter_context(contextlib.closing(_LogOutput(path)))
 
 
+def _open_record(path: Path | None, stack: contextlib.ExitStack) -> _RecordOutput | None:
+    if path is None:
+        return None
+    return stack.enter_context(contextlib.closing(_RecordOutput(path)))
+
+
 def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
-               stack: contextlib.ExitStack) -> _LinkOutput | None:
-    """The serial link to PC1, started, if a port is given; ``log_path``: its JSON-lines log."""
+               stack: contextlib.ExitStack, warn: Callable[[str], None]) -> _LinkOutput | None:
+    """The serial link to PC1, started, if a port is given; ``log_path``: its JSON-lines log.
+    A port that cannot be opened now is warned about (the link keeps trying)."""
     if port is None:
         return None
     from dozervision.link.serial_link import Link
@@ -343,7 +522,14 @@ def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
     # a port that is not there yet (PC1 off, adapter unplugged) is waited for in the
     # background: the tracker logs poses meanwhile
     link = Link.from_config(rig.serial, port=port, log=log_path, wait_for_port=True).start()
-    return stack.enter_context(contextlib.closing(_LinkOutput(link)))
+    out = stack.enter_context(contextlib.closing(_LinkOutput(link)))
+    if not link.port_open:
+        why = out.open_error() or (
+            "no such device" if "://" not in port and not Path(port).exists()
+            else "it cannot be opened now")
+        warn(f"--serial {port}: {why}; tracking goes on, poses do not reach PC1, and the port "
+             "is tried again in the background")
+    return out
 
 
 def _preview_opener(

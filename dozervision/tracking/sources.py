@@ -36,13 +36,14 @@ Choices that matter to the user:
 
 * **Corrupt image in a sequence** (``bad_frames="mark"``, the default): reprocessing a recorded
   pass should process the whole pass and keep every frame in its place, because the frame's
-  index is its identity in the pose log and, with ``--fps``, its time. So an unreadable file
-  is not skipped and does not abort the run: it is delivered as a :class:`Frame` in its place,
-  with its index and time, :attr:`Frame.error` naming the file and an all-zero image (on which
-  no target can be found, so a tracker that ignores ``error`` still logs the frame as lost,
-  never a stale pose); it is counted in :attr:`FrameSource.read_errors` and reported through
-  ``warn``. ``bad_frames="raise"`` makes it a :class:`UserError` naming the file instead. A
-  sequence in which no file decodes is always an error.
+  index is its identity in the pose log and, with ``--fps``, its time. So an unreadable file (or
+  a damaged one: the decoder reported damaged data, e.g. a truncated JPEG, or FFmpeg concealed
+  errors in a video frame) is not skipped and does not abort the run: it is delivered as a
+  :class:`Frame` in its place, with its index and time, :attr:`Frame.error` naming the file and
+  an all-zero image (on which no target can be found, so a tracker that ignores ``error`` still
+  logs the frame as lost, never a stale pose); it is counted in :attr:`FrameSource.read_errors`
+  and reported through ``warn``. ``bad_frames="raise"`` makes it a :class:`UserError` naming the
+  file instead. A sequence in which no file decodes is always an error.
 * **Frame of another size**: always a :class:`UserError` naming the frame (it is a file from
   another camera or a reconfigured device, and every later pixel -> world mapping would be
   wrong).
@@ -51,7 +52,9 @@ Choices that matter to the user:
 
 Counters on every source: :attr:`FrameSource.frames` (delivered), :attr:`FrameSource.reopens`
 (reopen attempts, camera only), :attr:`FrameSource.read_errors` (failed reads: corrupt files,
-camera reads that failed).
+camera reads that failed). What the native decoders print is captured
+(:mod:`dozervision.native`) and said in these messages, naming the file; a camera's driver
+complaints are counted in ``CameraSource.decoder_warnings`` (the first one is reported).
 """
 
 from __future__ import annotations
@@ -60,7 +63,6 @@ import contextlib
 import csv
 import glob
 import math
-import os
 import re
 import sys
 import time
@@ -74,6 +76,8 @@ import cv2
 import numpy as np
 
 from dozervision.errors import UserError
+from dozervision.images import decode_image
+from dozervision.native import captured, damage_report, plain
 
 if TYPE_CHECKING:
     from concurrent.futures import Future, ThreadPoolExecutor
@@ -175,45 +179,21 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-@contextlib.contextmanager
-def native_stderr_captured() -> Iterator[list[str]]:
-    """Capture what native code (OpenCV, FFmpeg, V4L2) writes to file descriptor 2.
-
-    Opening a capture makes OpenCV and FFmpeg print warnings of their own; the caller turns
-    them into one clear message instead. The captured lines are in the yielded list after the
-    block. If fd 2 cannot be duplicated, nothing is captured.
-    """
-    import tempfile  # here, not at start-up: only cameras and videos need it
-
-    lines: list[str] = []
-    sys.stderr.flush()
-    try:
-        saved = os.dup(2)
-    except OSError:
-        yield lines
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield lines
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            tmp.seek(0)
-            lines.extend(ln for ln in tmp.read().decode(errors="replace").splitlines()
-                         if ln.strip())
-
-
 def _check_rate(fps: float, what: str) -> float:
     if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
         raise UserError(f"{what} must be a positive number of frames per second, not {fps!r}")
     return float(fps)
 
 
-def _decode(path: Path) -> np.ndarray | None:
-    """Decode one image file as grey uint8 (None if it cannot be read)."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    return img if img is None or img.flags.c_contiguous else np.ascontiguousarray(img)
+def _decode(path: Path) -> tuple[np.ndarray | None, str | None]:
+    """Decode one image file as grey uint8: (image, None), or (None, why) if it cannot be read
+    or the decoder reported damaged data (a truncated JPEG is not used as a whole frame)."""
+    img, damage = decode_image(path)
+    if img is None:
+        return None, f"{path}: cannot read image (corrupt or not an image)"
+    if damage is not None:
+        return None, f"{path}: damaged image, the decoder reported '{damage}'"
+    return (img if img.flags.c_contiguous else np.ascontiguousarray(img)), None
 
 
 # ------------------------------------------------------------------------------------------
@@ -381,11 +361,12 @@ class CameraSource(FrameSource):
         w = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self.requested_size = (w, h) if w > 0 and h > 0 else None  # what the driver says, px
+        self.decoder_warnings = 0  # frames with a complaint of the driver or the decoder
         self._gap: Gap | None = None
         self._delay_s = self.backoff_start_s
 
     def _open(self) -> cv2.VideoCapture | None:
-        with native_stderr_captured():
+        with captured():
             cap = self._opener()
         if cap is not None and cap.isOpened():
             return cap
@@ -395,11 +376,15 @@ class CameraSource(FrameSource):
 
     def _read(self) -> tuple[np.ndarray | None, float]:
         assert self._cap is not None
-        ok = self._cap.grab()
-        t = time.monotonic()
-        if not ok:
-            return None, t
-        ok, img = self._cap.retrieve()
+        with captured() as noise:  # the driver's and the MJPEG decoder's complaints
+            ok = self._cap.grab()
+            t = time.monotonic()
+            ok, img = self._cap.retrieve() if ok else (False, None)
+        if noise:
+            self.decoder_warnings += 1
+            if self.decoder_warnings == 1:
+                self.warn(f"{self.description}: the driver reported '{plain(noise[0])}' at frame "
+                          f"{self.frames}; further reports are counted in the summary")
         return (img if ok and img is not None and img.size else None), t
 
     def _next_frame(self) -> Frame | None:
@@ -463,16 +448,19 @@ class VideoSource(FrameSource):
             raise UserError(f"{path}: no such file")
         if not path.is_file():
             raise UserError(f"{path}: is not a file")
-        with native_stderr_captured() as noise:
+        with captured() as noise:
             cap = cv2.VideoCapture(str(path))
             opened = cap.isOpened()
             ok, img = cap.read() if opened else (False, None)
         if not opened or not ok or img is None:
             cap.release()
-            why = f" ({noise[-1].strip()})" if noise else ""
+            why = f" ({plain(noise[-1])})" if noise else ""
             raise UserError(f"{path}: cannot read as a video{why}")
         self._cap: cv2.VideoCapture | None = cap
         self._pending: np.ndarray | None = img
+        # FFmpeg's notes on opening a file cannot be told from a complaint about the first
+        # frame, read with it: the first frame is taken as it comes
+        self._first_damage: str | None = None
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.length = n if n > 0 else None
         self._fixed_fps = fps
@@ -502,10 +490,14 @@ class VideoSource(FrameSource):
     def _next_frame(self) -> Frame | None:
         if self._cap is None:
             return None
+        damage = None
         if self._pending is not None:
             img, self._pending = self._pending, None
+            damage = self._first_damage
         else:
-            ok, img = self._cap.read()
+            with captured() as noise:
+                ok, img = self._cap.read()
+            damage = damage_report(noise)
             if not ok or img is None:
                 if self.length and self.frames < self.length - 1:
                     self.warn(f"{self.path}: ended after {self.frames} frames, but the file"
@@ -513,7 +505,14 @@ class VideoSource(FrameSource):
                 self.end_reason = "end of file"
                 return None
         t = self._time(self.frames)
-        return self._make(to_grey(img), t, f"{self.path.name}:{self.frames}")
+        name = f"{self.path.name}:{self.frames}"
+        if damage is not None:
+            # the decoder concealed damaged data: the frame is not used as if it were whole
+            msg = f"{self.path}: frame {self.frames} is damaged, the decoder reported '{damage}'"
+            self.read_errors += 1
+            self.warn(f"{msg}; delivered blank and flagged")
+            return self._make(np.zeros_like(to_grey(img)), t, name, error=msg)
+        return self._make(to_grey(img), t, name)
 
     def _release(self) -> None:
         if self._cap is not None:
@@ -653,16 +652,15 @@ class ImageSequence(FrameSource):
         self._ahead: deque[Future] = deque()  # decodes of files _i .. _i + len - 1
         # the first decodable file gives the size before iteration (and proves the set usable)
         first = _decode(files[0])
-        probe, probe_name = first, files[0].name
-        if first is None:
+        probe, probe_name = first[0], files[0].name
+        if probe is None:
             for f in files[1:]:
-                probe, probe_name = _decode(f), f.name
+                probe, probe_name = _decode(f)[0], f.name
                 if probe is not None:
                     break
             else:
-                raise UserError(f"{files[0]}: cannot read image (corrupt or not an image)"
-                                + ("; no file of the sequence can be read"
-                                   if len(files) > 1 else ""))
+                raise UserError(str(first[1]) + ("; no file of the sequence can be read"
+                                                 if len(files) > 1 else ""))
         assert probe is not None
         self.size = (probe.shape[1], probe.shape[0])
         self._first_name = probe_name
@@ -684,18 +682,18 @@ class ImageSequence(FrameSource):
         if i >= n:
             return None
         if i == 0:
-            img = self._first
-            self._first = None
+            img, msg = self._first
+            self._first = (None, None)
         elif self._ahead:
-            img = self._ahead.popleft().result()
+            img, msg = self._ahead.popleft().result()
         else:
-            img = _decode(self.files[i])
+            img, msg = _decode(self.files[i])
         self._i = i + 1
         self._top_up()
         path = self.files[i]
         t = self._times[i] if self._times is not None else i / self.fps
         if img is None:
-            msg = f"{path}: cannot read image (corrupt or not an image)"
+            msg = msg or f"{path}: cannot read image (corrupt or not an image)"
             if self.bad_frames == "raise":
                 raise UserError(msg)
             self.read_errors += 1

@@ -145,7 +145,8 @@ class TargetsConfig:
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """Robot geometry and limits used by the auxiliary variables. Lengths in mm, speed in mm/s."""
+    """Robot geometry and limits used by the auxiliary variables. Lengths in mm, speed in mm/s;
+    ``min_known_share``: the smallest fraction of a variable's area that must have a height."""
 
     blade_width_mm: float
     ridge_width_mm: float
@@ -154,6 +155,7 @@ class RobotConfig:
     epsilon_mm: float
     max_speed_mm_per_s: float
     max_accumulation_mm: float
+    min_known_share: float
 
 
 @dataclass(frozen=True)
@@ -430,6 +432,11 @@ SCHEMA: dict[str, Section] = {
         "max_speed": Key("max_speed_mm_per_s", "velocity", "Largest robot speed.", **_POS),
         "max_accumulation": Key(
             "max_accumulation_mm", "length", "Largest material accumulation d_a,max.", **_POS
+        ),
+        "min_known_share": Key(
+            "min_known_share", "float",
+            "Smallest share (0..1] of a profile variable's area that must have a height.",
+            gt=0.0, le=1.0,
         ),
     }),
     "scan_camera": Section(ScanCameraConfig, "Overhead camera seeing the laser stripe.", {

@@ -51,6 +51,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record the frames as they come (grey PNGs and timestamps.csv) into "
                         "a new or empty DIR; --source DIR replays them exactly")
+    p.add_argument("--heightmap", type=Path, default=None, metavar="PRE.npz",
+                   help="pre-pass height map: publish every frame's profile variables at its "
+                        "pose as PROFILE (with --serial) and add them to the pose log")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
@@ -69,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
             preview_path=args.preview, max_frames=args.max_frames, fps=args.fps,
             timestamps_path=args.timestamps, realtime=args.realtime, serial_port=args.serial,
             serial_log_path=args.serial_log, record_path=args.record,
-            ctrl_c_ends_run=getattr(args, "ctrl_c_ends_run", True))
+            ctrl_c_ends_run=getattr(args, "ctrl_c_ends_run", True),
+            heightmap_path=args.heightmap)
     except SessionStopped as stopped:
         if stopped.result.summary.frames:
             _report(stopped.result, args.quiet)

@@ -8,6 +8,11 @@ frame of a run of found frames (no backward difference).
 A row is a :class:`~dozervision.tracking.tracker.FrameResult`: :func:`format_row` writes one,
 :func:`read_pose_log` gives them back (with the :class:`~dozervision.tracking.tracker.Pose`
 of every found frame, without the target fits and search region the log does not hold).
+
+After ``status`` a log may carry the material-profile columns :data:`OPTIONAL_COLUMNS`
+(``dozervision aux`` appends them, in that order, any of them left out):
+:func:`read_pose_log_columns` gives their fields back too, and :func:`read_pose_log` reads a log
+with or without them.
 """
 
 from __future__ import annotations
@@ -25,6 +30,11 @@ from dozervision.tracking.tracker import LOST, STATUSES, FrameResult, Pose
 POSE_COLUMNS = (("x_c_mm", 3), ("y_c_mm", 3), ("x_b_mm", 3), ("y_b_mm", 3), ("heading_deg", 4),
                 ("v_b_mm_s", 2), ("x_a_mm", 3))
 COLUMNS = ("t_s", "frame", *(name for name, _ in POSE_COLUMNS), "status")
+#: columns a log may carry after ``status``, in this order: the profile variables at the pose
+#: (mm), the smallest known share of their regions, their ``valid_mask`` bits, and the post-pass
+#: heights under the blade and the robot centre (mm)
+OPTIONAL_COLUMNS = ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm",
+                    "known_min", "flags", "z_b_mm", "z_c_mm")
 
 
 def _num(x: float, digits: int) -> str:
@@ -47,21 +57,29 @@ class PoseLogWriter:
     The log is a stream (:class:`dozervision.streams.LineFile`): written where it is named
     from its header on (so it can be followed while the tracker runs), after the path has been
     checked. A write that fails (a full disk) is a :class:`UserError` naming the file; the rows
-    before it stay, whole (a torn row is cut off again).
+    before it stay, whole (a torn row is cut off again). ``extra_columns``: optional columns
+    (:data:`OPTIONAL_COLUMNS`, in order) after ``status``, filled by :meth:`write`'s ``extra``.
     """
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, extra_columns: tuple[str, ...] = ()) -> None:
+        if not _in_order(extra_columns):
+            raise ValueError(f"extra columns must be some of {OPTIONAL_COLUMNS}, in order")
         self.path = Path(path)
+        self.extra_columns = extra_columns
         self._file = LineFile(self.path, "the pose log")
         try:
-            self._file.append(_line(COLUMNS))
+            self._file.append(_line(COLUMNS + extra_columns))
         except UserError:
             self._file.close()
             self.path.unlink(missing_ok=True)  # not even the header fits: leave no empty log
             raise
 
-    def write(self, result: FrameResult) -> None:
-        self._file.append(_line(format_row(result)))
+    def write(self, result: FrameResult, extra: Iterable[str] = ()) -> None:
+        """One row: the frame's fields, then ``extra``, one field per extra column."""
+        extra = list(extra)
+        if len(extra) != len(self.extra_columns):
+            raise ValueError(f"{len(extra)} extra fields for {len(self.extra_columns)} columns")
+        self._file.append(_line(format_row(result) + extra))
 
     def close(self) -> None:
         """Close the file (fsynced). Idempotent."""
@@ -83,18 +101,45 @@ def _line(fields: Iterable[str]) -> str:
 def read_pose_log(path: Path | str) -> list[FrameResult]:
     """Read a pose log back, one :class:`FrameResult` per row (``pose`` None on a lost row).
 
-    A malformed file is a :class:`UserError` naming the file and line.
+    A log with optional columns after ``status`` (:data:`OPTIONAL_COLUMNS`) reads the same. A
+    malformed file is a :class:`UserError` naming the file and line.
     """
+    return read_pose_log_columns(path)[0]
+
+
+def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str, list[str]]]:
+    """The rows of a pose log and the fields of each optional column it has (name -> one
+    string per row, empty where unknown), as in :func:`read_pose_log`."""
     path = Path(path)
     try:
         text = path.read_text()
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a pose log (not UTF-8 text)") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot read the pose log: {exc.strerror}") from None
     reader = csv.reader(text.splitlines())
     header = next(reader, None)
-    if header is None or tuple(header) != COLUMNS:
-        raise UserError(f"{path}: not a pose log (expected the header {','.join(COLUMNS)})")
-    return [_parse_row(path, line_no, fields) for line_no, fields in enumerate(reader, start=2)]
+    extra = () if header is None else tuple(header[len(COLUMNS):])
+    if header is None or tuple(header[:len(COLUMNS)]) != COLUMNS or not _in_order(extra):
+        raise UserError(f"{path}: not a pose log (expected the header {','.join(COLUMNS)}, "
+                        f"then optionally some of {','.join(OPTIONAL_COLUMNS)} in that order)")
+    results, columns = [], {name: [] for name in extra}
+    for line_no, fields in enumerate(reader, start=2):
+        if len(fields) != len(COLUMNS) + len(extra):
+            raise UserError(f"{path}:{line_no}: expected {len(COLUMNS) + len(extra)} fields, "
+                            f"got {len(fields)}")
+        results.append(_parse_row(path, line_no, fields[:len(COLUMNS)]))
+        for name, f in zip(extra, fields[len(COLUMNS):], strict=True):
+            columns[name].append(f)
+    return results, columns
+
+
+def _in_order(names: tuple[str, ...]) -> bool:
+    """Whether ``names`` are distinct optional columns in :data:`OPTIONAL_COLUMNS`' order."""
+    if not set(names) <= set(OPTIONAL_COLUMNS) or len(set(names)) != len(names):
+        return False
+    idx = [OPTIONAL_COLUMNS.index(n) for n in names]
+    return idx == sorted(idx)
 
 
 def _parse_row(path: Path, line_no: int, fields: list[str]) -> FrameResult:

@@ -61,6 +61,7 @@ from dozervision.tracking.tracker import (
 if TYPE_CHECKING:
     from dozervision.link import protocol
     from dozervision.link.serial_link import Link
+    from dozervision.profile.variables import ProfileArrays
 
 __all__ = [
     "Arrived",
@@ -247,6 +248,7 @@ def run_session(
     realtime: bool | None = None, serial_port: str | None = None,
     serial_log_path: Path | None = None, record_path: Path | None = None,
     ctrl_c_ends_run: bool = True, warn: Callable[[str], None] | None = None,
+    heightmap_path: Path | None = None,
 ) -> SessionResult:
     """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
     options).
@@ -260,7 +262,10 @@ def run_session(
     a directory to record the frames into (:mod:`dozervision.tracking.record`). An output given
     None is not made. ``ctrl_c_ends_run``: Ctrl-C is the run's normal end (the result says
     ``interrupted``); False: it propagates, after every output is closed. ``warn`` receives
-    one-line warnings (default: stderr).
+    one-line warnings (default: stderr). ``heightmap_path``: a pre-pass height map: every
+    frame's profile variables at its pose go to PC1 as PROFILE (after its POSE, same frame
+    number and capture time; a lost frame's with no valid bit) and into the pose log's
+    columns (:mod:`dozervision.profile.variables`).
 
     Bad input (rig, camera, source) and every output that cannot be written are a
     :class:`UserError` before the first frame is tracked. A failure during the run (a full
@@ -271,6 +276,7 @@ def run_session(
     rig = load_rig(rig_path)
     camera = load_tracking_camera(*_camera_to_load(camera_path, rig))
     model = TrackerModel.from_rig(camera, rig)
+    profiler = _open_profiler(heightmap_path, rig)
     frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
                          timestamps=timestamps_path, realtime=realtime, warn=warn)
     summary = Summary()
@@ -282,10 +288,11 @@ def run_session(
             stack.callback(frames.close)
             inputs = _source_files(frames)
             _check_outputs(log_path, preview_path, serial_log_path, record_path, inputs + [
-                p for p in (camera_path, rig_path, timestamps_path) if p is not None])
-            log = _open_log(log_path, stack)
+                p for p in (camera_path, rig_path, timestamps_path, heightmap_path)
+                if p is not None])
+            log = _open_log(log_path, stack, profiler)
             record = _open_record(record_path, stack)
-            link = _open_link(serial_port, serial_log_path, rig, stack, warn)
+            link = _open_link(serial_port, serial_log_path, rig, stack, warn, profiler)
             # the summary times a frame up to its pose published and logged: the recording
             # and the preview come after it
             outputs: list[Output] = [out for out in (link, log) if out is not None]
@@ -413,16 +420,50 @@ def _track(
 # ---- the outputs ---------------------------------------------------------------------------
 
 
-class _LogOutput:
-    """The pose log (CSV), one row per frame."""
+class _ProfileStage:
+    """The profile variables at a frame's pose on the pre-pass height map, computed once per
+    frame for the link and the log (after the POSE is sent: it never waits for them)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, heightmap: Path, rig: RigConfig) -> None:
+        from dozervision.laser.heightmap_files import load_npz
+        from dozervision.profile.variables import RobotGeometry
+
+        self._map = load_npz(heightmap)
+        self._geometry = RobotGeometry.from_rig(rig)
+        self._frame: int | None = None
+        self._last: ProfileArrays | None = None
+
+    def profile_for(self, result: FrameResult) -> ProfileArrays:
+        """The variables at ``result``'s pose (one pose; computed once per frame)."""
+        from dozervision.profile.variables import profile_at
+
+        if self._frame != result.frame or self._last is None:
+            self._last = profile_at(self._map, result.pose, self._geometry)
+            self._frame = result.frame
+        return self._last
+
+
+def _open_profiler(path: Path | None, rig: RigConfig) -> _ProfileStage | None:
+    return None if path is None else _ProfileStage(path, rig)
+
+
+class _LogOutput:
+    """The pose log (CSV), one row per frame (with the profile columns when ``profiler``)."""
+
+    def __init__(self, path: Path, profiler: _ProfileStage | None = None) -> None:
+        from dozervision.profile.aux_run import AUX_COLUMNS
         from dozervision.tracking.poselog import PoseLogWriter
 
-        self._writer = PoseLogWriter(path)
+        self._profiler = profiler
+        self._writer = PoseLogWriter(path, AUX_COLUMNS if profiler is not None else ())
 
     def write(self, arrived: Arrived, result: FrameResult) -> None:
-        self._writer.write(result)
+        if self._profiler is None:
+            self._writer.write(result)
+            return
+        from dozervision.profile.aux_run import aux_fields
+
+        self._writer.write(result, aux_fields(self._profiler.profile_for(result), 0))
 
     def close(self) -> None:
         self._writer.close()
@@ -431,12 +472,20 @@ class _LogOutput:
 class _LinkOutput:
     """Every frame's POSE to PC1 (a lost frame too, so PC1 knows the tracker is alive)."""
 
-    def __init__(self, link: Link) -> None:
+    def __init__(self, link: Link, profiler: _ProfileStage | None = None) -> None:
         self._link = link
+        self._profiler = profiler
 
     def write(self, arrived: Arrived, result: FrameResult) -> None:
-        self._link.publish_pose(pose_message(result, arrived.capture_s),
-                                arrival_s=arrived.monotonic_s)
+        pose = pose_message(result, arrived.capture_s)
+        self._link.publish_pose(pose, arrival_s=arrived.monotonic_s)
+        if self._profiler is not None:
+            from dozervision.profile.variables import profile_message
+
+            self._link.publish_profile(
+                profile_message(self._profiler.profile_for(result), 0, result.frame,
+                                pose.capture_time_us),
+                arrival_s=arrived.monotonic_s)
 
     def close(self) -> None:
         self._link.close()
@@ -497,8 +546,11 @@ class _RecordOutput:
         self._recorder.close()
 
 
-def _open_log(path: Path | None, stack: contextlib.ExitStack) -> _LogOutput | None:
-    return None if path is None else stack.enter_context(contextlib.closing(_LogOutput(path)))
+def _open_log(path: Path | None, stack: contextlib.ExitStack,
+              profiler: _ProfileStage | None = None) -> _LogOutput | None:
+    if path is None:
+        return None
+    return stack.enter_context(contextlib.closing(_LogOutput(path, profiler)))
 
 
 def _open_record(path: Path | None, stack: contextlib.ExitStack) -> _RecordOutput | None:
@@ -508,7 +560,8 @@ def _open_record(path: Path | None, stack: contextlib.ExitStack) -> _RecordOutpu
 
 
 def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
-               stack: contextlib.ExitStack, warn: Callable[[str], None]) -> _LinkOutput | None:
+               stack: contextlib.ExitStack, warn: Callable[[str], None],
+               profiler: _ProfileStage | None = None) -> _LinkOutput | None:
     """The serial link to PC1, started, if a port is given; ``log_path``: its JSON-lines log.
     A port that cannot be opened now is warned about (the link keeps trying)."""
     if port is None:
@@ -522,7 +575,7 @@ def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
     # a port that is not there yet (PC1 off, adapter unplugged) is waited for in the
     # background: the tracker logs poses meanwhile
     link = Link.from_config(rig.serial, port=port, log=log_path, wait_for_port=True).start()
-    out = stack.enter_context(contextlib.closing(_LinkOutput(link)))
+    out = stack.enter_context(contextlib.closing(_LinkOutput(link, profiler)))
     if not link.port_open:
         why = out.open_error() or (
             "no such device" if "://" not in port and not Path(port).exists()

@@ -1,0 +1,45 @@
+"""``dozervision aux --heightmap PRE.npz --poses poses.csv -o aux.csv``: the material-profile
+variables at every pose of a pose log.
+
+The work is :func:`dozervision.profile.aux_run.run_aux`'s; this prints what it wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "aux", help="profile variables (h_a, h_b, h_c, h_r, h_dr) at every pose of a pose log",
+        description="Take the material-profile variables at every pose of a pose log from a "
+                    "pre-pass height map (and the post-pass heights z_b, z_c under the blade "
+                    "and the robot centre from a post-pass map): the pose log with the "
+                    "variables, their smallest known share and their flags appended.",
+    )
+    p.add_argument("--heightmap", type=Path, required=True, metavar="PRE.npz",
+                   help="pre-pass height map (heightmap.npz of `dozervision reprocess`)")
+    p.add_argument("--poses", type=Path, required=True, metavar="POSES.csv",
+                   help="pose log of `dozervision track --log`")
+    p.add_argument("--post", type=Path, default=None, metavar="POST.npz",
+                   help="post-pass height map: adds z_b_mm, z_c_mm")
+    p.add_argument("--regions", choices=("rotated", "thesis"), default="rotated",
+                   help="rotated: the rectangles the pose defines (default); thesis: X within "
+                        "+-epsilon, Y between the edges' Y (A.39-A.41, exact only at heading 0)")
+    p.add_argument("--rig", type=Path, default=None, metavar="FILE",
+                   help="rig configuration: [robot] widths and distances (default: packaged)")
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="AUX.csv",
+                   help="the pose log with the variables appended")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dozervision.profile.aux_run import run_aux
+
+    s = run_aux(args.heightmap, args.poses, args.output, post=args.post, regions=args.regions,
+                rig=args.rig)
+    known = ", ".join(f"{name[:-3]} {n}" for name, n in s.known.items())
+    print(f"{s.rows} rows, {s.found} with a pose; known: {known}")
+    print(f"wrote {s.output}")
+    return 0

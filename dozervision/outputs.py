@@ -35,6 +35,7 @@ __all__ = [
     "OutputSet",
     "TMP_SUFFIX",
     "check_outputs",
+    "check_parent",
     "remove_stale_temporaries",
     "temporary_path",
     "write_bytes",
@@ -90,6 +91,13 @@ def _check_target(path: Path) -> None:
         if not stat.S_ISREG(st.st_mode):
             raise UserError(f"{path}: is not a regular file (a device or pipe); refusing to "
                             f"replace it")
+    check_parent(path)
+
+
+def check_parent(path: str | os.PathLike[str]) -> None:
+    """Refuse ``path`` (a file or a directory to be created) whose parent is missing or not
+    writable, in one line naming ``path``."""
+    path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise UserError(f"{path}: the directory {parent} does not exist")

@@ -40,7 +40,7 @@ from dozervision.camera.floor import FloorResult, calibrate_floor, floor_pose_wa
 from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
 from dozervision.images import check_same_size, expand_images, read_grey
-from dozervision.outputs import OutputSet, check_outputs
+from dozervision.outputs import OutputSet, check_outputs, check_parent
 
 if TYPE_CHECKING:
     from dozervision.config import RigConfig
@@ -128,11 +128,7 @@ def check_report_dir(report: Path, paths: list[Path], outputs: list[Path]) -> li
     if report.exists() and not report.is_dir():
         raise UserError(f"{report}: --report names a directory; this is a file")
     if not report.exists():
-        parent = report.parent if str(report.parent) else Path(".")
-        if not parent.is_dir():
-            raise UserError(f"{report}: the directory {parent} does not exist")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise UserError(f"{report}: the directory {parent} is not writable")
+        check_parent(report)
         return outputs
     if not os.access(report, os.W_OK | os.X_OK):
         raise UserError(f"{report}: the directory is not writable")

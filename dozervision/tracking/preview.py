@@ -16,7 +16,7 @@ import numpy as np
 from dozervision.errors import UserError, full_disk_note
 from dozervision.images import write_picture
 from dozervision.native import captured, plain
-from dozervision.outputs import check_outputs, temporary_path, write_with
+from dozervision.outputs import check_outputs, check_parent, temporary_path, write_with
 from dozervision.tracking.tracker import FrameResult
 
 _ROI = (0, 200, 255)  # BGR: orange
@@ -83,11 +83,7 @@ def check_preview_target(target: Path, inputs: Iterable[Path] = ()) -> None:
         if not os.access(target, os.W_OK | os.X_OK):
             raise UserError(f"{target}: the preview directory is not writable")
         return
-    parent = target.parent if str(target.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"{target}: the directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"{target}: the directory {parent} is not writable")
+    check_parent(target)
 
 
 class PreviewWriter:

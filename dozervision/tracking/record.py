@@ -22,7 +22,7 @@ import numpy as np
 
 from dozervision.errors import UserError, os_reason
 from dozervision.images import encode_picture
-from dozervision.outputs import check_outputs, write_bytes
+from dozervision.outputs import check_outputs, check_parent, write_bytes
 from dozervision.streams import LineFile
 from dozervision.tracking.sources import IMAGE_SUFFIXES, SIDECAR_NAME
 
@@ -50,11 +50,7 @@ def check_record_dir(directory: Path, inputs: list[Path] = ()) -> None:
                             "record into a new or empty directory")
         check_outputs([directory / SIDECAR_NAME], inputs)
         return
-    parent = directory.parent if str(directory.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"{directory}: the directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"{directory}: the directory {parent} is not writable")
+    check_parent(directory)
 
 
 class Recorder:

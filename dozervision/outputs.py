@@ -25,7 +25,9 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import signal
 import stat
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
@@ -36,6 +38,7 @@ __all__ = [
     "TMP_SUFFIX",
     "check_outputs",
     "check_parent",
+    "interrupts_held",
     "remove_stale_temporaries",
     "temporary_path",
     "write_bytes",
@@ -103,6 +106,21 @@ def check_parent(path: str | os.PathLike[str]) -> None:
         raise UserError(f"{path}: the directory {parent} does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UserError(f"{path}: the directory {parent} is not writable")
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Hold back Ctrl-C (SIGINT) and SIGTERM for the block (a few renames): they take effect
+    when it ends, so that a set of files is renamed whole. Only in the main thread; blocks
+    nest."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def temporary_path(path: Path) -> Path:
@@ -243,15 +261,17 @@ class OutputSet:
         self.write_bytes(name, text.encode("utf-8"))
 
     def commit(self) -> list[Path]:
-        """Rename every staged file into place, ``last`` at the end. Returns the final paths."""
+        """Rename every staged file into place, ``last`` at the end, with Ctrl-C held back
+        (:func:`interrupts_held`). Returns the final paths."""
         order = sorted(self._staged, key=lambda n: n == self.last)
         done = []
         try:
-            for name in order:
-                tmp = self._staged[name]
-                os.chmod(tmp, 0o666 & ~_umask())
-                os.replace(tmp, self.path(name))
-                done.append(self.path(name))
+            with interrupts_held():
+                for name in order:
+                    tmp = self._staged[name]
+                    os.chmod(tmp, 0o666 & ~_umask())
+                    os.replace(tmp, self.path(name))
+                    done.append(self.path(name))
         except OSError as exc:
             raise UserError(f"{self.path(name)}: cannot write ({os_reason(exc)})") from None
         self._staged.clear()

@@ -40,7 +40,7 @@ from dozervision.camera.floor import FloorResult, calibrate_floor, floor_pose_wa
 from dozervision.camera.model import CameraModel
 from dozervision.errors import UserError
 from dozervision.images import check_same_size, expand_images, read_grey
-from dozervision.outputs import OutputSet, check_outputs, check_parent
+from dozervision.outputs import OutputSet, check_outputs, check_parent, interrupts_held
 
 if TYPE_CHECKING:
     from dozervision.config import RigConfig
@@ -177,8 +177,9 @@ class StagedFiles:
         if exc_type is None:
             try:
                 last_dir = self._last.parent if self._last is not None else None
-                for directory in sorted(self._sets, key=lambda d: d == last_dir):
-                    self._sets[directory].commit()
+                with interrupts_held():  # the directories' sets renamed whole, together
+                    for directory in sorted(self._sets, key=lambda d: d == last_dir):
+                        self._sets[directory].commit()
                 return
             except BaseException:
                 self._discard()

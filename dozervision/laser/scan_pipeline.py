@@ -630,29 +630,14 @@ def _file_contents(hm: HeightMap, pts: np.ndarray | None, title: str) -> dict[st
             **{k: v for k, v in out.items() if k != HEIGHTMAP_NAME}}
 
 
-@contextlib.contextmanager
-def _ctrl_c_held():
-    """Hold back Ctrl-C (SIGINT) and SIGTERM for the block (a few renames): they take effect
-    when it ends, so that a set of files is renamed whole. Only in the main thread."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
 def commit_outputs(files: OutputSet, out: Path, written: Sequence[str]) -> None:
     """Put a scan's staged files in place together: the old report removed first (so that
     nothing is taken as up to date if this is cut short), the others renamed, the report last;
     a cloud of an older run that this one did not write is removed (it would belong to other
     inputs). Ctrl-C is held back meanwhile."""
-    with _ctrl_c_held():
+    from dozervision.outputs import interrupts_held
+
+    with interrupts_held():
         try:
             (out / REPORT_NAME).unlink(missing_ok=True)
             if CLOUD_NAME not in written:

@@ -6,6 +6,8 @@ import os
 import stat
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -138,3 +140,13 @@ def char_device(tmp_path: Path) -> Path:
     except (PermissionError, OSError) as exc:
         pytest.skip(f"mknod: {exc}")
     return dev
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float = 3.0) -> bool:
+    """Poll ``cond`` every 10 ms until it holds or ``timeout_s`` passes; its last value."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()

@@ -22,6 +22,7 @@ from dataclasses import fields
 from pathlib import Path
 
 import pytest
+from conftest import wait_until
 
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
@@ -129,15 +130,6 @@ def peer(tmp_path):
     pr = PtyPeer(tmp_path / "pc1")
     yield pr
     pr.close()
-
-
-def wait_until(cond: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def same_fields(a: p.Message, b: p.Message) -> bool:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, fill_fs, run_cli
+from conftest import assert_one_line_error, fill_fs, run_cli, wait_until
 
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
@@ -368,7 +368,7 @@ def test_hw_trigger_scan_over_the_emulator(tmp_path):
     with Link(str(sim.link)) as link:
         assert link.wait_for_pc1(3.0) is not None
         link.send(start)
-        assert _wait(lambda: link.stats().scan_frames == 31, 5.0)
+        assert wait_until(lambda: link.stats().scan_frames == 31, 5.0)
         with pytest.raises(StepRefused, match="BAD_STATE"):
             link.request_step(3, 0, 0)  # PC1 steps by itself in this mode
         link.scan_ctrl(3, p.ScanCommand.END)
@@ -386,12 +386,3 @@ def test_hw_trigger_scan_over_the_emulator(tmp_path):
     assert hb.last_scan_frame == 30 and hb.stepper_position_usteps == start.frame_positions()[-1]
     assert "trigger scan 3 frame 0 at -20 usteps, laser off" in sim.stdout
     assert "trigger scan 3 frame 30 at 19 usteps, laser on" in sim.stdout
-
-
-def _wait(cond, timeout_s: float) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()

@@ -4,8 +4,9 @@
     moment the POSE's last byte has been written and ``flush()`` (tcdrain) has returned.
     A pty does not pace at the baud rate: its ``flush()`` returns at once, so the latency
     measured here is the software's share, i.e. the latency *beyond the bytes' transmission
-    time*. On a real 115200-baud UART the same write returns after the transmission time too,
-    which is computed from the byte count (10 bits per byte, 8N1) and shown beside it.
+    time*. On a real 115200-baud UART the same write returns after the transmission time too:
+    that figure is COMPUTED (measured latency + the byte count's transmission time, 10 bits
+    per byte, 8N1), not measured, and printed as such.
     Measured on the 100 Hz run of (b), then for 10 s with a busy caller (a thread that
     keeps the GIL busy in pure Python, like a tracker doing Python work between frames), at
     Python's default 5 ms switch interval and at 1 ms.
@@ -15,6 +16,13 @@
 (c) Decoder throughput on a clean stream of random valid frames, median of 5 (required
     >= 1.5 MB/s, on a busy machine too: benchmarks/bench_protocol.py measures it with every
     core busy).
+(d) The timings the unit tests do not assert (tests/test_link.py, test_sim_pc1.py assert
+    behaviour only): the slowest ``publish_pose`` call of the 100 Hz run (the caller never
+    waits for the port), and the largest gap between PC2's heartbeats as PC1 received them
+    (sim-pc1's log; period 200 ms at the default 5 Hz).
+(e) A flood: poses offered as fast as a loop with a 0.3 ms sleep offers them (~10x what the
+    line carries) for 2 s: the share of the line's 115200 baud used, the poses superseded
+    (latest wins) and the slowest ``publish_pose`` call.
 
     python benchmarks/bench_link.py                  # 60 s soak
     python benchmarks/bench_link.py --duration 10 --busy-duration 5
@@ -48,7 +56,8 @@ def _start_sim(tmp: Path) -> tuple[subprocess.Popen, Path, Path]:
     link, summary = tmp / "pc1", tmp / "summary.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "dozervision", "sim-pc1", "--pty", str(link), "--quiet",
-         "--summary", str(summary)], stdout=subprocess.PIPE, text=True)
+         "--summary", str(summary), "--log", str(tmp / "pc1.jsonl")],
+        stdout=subprocess.PIPE, text=True)
     r, _, _ = select.select([proc.stdout], [], [], 30)
     if not r or "PC1 emulator on" not in proc.stdout.readline():
         raise RuntimeError("sim-pc1 did not start")
@@ -80,6 +89,7 @@ def _run(duration_s: float, rate_hz: float = 100.0, busy: bool = False,
                     th.start()
                 t0 = time.monotonic()
                 k = 0
+                calls = []
                 while True:
                     t_next = t0 + k / rate_hz
                     if t_next - t0 >= duration_s:
@@ -87,7 +97,9 @@ def _run(duration_s: float, rate_hz: float = 100.0, busy: bool = False,
                     now = time.monotonic()
                     if t_next > now:
                         time.sleep(t_next - now)
+                    a = time.perf_counter()
                     link.publish_pose(_pose(k), arrival_s=time.monotonic())
+                    calls.append(time.perf_counter() - a)
                     k += 1
                 link.flush()
                 time.sleep(0.3)
@@ -103,6 +115,8 @@ def _run(duration_s: float, rate_hz: float = 100.0, busy: bool = False,
             if proc.poll() is None:
                 proc.kill()
         sim = json.loads(summary_path.read_text())
+        recs = [json.loads(line) for line in (Path(tmp) / "pc1.jsonl").read_text().splitlines()]
+    hb_t = [r["t"] for r in recs if r.get("dir") == "rx" and r.get("msg") == "HEARTBEAT"]
     lat = sorted(w.latency_s for w in writes)
     real = sorted(w.latency_s + w.tx_time_s() for w in writes)
     sizes = [w.batch_bytes for w in writes]
@@ -117,7 +131,36 @@ def _run(duration_s: float, rate_hz: float = 100.0, busy: bool = False,
         "direct": sum(w.direct for w in writes) / len(writes),
         "transit_median_ms": sim["pose"]["transit_ms_median"],
         "transit_p99_ms": sim["pose"]["transit_ms_p99"],
+        "slowest_call_ms": max(calls) * 1e3,
+        "call_p99_ms": statistics.quantiles(calls, n=100)[98] * 1e3,
+        "hb_gap_max_ms": max(b - a for a, b in zip(hb_t, hb_t[1:], strict=False)) * 1e3,
+        "hb_n": len(hb_t),
     }
+
+
+def _flood(duration_s: float = 2.0) -> dict:
+    """(e): offer poses much faster than the line carries them; line use and supersession."""
+    with tempfile.TemporaryDirectory() as tmp:
+        proc, link_path, _ = _start_sim(Path(tmp))
+        try:
+            t_start = time.monotonic()
+            with Link(str(link_path), heartbeat_hz=20) as link:
+                calls, k = [], 0
+                t_end = time.monotonic() + duration_s
+                while time.monotonic() < t_end:
+                    a = time.perf_counter()
+                    link.publish_pose(_pose(k))
+                    calls.append(time.perf_counter() - a)
+                    k += 1
+                    time.sleep(0.0003)
+            elapsed = time.monotonic() - t_start
+            st = link.stats()
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    return {"offered": k, "offered_hz": k / duration_s, "sent": st.sent.get("POSE", 0),
+            "superseded": st.poses_superseded, "line_use": tx_time_s(st.bytes_sent) / elapsed,
+            "slowest_call_ms": max(calls) * 1e3}
 
 
 def main(duration_s: float = 60.0, busy_s: float = 10.0) -> dict:
@@ -156,10 +199,15 @@ def main(duration_s: float = 60.0, busy_s: float = 10.0) -> dict:
     print(f"      cross-check at the receiver (sim-pc1, same clock): capture -> received median "
           f"{r['transit_median_ms']} ms, p99 {r['transit_p99_ms']} ms")
     print(f"    bytes per write {lo}-{hi} (median {med:g}; a heartbeat rides along with some "
-          f"poses); on a real UART add their transmission time: median "
-          f"{r['real_median_ms']:.2f} ms, p99 {r['real_p99_ms']:.2f} ms")
+          f"poses); on a real UART, COMPUTED (not measured) as this latency plus the bytes' "
+          f"transmission time: median {r['real_median_ms']:.2f} ms, p99 "
+          f"{r['real_p99_ms']:.2f} ms")
+    print(f"(d) publish_pose calls of the 100 Hz run: p99 {r['call_p99_ms']:.3f} ms, slowest "
+          f"{r['slowest_call_ms']:.2f} ms; PC2 heartbeats received by PC1 {r['hb_n']}, largest "
+          f"gap {r['hb_gap_max_ms']:.0f} ms (period 200 ms)")
     out = {"duration_s": duration_s, "losses": losses, "median_ms": r["median_ms"],
-           "p99_ms": r["p99_ms"], "real_uart_p99_ms": r["real_p99_ms"]}
+           "p99_ms": r["p99_ms"], "real_uart_p99_ms_computed": r["real_p99_ms"],
+           "slowest_call_ms": r["slowest_call_ms"], "hb_gap_max_ms": r["hb_gap_max_ms"]}
     if busy_s > 0:
         for si in (None, 0.001):
             b = _run(busy_s, busy=True, switch_interval_s=si)
@@ -168,6 +216,13 @@ def main(duration_s: float = 60.0, busy_s: float = 10.0) -> dict:
                   f"{b['p99_ms']:.3f} ms, max {b['max_ms']:.2f} ms ({busy_s:g} s); received "
                   f"median {b['transit_median_ms']} ms, p99 {b['transit_p99_ms']} ms")
             out[f"busy_p99_ms_si_{'default' if si is None else '1ms'}"] = b["p99_ms"]
+    fl = _flood()
+    print(f"(e) flood for 2 s: {fl['offered']} poses offered ({fl['offered_hz']:.0f}/s), "
+          f"{fl['sent']} written, {fl['superseded']} superseded "
+          f"({fl['superseded'] / fl['offered']:.0%}); line use {fl['line_use']:.0%} of 115200 "
+          f"baud (from the bytes written over the wall time); slowest call "
+          f"{fl['slowest_call_ms']:.2f} ms")
+    out["flood"] = fl
     tp = throughput(50_000)
     print("(c) decoder throughput, clean stream of random valid frames (median of 5; "
           "need >= 1.5 MB/s):")

@@ -1,14 +1,16 @@
 """Benchmark: ``dozervision reprocess`` of the 275-frame synthetic pile scan, a whole process.
 
-(a) The wall time of ``dozervision reprocess SCAN --force --quiet --jobs 2`` (true camera and
+(a) The wall time of ``dozervision reprocess SCAN --force --quiet --jobs J`` (true camera and
 laser of the synthetic scan, outputs in a temporary directory) as a real subprocess, Python
-start-up included: the figure the rig's operator waits for (aim <= 3 s on 2 cores). (b) The
-time to decode the same 275 PNGs with ``cv2.imread`` in one process, one OpenCV thread: the
-floor of any reprocessing on one core. Runs of (a) and (b) alternate; medians. Printed: both,
-their ratio, the per-phase times of the median run's ``reprocess.json`` and one ``--jobs 1``
-run. (c) Per image, in this process: decoding its PNG against extracting its stripe in the
-search band and triangulating every stripe point (exact model), alternately: the issue's
-ratio (aim <= 1.0), median of the per-image ratios. The scan is rendered once and cached
+start-up included, for J = 2 (the figure the rig's operator waits for: aim <= 3 s on 2 cores)
+and J = 1. (b) The wall time of a subprocess that only decodes the same 275 PNGs with
+``cv2.imread`` (one OpenCV thread per decode) in J threads: the floor of any reprocessing at
+that parallelism. The ratios compare equal parallelism, (a) at J against (b) at J. Runs of the
+four alternate; medians. Printed: all four, both ratios and the per-phase times of the median
+``--jobs 2`` run's ``reprocess.json``. (c) Per image, in this process: decoding its PNG
+against extracting its stripe in the search band and triangulating every stripe point (exact
+model), alternately: the issue's ratio (aim <= 1.0), median of the per-image ratios. The scan
+is rendered once and cached
 (``scan_set("pile")``, about a minute the first time).
 """
 
@@ -44,11 +46,24 @@ def reprocess(scan: Path, out: Path, jobs: int) -> tuple[float, dict]:
     return wall, json.loads((out / scan.name / "reprocess.json").read_text())
 
 
-def decode_all(paths: list[Path]) -> float:
+DECODE_SCRIPT = """
+import sys, cv2
+from concurrent.futures import ThreadPoolExecutor
+cv2.setNumThreads(1)
+paths, jobs = sys.argv[2:], int(sys.argv[1])
+def read(p):
+    if cv2.imread(p, cv2.IMREAD_UNCHANGED) is None:
+        raise SystemExit(p + ": cannot decode")
+with ThreadPoolExecutor(jobs) as ex:
+    list(ex.map(read, paths))
+"""
+
+
+def decode_all(paths: list[Path], jobs: int) -> float:
+    """Wall time of a subprocess decoding ``paths`` in ``jobs`` threads (start-up included)."""
     t0 = time.perf_counter()
-    for p in paths:
-        if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
-            raise SystemExit(f"{p}: cannot decode")
+    subprocess.run([sys.executable, "-c", DECODE_SCRIPT, str(jobs), *map(str, paths)],
+                   check=True)
     return time.perf_counter() - t0
 
 
@@ -92,28 +107,33 @@ def main(argv: list[str] | None = None) -> None:
     scan = scan_set("pile")
     paths = [f.path for f in read_scan(scan).frames]
     load = os.getloadavg()[0]
-    walls, reports, decodes = [], [], []
+    walls: dict[int, list[float]] = {2: [], 1: []}
+    decodes: dict[int, list[float]] = {2: [], 1: []}
+    reports = []
     with tempfile.TemporaryDirectory() as tmp:
-        decode_all(paths[:20])  # warm the page cache and OpenCV
+        decode_all(paths, 2)  # warm the page cache and OpenCV
         for _ in range(runs):
-            wall, rep = reprocess(scan, Path(tmp), 2)
-            walls.append(wall)
-            reports.append(rep)
-            decodes.append(decode_all(paths))
-        wall1, rep1 = reprocess(scan, Path(tmp), 1)
-    wall, decode = statistics.median(walls), statistics.median(decodes)
-    median_rep = reports[walls.index(sorted(walls)[len(walls) // 2])]
+            for jobs in (2, 1):
+                wall, rep = reprocess(scan, Path(tmp), jobs)
+                walls[jobs].append(wall)
+                if jobs == 2:
+                    reports.append(rep)
+                decodes[jobs].append(decode_all(paths, jobs))
+    med = statistics.median
+    w2 = walls[2]
+    median_rep = reports[w2.index(sorted(w2)[len(w2) // 2])]
     print(f"scan {scan.name}: {len(paths)} frames of {median_rep['points']} points, "
-          f"{runs} alternating runs, medians")
-    print(f"  (a) reprocess --jobs 2, whole process: {wall:.2f} s "
-          f"(runs {', '.join(f'{w:.2f}' for w in walls)}; aim <= 3 s)")
-    print(f"  (b) cv2.imread of the {len(paths)} PNGs, one process: {decode:.2f} s "
-          f"({1e3 * decode / len(paths):.1f} ms per frame)")
-    print(f"  ratio (a) / (b): {wall / decode:.2f}")
+          f"{runs} alternating runs, medians; every figure a whole process")
+    for jobs in (2, 1):
+        ratio = med(a / b for a, b in zip(walls[jobs], decodes[jobs], strict=True))
+        print(f"  --jobs {jobs}: (a) reprocess {med(walls[jobs]):.2f} s (runs "
+              f"{', '.join(f'{w:.2f}' for w in walls[jobs])}{'; aim <= 3 s' if jobs == 2 else ''})"
+              f"; (b) cv2.imread of the {len(paths)} PNGs in {jobs} thread(s) "
+              f"{med(decodes[jobs]):.2f} s; ratio (a) / (b) {ratio:.2f} (median of the runs' "
+              "ratios)")
     phases = ", ".join(f"{k} {v:.3f}" for k, v in median_rep["time_phases_s"].items())
-    print(f"  phases of the median run (s): {phases}; in-process total "
+    print(f"  phases of the median --jobs 2 run (s): {phases}; in-process total "
           f"{median_rep['time_s']:.2f} s, the rest is start-up")
-    print(f"  reprocess --jobs 1, whole process: {wall1:.2f} s (in-process {rep1['time_s']:.2f} s)")
     d_ms, p_ms, ratio = per_image(scan)
     print(f"  (c) per image: decode {d_ms:.1f} ms, extraction + triangulation {p_ms:.1f} ms: "
           f"ratio {ratio:.2f} (aim <= 1.0)")

@@ -12,8 +12,9 @@ thread (the aim is one core):
 
 At 640x480 (the reference rig) and 1280x1024 (a 2x finer camera with the same floor pose).
 
-Process: `dozervision track` on the recorded PNG sequence (566 frames) as a subprocess, its
-frames per second against the rate of merely decoding the same PNGs with cv2.imread.
+Process: `dozervision track` on the recorded PNG sequence (566 frames), timed as a whole
+subprocess (start-up included), against whole processes that merely decode the same PNGs with
+cv2.imread: serially, and with two threads (track decodes ahead in a second thread).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ import numpy as np
 from dozervision.camera.files import camera_from_json, save_camera
 from dozervision.camera.model import CameraModel
 from dozervision.config import default_rig
+from dozervision.link.protocol import Pose, frame_size
+from dozervision.link.serial_link import tx_time_s
 from dozervision.synth.tracking import TrackingRenderer, make_scene, scenario, tracking_set
 from dozervision.tracking.tracker import TrackerModel, TrackerState, track_frame
 
@@ -106,30 +109,62 @@ def frames_1280(cam640: CameraModel, n: int) -> tuple[CameraModel, list[np.ndarr
     return cam, out
 
 
-def process_rate(cam: CameraModel, files: list[Path]) -> dict:
-    """`dozervision track` on the PNG sequence vs decoding the same PNGs."""
+DECODE_SCRIPT = """
+import sys, glob, cv2
+from concurrent.futures import ThreadPoolExecutor
+files = sorted(glob.glob(sys.argv[1]))
+jobs = int(sys.argv[2])
+read = lambda f: cv2.imread(f, cv2.IMREAD_GRAYSCALE).shape
+if jobs == 1:
+    n = sum(1 for f in files if read(f))
+else:
+    with ThreadPoolExecutor(jobs) as ex:
+        n = sum(1 for _ in ex.map(read, files))
+print(n)
+"""
+
+
+def _wall(cmd: list[str]) -> tuple[float, str]:
+    """Wall-clock seconds of a whole subprocess (interpreter start, imports and exit
+    included) and its stdout."""
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, out.stdout
+
+
+def process_rate(cam: CameraModel, files: list[Path], runs: int = 5) -> dict:
+    """`dozervision track` on the PNG sequence vs decoding the same PNGs, each timed as a whole
+    process (start-up, imports, the tracker model, opening the source all included).
+
+    `track` decodes ahead in a second thread while it tracks; the baselines are a process that
+    only decodes the PNGs with cv2.imread, serially (one thread) and with two threads (the
+    same parallelism as track's read-ahead). Runs alternate; medians of ``runs``.
+    """
+    pattern = str(files[0].parent / "frame_*.png")
     with tempfile.TemporaryDirectory() as tmp:
         cam_file = Path(tmp) / "camera.yaml"
         save_camera(cam, cam_file)
-        rates = []
-        decode = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            for f in files:
-                cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-            decode.append(len(files) / (time.perf_counter() - t0))
-            out = subprocess.run(
-                [sys.executable, "-m", "dozervision", "track", "--source",
-                 str(files[0].parent / "frame_*.png"), "--camera", str(cam_file),
-                 "--log", str(Path(tmp) / "poses.csv")],
-                capture_output=True, text=True, check=True)
-            m = re.search(r"([\d.]+) frames/s overall", out.stdout)
-            rates.append(float(m.group(1)))
-            m2 = re.search(r"frames (\d+): tracked (\d+)", out.stdout)
-    ratios = [r / d for r, d in zip(rates, decode, strict=True)]
-    return {"track_fps": statistics.median(rates), "decode_fps": statistics.median(decode),
-            "ratio": statistics.median(ratios), "frames": int(m2.group(1)),
-            "tracked": int(m2.group(2))}
+        track_s, serial_s, two_s, inproc = [], [], [], []
+        for _ in range(runs):
+            dt, out = _wall([sys.executable, "-m", "dozervision", "track", "--source", pattern,
+                             "--camera", str(cam_file), "--log", str(Path(tmp) / "poses.csv")])
+            track_s.append(dt)
+            inproc.append(float(re.search(r"([\d.]+) frames/s overall", out).group(1)))
+            m2 = re.search(r"frames (\d+): tracked (\d+)", out)
+            dt, out1 = _wall([sys.executable, "-c", DECODE_SCRIPT, pattern, "1"])
+            serial_s.append(dt)
+            dt, out2 = _wall([sys.executable, "-c", DECODE_SCRIPT, pattern, "2"])
+            two_s.append(dt)
+    n = int(m2.group(1))
+    assert int(out1) == int(out2) == len(files) == n, (out1, out2, len(files), n)
+    med = statistics.median
+    return {"frames": n, "tracked": int(m2.group(2)),
+            "track_fps": n / med(track_s), "decode1_fps": n / med(serial_s),
+            "decode2_fps": n / med(two_s),
+            "ratio_1": med(b / a for a, b in zip(track_s, serial_s, strict=True)),
+            "ratio_2": med(b / a for a, b in zip(track_s, two_s, strict=True)),
+            "track_s": med(track_s), "decode1_s": med(serial_s), "decode2_s": med(two_s),
+            "inprocess_fps": med(inproc)}
 
 
 def serial_latency(cam: CameraModel, files: list[Path], frames: int = 160) -> dict:
@@ -179,14 +214,20 @@ def main() -> dict:
               f"{r['followed']}/{r['frames']} frames followed")
     _, all_files = frames_640(10_000)
     proc = process_rate(cam640, all_files)
-    print(f"  `dozervision track` on {proc['frames']} PNG frames: {proc['track_fps']:.0f} frames/s"
-          f" against {proc['decode_fps']:.0f} frames/s of bare cv2.imread: ratio "
-          f"{proc['ratio']:.2f} (aim >= 0.75); tracked {proc['tracked']}")
+    print(f"  whole processes on {proc['frames']} PNG frames (medians of 5 alternating runs): "
+          f"`dozervision track` (decoding ahead in a second thread) {proc['track_s']:.2f} s = "
+          f"{proc['track_fps']:.0f} frames/s; a process only decoding them with cv2.imread "
+          f"serially {proc['decode1_s']:.2f} s = {proc['decode1_fps']:.0f} frames/s (ratio "
+          f"{proc['ratio_1']:.2f}), with two threads {proc['decode2_s']:.2f} s = "
+          f"{proc['decode2_fps']:.0f} frames/s (ratio {proc['ratio_2']:.2f}, equal "
+          f"parallelism); aim >= 0.75; tracked {proc['tracked']}; track's own in-process "
+          f"figure (after start-up) {proc['inprocess_fps']:.0f} frames/s")
     lat = serial_latency(cam640, all_files)
     print(f"  `dozervision track --realtime --serial` (16 Hz) to sim-pc1 on a pty: frame arrival "
           f"-> POSE written median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms "
-          f"(tracking included; beyond the 4.6 ms a POSE takes on a real 115200 line); PC1 "
-          f"received {lat['received']}, skipped {lat['skipped']}")
+          f"(tracking included; beyond the {tx_time_s(frame_size(Pose)) * 1e3:.1f} ms a POSE "
+          f"takes on a real 115200 line); PC1 received {lat['received']}, skipped "
+          f"{lat['skipped']}")
     return {"640": r640, "1280": r1280, "process": proc, "serial": lat}
 
 

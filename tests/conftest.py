@@ -6,6 +6,7 @@ import os
 import stat
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -150,3 +151,79 @@ def wait_until(cond: Callable[[], bool], timeout_s: float = 3.0) -> bool:
             return True
         time.sleep(0.01)
     return cond()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The tests render into their own cache, set before anything renders and inherited by
+    every CLI subprocess: ``$DOZERVISION_TEST_CACHE``, default ``.pytest_cache/d/dozervision-synth``
+    (a temporary directory without pytest's cache), never the demo's ``~/.cache/dozervision``."""
+    path = os.environ.get("DOZERVISION_TEST_CACHE")
+    if not path:
+        cache = getattr(config, "cache", None)
+        path = (str(cache.mkdir("dozervision-synth")) if cache is not None
+                else os.path.join(tempfile.gettempdir(), "dozervision-test-cache"))
+    os.environ["DOZERVISION_CACHE"] = path
+
+
+def calibrate_synthetic_camera(calib_dir: Path, floor_dir: Path, out: Path) -> Path:
+    """A camera file calibrated like a user's: intrinsics from the chessboard views of
+    ``calib_dir`` (a :func:`dozervision.synth.datasets.calibration_set`), then the floor pose
+    from the board of ``floor_dir`` (a ``floor_set``), through the library's calibration runs.
+    Written to ``out`` (a ``.yaml`` camera file); returns it."""
+    from dozervision.camera.calibration_run import calibrate_floor_images, calibrate_images
+
+    calib = json.loads((calib_dir / "truth.json").read_text())
+    floor = json.loads((floor_dir / "truth.json").read_text())
+    intrinsics = out.with_name(out.stem + "_intrinsics.yaml")
+    calibrate_images([str(calib_dir / "view_*.png")], tuple(calib["pattern"]),
+                     calib["square_mm"], intrinsics)
+    calibrate_floor_images([str(floor_dir / f) for f in floor["files"]], intrinsics,
+                           tuple(floor["pattern"]), floor["square_mm"], out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def calibrated_tracking_camera(calib_set: Path, floor_dir: Path, tmp_path_factory) -> Path:
+    """The synthetic tracking camera as calibrated from its chessboard sets (not the truth)."""
+    out = tmp_path_factory.mktemp("calibrated") / "tracking_camera.yaml"
+    return calibrate_synthetic_camera(calib_set, floor_dir, out)
+
+
+def calibrate_scan_camera(out: Path) -> Path:
+    """The synthetic scan camera (1024x768) as calibrated from 20 chessboard views and two
+    images of the floor board (cached sets), not the true camera the scans are drawn with;
+    written to ``out``."""
+    from dozervision.synth.datasets import calibration_set, floor_set
+    from dozervision.synth.rigs import scan_camera
+
+    calib = calibration_set(seed=3, n_views=20, camera=scan_camera(with_floor_pose=False),
+                            distance_mm=(1300.0, 2000.0))
+    floor = floor_set(seed=3, n_images=2, camera=scan_camera())
+    return calibrate_synthetic_camera(calib, floor, out)
+
+
+@pytest.fixture(scope="session")
+def calibrated_scan_camera(tmp_path_factory) -> Path:
+    """:func:`calibrate_scan_camera`'s camera file, once per session."""
+    return calibrate_scan_camera(tmp_path_factory.mktemp("calibrated") / "scan_camera.yaml")
+
+
+@pytest.fixture(scope="session")
+def c_header_program(tmp_path_factory) -> Path:
+    """tests/c/test_header.c built on include/dozervision_protocol.h, strict C11, under
+    AddressSanitizer and UBSan (any error aborts it). Without a C compiler the C tests are
+    skipped, except in CI (``$CI`` set, as ``.ci/run`` runs): there they fail."""
+    import shutil
+
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        if os.environ.get("CI"):
+            pytest.fail("no C compiler (cc, gcc or clang) in CI: the C header is not tested")
+        pytest.skip("no C compiler (cc)")
+    exe = tmp_path_factory.mktemp("c") / "test_header"
+    cmd = [cc, "-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-g",
+           "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer",
+           f"-I{REPO / 'include'}", str(REPO / "tests" / "c" / "test_header.c"), "-o", str(exe)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return exe

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 
@@ -549,8 +550,10 @@ def test_png_is_written_with_unknown_cells_grey(tmp_path):
 def _open3d():
     try:
         import open3d
-    except Exception as exc:  # ImportError or a missing system library
-        pytest.skip(f"open3d not importable: {exc}")
+    except ModuleNotFoundError as exc:  # a missing system library is a failure, not a skip
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"open3d not installed: {exc}")
     return open3d
 
 

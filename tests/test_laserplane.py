@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 
+import cv2
 import numpy as np
 import pytest
 
@@ -137,6 +138,48 @@ def test_ray_plane_returns_the_point_it_aims_at(geom: LaserGeometry) -> None:
     # per-ray origins broadcast too
     got2 = geom.ray_plane(np.broadcast_to(cam, pts.shape), dirs, ms)
     np.testing.assert_allclose(got2, pts, atol=1e-8)
+
+
+def _closed_form(yaw_rad: float, tilt_rad: float, theta_deg: np.ndarray):
+    """The laser planes built independently of :class:`LaserGeometry`: the nominal scanner
+    (axis along world +Y, plane X = 0 at angle 0, normal +X) turned by ``theta`` about -Y
+    (towards +X), then the whole scanner tilted about world X and yawed about world Z, each a
+    ``cv2.Rodrigues`` rotation. Returns (axis, normals (k, 3), fan directions (k, 3))."""
+    mount = (cv2.Rodrigues(np.array([0.0, 0.0, yaw_rad]))[0]
+             @ cv2.Rodrigues(np.array([tilt_rad, 0.0, 0.0]))[0])
+    normals, fans = [], []
+    for th in np.radians(np.atleast_1d(theta_deg)):
+        turn = cv2.Rodrigues(np.array([0.0, -th, 0.0]))[0]
+        normals.append(mount @ turn @ [1.0, 0.0, 0.0])
+        fans.append(mount @ turn @ [0.0, 0.0, -1.0])
+    return mount @ [0.0, 1.0, 0.0], np.array(normals), np.array(fans)
+
+
+@pytest.mark.parametrize(("yaw", "tilt"), [(0.0, 0.0), (0.02, 0.01), (-0.05, 0.03),
+                                           (0.3, -0.08)])
+def test_planes_of_a_yawed_and_tilted_axis_against_a_closed_form(yaw: float, tilt: float) -> None:
+    """The plane of every microstep, its fan ray and the floor stripe against planes built
+    with cv2.Rodrigues (not through the module's basis)."""
+    point = np.array([-1140.0, -240.0, 1083.0])
+    axis, _, _ = _closed_form(yaw, tilt, np.array([0.0]))
+    geom = LaserGeometry(tuple(point), tuple(axis), 46.5, 360.0 / 6400.0)
+    ms = np.arange(-20, 400, 11)
+    _, n_want, fan_want = _closed_form(yaw, tilt, 46.5 + ms * 360.0 / 6400.0)
+    n, d = geom.plane(ms)
+    np.testing.assert_allclose(n, n_want, atol=1e-12)
+    np.testing.assert_allclose(d, n_want @ point, atol=1e-9)
+    np.testing.assert_allclose(geom.direction_in_plane(ms), fan_want, atol=1e-12)
+    # a point r along the fan ray and s along the axis is on the plane; eps along n is at eps
+    rng = np.random.default_rng(7)
+    r, s_ax, eps = (rng.uniform(800, 2600, ms.size), rng.uniform(-400, 400, ms.size),
+                    rng.uniform(-5, 5, ms.size))
+    pts = point + r[:, None] * fan_want + s_ax[:, None] * axis + eps[:, None] * n_want
+    np.testing.assert_allclose(geom.signed_distance(pts, ms), eps, atol=1e-9)
+    # the floor stripe: where the fan ray from the apex (at s = 0 on the axis) meets Z = 0
+    floor = point + (-point[2] / fan_want[:, 2])[:, None] * fan_want
+    np.testing.assert_allclose(geom.floor_x(ms, floor[:, 1]), floor[:, 0], atol=1e-8)
+    hit = geom.ray_plane(np.array([600.0, -250.0, 2350.0]), floor - [600.0, -250.0, 2350.0], ms)
+    np.testing.assert_allclose(hit, floor, atol=1e-8)
 
 
 def test_ray_plane_behind_or_parallel_is_nan() -> None:

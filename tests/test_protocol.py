@@ -8,7 +8,6 @@ import importlib.util
 import math
 import random
 import re
-import shutil
 import struct
 import subprocess
 import sys
@@ -622,22 +621,16 @@ def test_header_is_generated_from_the_protocol_definitions():
 
 
 @pytest.fixture(scope="module")
-def c_prog(tmp_path_factory) -> Path:
-    cc = shutil.which("cc")
-    if cc is None:
-        pytest.skip("no C compiler (cc)")
-    exe = tmp_path_factory.mktemp("c") / "test_header"
-    cmd = [cc, "-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", f"-I{HEADER.parent}",
-           str(C_TEST), "-o", str(exe)]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
-    return exe
+def c_prog(c_header_program) -> Path:
+    """The C test program (conftest: sanitizers on; fails without a compiler in CI)."""
+    return c_header_program
 
 
 def _c(exe: Path, *args: str, lines: list[str] | None = None) -> list[str]:
     res = subprocess.run([str(exe), *args], input="".join(x + "\n" for x in lines or []),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, (res.returncode, res.stderr)
+    assert "runtime error" not in res.stderr and "Sanitizer" not in res.stderr, res.stderr
     return res.stdout.splitlines()
 
 
@@ -694,10 +687,12 @@ def test_c_rejects_like_python(c_prog):
     bad = []
     for _ in range(3000):
         frame = fuzz.corrupt(p.encode(fuzz.random_message(rng), rng.getrandbits(16)), rng)
-        chunk = frame.strip(b"\x00")
-        if not chunk or len(chunk) > p.MAX_ENCODED_SIZE:
-            continue
-        bad.append(frame)
+        if frame.strip(b"\x00"):
+            bad.append(frame)  # oversize ones too: PC1's buffers are DV_MAX_* bytes
+    n_oversize = sum(len(f.strip(b"\x00")) > p.MAX_ENCODED_SIZE for f in bad)
+    # and garbage: runs of non-zero bytes from 1 byte to three times the longest frame
+    bad += [bytes(rng.randrange(1, 256) for _ in range(rng.randint(1, 3 * p.MAX_ENCODED_SIZE)))
+            for _ in range(500)]
     out = _c(c_prog, "decode", lines=[b.hex() for b in bad])
     n_rejected = 0
     for frame, line in zip(bad, out, strict=True):
@@ -708,7 +703,8 @@ def test_c_rejects_like_python(c_prog):
             n_rejected += 1
         else:  # a harmless corruption (e.g. an extra 0x00 at the edge)
             assert line == f"{fr.msg.MSG_ID} {fr.seq} {_c_fields(fr.msg)}"
-    assert n_rejected > 2000
+    assert n_rejected > 2500
+    assert n_oversize > 20 and sum(len(b) > p.MAX_ENCODED_SIZE for b in bad) > 300
 
 
 def _rule_number(msg: p.Message) -> int:

@@ -1,9 +1,11 @@
 """Height maps of whole synthetic scans against the true height field (the issue's figures).
 
 The stone pile (a ~20 mm pile of 4-10 mm stones) and the bare floor, each the rig's full
-schedule of 275 frames (:func:`dozervision.synth.scan.scan_set`), triangulated with the laser
-geometry calibrated from a reduced bare-floor scan (starting from the rig's nominal one), so the
-error budget includes the calibration's. Cells are the rig's 2 mm task-space grid. Figures are
+schedule of 275 frames (:func:`dozervision.synth.scan.scan_set`), triangulated as a user does:
+with the scan camera calibrated from synthetic chessboard images (not the true camera the scans
+are drawn with) and the laser geometry calibrated with it from a reduced bare-floor scan
+(starting from the rig's nominal one), so the error budget includes both calibrations'.
+Cells are the rig's 2 mm task-space grid. Figures are
 measured by :func:`dozervision.synth.evaluate.heightmap_errors` over the scanned area (between
 the first and last frame's floor stripe, inside the camera's view).
 
@@ -32,12 +34,17 @@ from dozervision.synth.scan import read_scan_truth, scan_set
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def setup():
-    floor60 = scan_set("floor", frames=60)
-    camera = load_camera(floor60 / "truth" / "scan_camera.yaml")
-    laser = calibrate_laser([floor60], camera, LaserGeometry.from_rig()).geometry
+def calibrated_setup(camera_file) -> tuple:
+    """(calibrated camera, laser calibrated with it from the 60-frame floor scan)."""
+    camera = load_camera(camera_file)
+    laser = calibrate_laser([scan_set("floor", frames=60)], camera,
+                            LaserGeometry.from_rig()).geometry
     return camera, laser
+
+
+@pytest.fixture(scope="module")
+def setup(calibrated_scan_camera):
+    return calibrated_setup(calibrated_scan_camera)
 
 
 def scan_maps(scene: str, camera, laser):
@@ -184,9 +191,13 @@ def test_no_bridge_across_frames_missing_from_the_scan(pile_reprocessed):
 
 
 if __name__ == "__main__":
-    floor60 = scan_set("floor", frames=60)
-    cam = load_camera(floor60 / "truth" / "scan_camera.yaml")
-    las = calibrate_laser([floor60], cam, LaserGeometry.from_rig()).geometry
+    import tempfile
+    from pathlib import Path
+
+    from conftest import calibrate_scan_camera
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cam, las = calibrated_setup(calibrate_scan_camera(Path(tmp) / "scan_camera.yaml"))
     for scene in ("pile", "floor"):
         m, b, t = scan_maps(scene, cam, las)
         print(scene, "measured only:", heightmap_errors(m, t).as_dict())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -66,6 +67,24 @@ def test_truth_lies_on_the_plane_and_the_surface_and_projects_to_its_pixel(
     uv = cam.world_to_pixel(xyz)
     np.testing.assert_allclose(uv[:, 0], tr.pos_px[k, v], atol=1e-5)
     np.testing.assert_allclose(uv[:, 1], v, atol=1e-5)
+    # and without the classes the renderer uses: cv2.projectPoints with the camera's pose, and
+    # each plane built with cv2.Rodrigues (the fan's ray: the vertical across the axis turned
+    # by the plane angle about the axis, towards down x axis)
+    rvec = cv2.Rodrigues(np.asarray(cam.rotation))[0]
+    uv_cv = cv2.projectPoints(xyz.reshape(-1, 1, 3), rvec, np.asarray(cam.translation_mm),
+                              np.asarray(cam.camera_matrix), np.asarray(cam.dist_coeffs))[0]
+    np.testing.assert_allclose(uv_cv.reshape(-1, 2), np.stack([tr.pos_px[k, v], v], -1),
+                               atol=1e-4)
+    a = np.asarray(laser.axis_dir)
+    down = np.array([0.0, 0.0, -1.0]) + a[2] * a
+    down /= np.linalg.norm(down)
+    for m in np.unique(tr.microsteps[k]):
+        th = np.radians(laser.angle0_deg + m * laser.deg_per_microstep)
+        fan = cv2.Rodrigues(-th * a)[0] @ down
+        normal = np.cross(a, fan)
+        sel = tr.microsteps[k] == m
+        np.testing.assert_allclose((xyz[sel] - np.asarray(laser.axis_point_mm)) @ normal, 0.0,
+                                   atol=1e-5)
     # on the surface: Z is the floor or a bar's top, or on a bar's wall (between them)
     h = fld.height(xyz[:, 0], xyz[:, 1])
     on_top = np.abs(xyz[:, 2] - h) < 1e-6

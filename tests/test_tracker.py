@@ -117,11 +117,13 @@ def test_leaving_and_re_entering_the_view():
             assert results[k].status == REACQUIRED
 
 
-@pytest.mark.parametrize("camera_file", [None, str(REPO / "calib" / "tracking_camera.yaml")],
-                         ids=["true-camera", "calibrated-camera"])
-def test_table_a3_moves_displacement_error_without_sign(camera_file):
-    # the calibrated camera is calib/tracking_camera.yaml: `make demo`'s calibration of the
-    # synthetic rig from its chessboard views, so this is calibration + tracking end to end
+@pytest.mark.parametrize("calibrated", [False, True], ids=["true-camera", "calibrated-camera"])
+def test_table_a3_moves_displacement_error_without_sign(calibrated, request):
+    # the calibrated camera is calibrated here, from the synthetic rig's chessboard views and
+    # floor board (conftest.calibrated_tracking_camera), so this is calibration + tracking end
+    # to end: a calibration regression shows here
+    camera_file = (str(request.getfixturevalue("calibrated_tracking_camera")) if calibrated
+                   else None)
     results, truth = tracked("moves", camera_file)
     rel = np.array(list(displacement_errors_pct(results, truth).values()))
     assert len(rel) >= 14
@@ -130,6 +132,25 @@ def test_table_a3_moves_displacement_error_without_sign(camera_file):
     # no systematic sign: the thesis's system read 2.3 % long on every move
     assert abs(rel.mean()) <= 0.5 * np.abs(rel).max() + 1e-3, rel
     assert (rel > 0).any() and (rel < 0).any()
+
+
+@pytest.mark.parametrize("name", ["tracking_camera.yaml", "scan_camera.yaml"])
+def test_the_committed_camera_files_are_the_synthetic_rig(name):
+    """calib/*.yaml (the demo's cameras, used by the examples) against the synthetic truth:
+    pixels map to the floor and to the targets' plane within a fraction of a pixel's
+    footprint everywhere in the image."""
+    from dozervision.synth.rigs import scan_camera
+
+    committed = load_camera(REPO / "calib" / name)
+    truth = tracking_camera() if name.startswith("tracking") else scan_camera()
+    assert committed.image_size == truth.image_size
+    w, h = truth.image_size
+    uu, vv = np.meshgrid(np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13))
+    uv = np.stack([uu.ravel(), vv.ravel()], -1)
+    for z in (0.0, 190.0):
+        err = np.linalg.norm(committed.pixel_to_world(uv, z) - truth.pixel_to_world(uv, z), axis=1)
+        mm_px = float(np.median(truth.floor_resolution_mm_per_px(uv, z)))
+        assert err.max() < 0.25 * mm_px, (z, err.max(), mm_px)
 
 
 # --- the parts -----------------------------------------------------------------------------------
@@ -179,23 +200,34 @@ def test_a_ring_of_target_size_is_not_a_target(finder):
     assert abs(fits[0].centre_mm[0] - 400) < 0.2 and fits[0].kind == "large"
 
 
+def _fits(img, finder):
+    return [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder) if f]
+
+
 def test_a_half_hidden_target_is_rejected_not_biased(finder):
+    """Of two whole targets, the one half hidden by a dark board gives no fit at all (not a
+    fit pulled towards its visible part); the other, in the same image, is still found."""
     cam = finder.mapper.camera
-    img = disc_image(cam, [(400, -300, 40, 0, 220)])
-    u, v = cam.world_to_pixel(np.array([400.0, -300.0, 190.0]))
+    img = disc_image(cam, [(400, -300, 40, 0, 220), (750, -300, 40, 0, 220)])
+    u, _ = cam.world_to_pixel(np.array([400.0, -300.0, 190.0]))
+    u2, _ = cam.world_to_pixel(np.array([750.0, -300.0, 190.0]))
     hidden = img.copy()
-    hidden[:, int(u) + 4:] = 35  # a dark board over the right third of the disc
-    ok = [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder) if f]
-    assert len(ok) == 1
-    cut = refine_targets(hidden, (0, 0), find_blobs(hidden, (0, 0), finder), finder)
-    assert all(f is None for f in cut)
+    hidden[:, int(u) + 4:int(u2) - 25] = 35  # a dark board over the right third of the first
+    assert sorted(round(f.centre_mm[0]) for f in _fits(img, finder)) == [400, 750]
+    cut = _fits(hidden, finder)
+    assert len(cut) == 1 and abs(cut[0].centre_mm[0] - 750) < 0.2, cut
 
 
 def test_wrong_size_discs_are_not_targets(finder):
+    """62 and 36 mm discs beside an 80 mm target in the same image: only the target fits."""
     cam = finder.mapper.camera
-    img = disc_image(cam, [(400, -300, 31, 0, 220), (700, -300, 18, 0, 220)])  # 62 and 36 mm
-    fits = refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder)
-    assert all(f is None for f in fits)
+    img = disc_image(cam, [(400, -300, 31, 0, 220), (700, -300, 18, 0, 220),
+                           (550, -100, 40, 0, 220)])
+    blobs = find_blobs(img, (0, 0), finder)
+    assert len(blobs) >= 2  # the 62 mm disc is a candidate that the fit then refuses
+    fits = _fits(img, finder)
+    assert len(fits) == 1 and fits[0].kind == "large", fits
+    assert np.hypot(fits[0].centre_mm[0] - 550, fits[0].centre_mm[1] + 100) < 0.2
 
 
 def test_uneven_lighting_does_not_need_a_tuned_threshold(finder):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -55,8 +56,15 @@ def beams_dir():
 
 
 @pytest.fixture(scope="module")
-def camera(floor_dir):
+def true_camera(floor_dir):
+    """The camera the scans are drawn with: for checks of the geometry's consistency only."""
     return load_camera(floor_dir / "truth" / "scan_camera.yaml")
+
+
+@pytest.fixture(scope="module")
+def camera(calibrated_scan_camera):
+    """The scan camera as a user has it: calibrated from chessboard images, not the truth."""
+    return load_camera(calibrated_scan_camera)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +73,15 @@ def truth_laser(floor_dir):
 
 
 @pytest.fixture(scope="module")
-def floor_calibration(floor_dir, camera):
+def floor_calibration(floor_dir, true_camera):
+    """The laser calibrated from the floor scan with the true camera: the planes it finds are
+    comparable with the true ones (with a calibrated camera they absorb the camera's error)."""
+    return calibrate_laser([floor_dir], true_camera, LaserGeometry.from_rig())
+
+
+@pytest.fixture(scope="module")
+def user_floor_calibration(floor_dir, camera):
+    """The laser calibrated as a user does: from the floor scan, with the calibrated camera."""
     return calibrate_laser([floor_dir], camera, LaserGeometry.from_rig())
 
 
@@ -98,8 +114,10 @@ def summary(errors: dict[float, np.ndarray]) -> list[str]:
 # Triangulation
 
 
-def test_truth_stripe_positions_triangulate_to_truth_points(beams_dir, camera, truth_laser):
+def test_truth_stripe_positions_triangulate_to_truth_points(beams_dir, true_camera,
+                                                            truth_laser):
     """The exact model is the renderer's geometry: truth pixels give the truth points."""
+    camera = true_camera
     truth = read_scan_truth(beams_dir)
     s = truth.stripes
     for k in (0, len(s.microsteps) // 2, len(s.microsteps) - 1):
@@ -113,7 +131,43 @@ def test_truth_stripe_positions_triangulate_to_truth_points(beams_dir, camera, t
         assert np.nanmax(np.abs(pts - want)) < 1e-3
 
 
-def test_triangulate_frame_edge_cases(camera, truth_laser):
+@pytest.mark.parametrize("yaw_tilt", [(0.0, 0.0), (0.03, -0.02)])
+def test_pixels_triangulate_to_the_points_cv2_projected_them_from(yaw_tilt):
+    """Truth from outside the code under test: world points on the laser planes (built with
+    cv2.Rodrigues), projected with cv2.projectPoints and the scan camera's pose; the pixels
+    must triangulate back to the points (ray from the distortion model, ray-plane)."""
+    from dozervision.synth.rigs import scan_camera
+
+    cam = scan_camera()
+    yaw, tilt = yaw_tilt
+    mount = (cv2.Rodrigues(np.array([0.0, 0.0, yaw]))[0]
+             @ cv2.Rodrigues(np.array([tilt, 0.0, 0.0]))[0])
+    apex = np.array([-1133.0, -250.0, 1080.0])
+    laser = LaserGeometry(tuple(apex), tuple(mount @ [0.0, 1.0, 0.0]), 46.4, 360.0 / 6400.0)
+    rng = np.random.default_rng(11)
+    ms = rng.integers(0, 335, 500)
+    pts = []
+    for m, y_off, z in zip(ms, rng.uniform(-250, 250, ms.size), rng.uniform(0, 60, ms.size),
+                           strict=True):
+        turn = cv2.Rodrigues(np.array([0.0, -np.radians(46.4 + m * 360.0 / 6400.0), 0.0]))[0]
+        fan, axis = mount @ turn @ [0.0, 0.0, -1.0], mount @ [0.0, 1.0, 0.0]
+        base = apex + y_off * axis
+        pts.append(base + (z - base[2]) / fan[2] * fan)  # on the plane, at height z
+    pts = np.array(pts)
+    rvec = cv2.Rodrigues(np.asarray(cam.rotation))[0]
+    uv = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, np.asarray(cam.translation_mm),
+                           np.asarray(cam.camera_matrix), np.asarray(cam.dist_coeffs))[0]
+    uv = uv.reshape(-1, 2)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 1023) & (uv[:, 1] > 0) & (uv[:, 1] < 767)
+    assert inside.sum() > 400
+    got = triangulate_points(uv[inside], ms[inside], cam, laser)
+    np.testing.assert_allclose(got, pts[inside], atol=1e-4)
+    np.testing.assert_allclose(cam.pixel_to_world(uv[inside], pts[inside, 2]), pts[inside],
+                               atol=1e-4)
+
+
+def test_triangulate_frame_edge_cases(true_camera, truth_laser):
+    camera = true_camera
     empty = Stripe(np.full(5, np.nan), np.zeros(5, np.float32), np.zeros(5, np.float32),
                    np.zeros(5, bool), np.zeros(5, bool), "rows", "centroid")
     assert triangulate_frame(empty, camera, truth_laser, 0).shape == (0, 3)
@@ -122,7 +176,8 @@ def test_triangulate_frame_edge_cases(camera, truth_laser):
         triangulate_points(np.array([[500.0, 400.0]]), 0, no_pose, truth_laser)
 
 
-def test_band_holds_the_true_stripe(beams_dir, camera, truth_laser):
+def test_band_holds_the_true_stripe(beams_dir, true_camera, truth_laser):
+    camera = true_camera
     truth = read_scan_truth(beams_dir)
     s = truth.stripes
     band = stripe_band(camera, truth_laser, s.microsteps, orientation="rows", margin_px=0.0,
@@ -139,12 +194,14 @@ def test_band_holds_the_true_stripe(beams_dir, camera, truth_laser):
 
 
 def test_floor_with_true_geometry(floor_dir, camera, truth_laser):
+    """The calibrated camera with the true laser: the camera's floor pose is off by a few
+    hundredths of a mm on the board (its floor_world_error_mm), so the floor's mean height too."""
     pts, counts = triangulate_scan(floor_dir, camera, truth_laser)
     assert len(counts) == FLOOR_FRAMES and counts.sum() == len(pts)
     assert counts.min() > 0.95 * camera.image_size[1]
     z = pts[:, 2]
     assert np.isfinite(z).all()
-    assert abs(z.mean()) < 0.01
+    assert abs(z.mean()) < 0.03
     assert np.median(np.abs(z)) < 0.06
     assert np.abs(z).mean() < 0.07
 
@@ -231,9 +288,10 @@ def test_calibration_file(floor_calibration, floor_dir, tmp_path):
         load_laser_geometry(tmp_path / "none.yaml")
 
 
-def test_floor_calibration_measures_the_beams(floor_calibration, beams_dir, camera):
-    """The issue's figure: four-beam scene, mean absolute height error <= 0.1 mm."""
-    errors = beam_errors(beams_dir, camera, floor_calibration.geometry)
+def test_floor_calibration_measures_the_beams(user_floor_calibration, beams_dir, camera):
+    """The issue's figure: four-beam scene, mean absolute height error <= 0.1 mm (calibrated
+    camera, laser calibrated from the floor scan with it)."""
+    errors = beam_errors(beams_dir, camera, user_floor_calibration.geometry)
     tops = np.concatenate([e for hb, e in errors.items() if hb > 0])
     assert np.abs(tops).mean() < 0.1
     assert abs(tops.mean()) < 0.03
@@ -241,13 +299,19 @@ def test_floor_calibration_measures_the_beams(floor_calibration, beams_dir, came
         assert np.abs(e).mean() < 0.1, hb
 
 
-def test_calibration_with_known_heights(floor_dir, beams_dir, camera, truth_laser):
+def test_calibration_with_known_heights(floor_dir, beams_dir, camera, true_camera, truth_laser):
+    """Heights with the calibrated camera; the fitted planes against the true ones with the
+    true camera (with a calibrated one the planes absorb the camera's error)."""
     check = calibrate_laser([floor_dir], camera, known_scans=[beams_dir],
                             known_heights_mm=BEAM_HEIGHTS_MM, fit_known=False)
     stats = check.known_stats()
     assert [s.height_mm for s in stats] == [0.0, *BEAM_HEIGHTS_MM]
     for s in stats:
-        assert s.n > 200 and s.mae_mm < 0.1 and abs(s.mean_mm) < 0.03, s
+        assert s.n > 200 and s.mae_mm < 0.1 and abs(s.mean_mm) < 0.05, s
+    user_fit = calibrate_laser([floor_dir], camera, known_scans=[beams_dir],
+                               known_heights_mm=BEAM_HEIGHTS_MM)
+    assert user_fit.known_overall().mae_mm < 0.1
+    camera = true_camera
     fit = calibrate_laser([floor_dir], camera, known_scans=[beams_dir],
                           known_heights_mm=BEAM_HEIGHTS_MM)
     assert fit.fit_known
@@ -272,11 +336,12 @@ def test_angle_per_microstep_from_known_heights(floor_dir, beams_dir, camera, tr
     assert "deg_per_microstep" in fit.fitted
     assert fit.geometry.deg_per_microstep == pytest.approx(truth_laser.deg_per_microstep,
                                                            rel=2e-3)
-    for s in fit.known_stats():
-        assert s.mae_mm < 0.1 and abs(s.mean_mm) < 0.03, s
+    for s in fit.known_stats():  # calibrated camera: its error adds a few hundredths of a mm
+        assert s.mae_mm < 0.1 and abs(s.mean_mm) < 0.05, s
 
 
-def test_extract_scan_full_band_matches(floor_dir, camera, truth_laser):
+def test_extract_scan_full_band_matches(floor_dir, true_camera, truth_laser):
+    camera = true_camera
     a = extract_scan(floor_dir, camera, truth_laser)
     b = extract_scan(floor_dir, camera, truth_laser, band="full")
     assert np.array_equal(a.counts, b.counts)

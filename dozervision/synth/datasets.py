@@ -3,8 +3,8 @@
 A data set is a directory of PNG images plus ``truth.json`` (the true camera as a JSON entry
 of :func:`dozervision.camera.files.camera_to_json`, the true pose of every view and the true
 pixel position of every inner corner). Sets are cached by :func:`.store.cached`: a second
-request with the same seed and parameters reuses the files. The tracking sequences are
-:func:`dozervision.synth.tracking.tracking_set`, the laser scans
+request with the same seed and parameters, drawn by the same code, reuses the files. The
+tracking sequences are :func:`dozervision.synth.tracking.tracking_set`, the laser scans
 :func:`dozervision.synth.scan.scan_set`.
 """
 
@@ -88,12 +88,12 @@ def _background(camera: CameraModel, rng: np.random.Generator, level: float) -> 
 
 def _board_set_params(
     seed: int, n: int, pattern: tuple[int, int], square_mm: float, camera: CameraModel,
-    sensor_model: SensorModel,
+    sensor_model: SensorModel, **more: object,
 ) -> dict:
-    """What defines a chessboard set (its cache key)."""
+    """What defines a chessboard set (its cache key, with the code that draws it)."""
     return {
         "seed": seed, "n": n, "pattern": list(pattern), "square": square_mm,
-        "camera": camera_to_json(camera), "sensor": asdict(sensor_model),
+        "camera": camera_to_json(camera), "sensor": asdict(sensor_model), **more,
     }
 
 
@@ -104,8 +104,13 @@ def calibration_set(
     square_mm: float = 30.0,
     camera: CameraModel | None = None,
     sensor_model: SensorModel | None = None,
+    distance_mm: tuple[float, float] = (600.0, 1100.0),
 ) -> Path:
     """Chessboard views at random poses for intrinsic calibration (cached). Returns the dir.
+
+    ``distance_mm``: the range of the board centre's distance from the camera (mm); the
+    default suits the tracking camera (f ~ 817 px), the scan camera (f ~ 1830 px) needs about
+    (1300, 2000).
 
     Files: ``view_00.png`` ... and ``truth.json`` with ``camera`` (intrinsics), ``pattern``,
     ``square_mm``, and per view ``rotation``/``translation_mm`` (board -> camera) and
@@ -113,13 +118,15 @@ def calibration_set(
     """
     camera = camera or tracking_camera(with_floor_pose=False)
     sensor_model = sensor_model or SensorModel()
-    params = _board_set_params(seed, n_views, pattern, square_mm, camera, sensor_model)
+    params = _board_set_params(seed, n_views, pattern, square_mm, camera, sensor_model,
+                               distance_mm=list(distance_mm))
 
     def build(out: Path) -> None:
         rng = np.random.default_rng(seed)
         board = Chessboard(pattern[0], pattern[1], square_mm)
         views = []
-        for k, (r, t) in enumerate(random_board_poses(camera, board, n_views, rng)):
+        poses = random_board_poses(camera, board, n_views, rng, distance_mm=distance_mm)
+        for k, (r, t) in enumerate(poses):
             ideal = render_chessboard(camera, board, r, t, _background(camera, rng, 90.0))
             write_png(out / f"view_{k:02d}.png", sensor(ideal, sensor_model, rng))
             corners = camera.camera_to_pixel(board.object_points() @ r.T + t)
@@ -132,7 +139,7 @@ def calibration_set(
                  "square_mm": square_mm, "views": views}
         (out / "truth.json").write_text(json.dumps(truth))
 
-    return cached("calib", params, build)
+    return cached("calib", params, build, producer=__name__)
 
 
 def floor_set(
@@ -172,4 +179,4 @@ def floor_set(
                  "corners_px": camera.world_to_pixel(world).tolist()}
         (out / "truth.json").write_text(json.dumps(truth))
 
-    return cached("floor", params, build)
+    return cached("floor", params, build, producer=__name__)

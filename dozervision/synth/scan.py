@@ -91,7 +91,6 @@ __all__ = [
     "true_laser_geometry",
 ]
 
-SCAN_SET_VERSION = 4  # bump when the scenes or the renderer change what they draw
 SCENES = ("floor", "pile", "beams")
 BEAM_HEIGHTS_MM = (6.35, 12.7, 19.05, 25.4)
 TRUTH_CELL_MM = 0.5  # node spacing of the truth height grid
@@ -1261,8 +1260,7 @@ def scan_set(
     schedule = tuple(int(m) for m in default_rig().laser.frame_microsteps())
     chosen = _select_frames(schedule, frames)
     params = {"name": name, "seed": seed, "microsteps": chosen, "supersample": supersample,
-              "saturated": saturated, "noise": noise, "speckle": speckle,
-              "sv": SCAN_SET_VERSION}
+              "saturated": saturated, "noise": noise, "speckle": speckle}
 
     def build(out: Path) -> None:
         renderer = scan_renderer(name, seed=seed, supersample=supersample, saturated=saturated,
@@ -1271,7 +1269,7 @@ def scan_set(
         _write_scan(out, renderer, chosen, scan_id=scan_id)
         _write_truth(out, renderer, chosen)
 
-    return cached(f"scan-{name}", params, build)
+    return cached(f"scan-{name}", params, build, producer=__name__)
 
 
 def _write_scan(out: Path, renderer: ScanRenderer, microsteps: list[int], scan_id: int) -> None:

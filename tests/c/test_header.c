@@ -4,8 +4,12 @@
  *   test_header info              sizes, ids, schema bytes, CRC check value
  *   test_header crc    < hex      CRC-32C of each line
  *   test_header cobs   < hex      COBS encoding of each line (and checks it decodes back)
- *   test_header decode < hex      decode each wire frame (no field checks):
- *                                 "ERR <code>" or "<id> <seq> <fields>"
+ *   test_header decode < hex      decode each wire frame (no field checks) as PC1 would, in
+ *                                 buffers of PC1's sizes: a chunk longer than
+ *                                 DV_MAX_ENCODED_SIZE is a length error, the rest is copied
+ *                                 into a buffer of exactly its size and decoded into one of
+ *                                 DV_MAX_BODY_SIZE bytes (so that -fsanitize=address sees any
+ *                                 access past either): "ERR <code>" or "<id> <seq> <fields>"
  *                                 (floats printed as their 32-bit pattern in hex)
  *   test_header check  < hex      field checks of each payload line "<id> <payload hex>":
  *                                 the rule number dv_check_<name> returns (0: valid)
@@ -144,6 +148,37 @@ static int check_payload(uint8_t id, const uint8_t *payload, size_t n)
     return rule;
 }
 
+/* One frame without delimiters, in PC1-sized buffers allocated to their exact sizes. */
+static void decode_like_pc1(const uint8_t *chunk, size_t n)
+{
+    uint8_t *enc, *body;
+    size_t k = 0;
+    int rc;
+    if (memchr(chunk, 0, n) != NULL) { /* two chunks on one line: not one frame */
+        printf("ERR %d\n", DV_ERR_COBS);
+        return;
+    }
+    if (n > DV_MAX_ENCODED_SIZE) { /* a receiver drops it before decoding */
+        printf("ERR %d\n", DV_ERR_LENGTH);
+        return;
+    }
+    enc = malloc(n ? n : 1);
+    body = malloc(DV_MAX_BODY_SIZE);
+    if (enc == NULL || body == NULL) exit(9);
+    memcpy(enc, chunk, n);
+    rc = dv_cobs_decode(enc, n, body, DV_MAX_BODY_SIZE, &k);
+    if (rc == DV_OK) rc = dv_frame_check(body, k);
+    if (rc != DV_OK) {
+        printf("ERR %d\n", rc);
+    } else {
+        printf("%u %u", (unsigned)body[0], (unsigned)dv_frame_seq(body));
+        print_fields(body[0], body + DV_HEADER_SIZE);
+        printf("\n");
+    }
+    free(enc);
+    free(body);
+}
+
 static int each_line(int mode)
 {
     static char line[LINE_MAX_CHARS];
@@ -169,19 +204,10 @@ static int each_line(int mode)
             print_hex(enc, m);
         } else {
             /* one wire frame: strip the delimiters */
-            size_t a = 0, b = n, k = 0;
-            int rc;
+            size_t a = 0, b = n;
             while (a < b && in[a] == 0) a++;
             while (b > a && in[b - 1] == 0) b--;
-            rc = dv_cobs_decode(in + a, b - a, dec, sizeof dec, &k);
-            if (rc == DV_OK) rc = dv_frame_check(dec, k);
-            if (rc != DV_OK) {
-                printf("ERR %d\n", rc);
-                continue;
-            }
-            printf("%u %u", (unsigned)dec[0], (unsigned)dv_frame_seq(dec));
-            print_fields(dec[0], dec + DV_HEADER_SIZE);
-            printf("\n");
+            decode_like_pc1(in + a, b - a);
         }
     }
     return 0;

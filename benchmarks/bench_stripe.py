@@ -8,7 +8,9 @@ of the stripe, an occluded stretch, a reflection outside the search band), for a
 running down the image (one position per row, as on the synthetic rig) and across it (one
 per column), and written as PNG to a temporary directory; each repeat decodes each frame
 with ``cv2.imread`` and extracts its stripe, alternately, in one process. Medians over
-frames and repeats; the ratio is the median of the per-image ratios.
+frames and repeats; the ratio is the median of the per-image ratios. A last run does the
+same for colour frames of a red laser (BGR: the laser in red, a little in green and blue),
+searched with the channel rule ``auto`` (grey and the red excess, measured in red).
 """
 
 from __future__ import annotations
@@ -130,11 +132,57 @@ def _run(orientation: str, repeats: int, n_frames: int, tmp: Path) -> dict:
             **{f"{n}_ms": statistics.median(ts) * 1e3 for n, ts in t_est.items()}}
 
 
+def _colour(on: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A grey pair as BGR frames of a red laser over grey ambient light."""
+    beam = cv2.subtract(on, off).astype(np.float32)
+    amb = off.astype(np.float32)
+    bgr = [amb + 0.06 * beam, amb + 0.12 * beam, amb + beam]
+    return (np.dstack([np.clip(c, 0, 255) for c in bgr]).astype(np.uint8),
+            np.dstack([off] * 3))
+
+
+def _run_colour(repeats: int, n_frames: int, tmp: Path) -> dict:
+    rng = np.random.default_rng(11)
+    frames = []
+    for k in range(n_frames):
+        on, off, floor = synth_frame(rng, 0.3 * H + 0.1 * H * k, "rows")
+        on, off = _colour(on, off)
+        path = tmp / f"colour_{k:04d}.png"
+        cv2.imwrite(str(path), on)
+        band = band_from_line(floor, H, shift_px=SHIFT_PX, margin_px=MARGIN_PX)
+        frames.append((path, off, band))
+    for path, off, band in frames:
+        extract_stripe(cv2.imread(str(path)), off, orientation="rows", band=band)
+    t_dec, t_ext, t_grey = [], [], []
+    for _ in range(repeats):
+        for path, off, band in frames:
+            t0 = time.perf_counter()
+            on = cv2.imread(str(path))
+            t1 = time.perf_counter()
+            extract_stripe(on, off, orientation="rows", band=band)
+            t2 = time.perf_counter()
+            extract_stripe(on, off, orientation="rows", band=band, channel="grey")
+            t3 = time.perf_counter()
+            t_dec.append(t1 - t0)
+            t_ext.append(t2 - t1)
+            t_grey.append(t3 - t2)
+    ratio = statistics.median(e / d for e, d in zip(t_ext, t_dec, strict=True))
+    print(f"colour frames of a red laser, a position per row, {n_frames} frames {W}x{H}:")
+    print(f"  cv2.imread PNG decode (BGR)        {statistics.median(t_dec) * 1e3:7.2f} ms")
+    print(f"  extract_stripe, band, channel auto {statistics.median(t_ext) * 1e3:7.2f} ms")
+    print(f"  extract_stripe, band, channel grey {statistics.median(t_grey) * 1e3:7.2f} ms")
+    print(f"  ratio extraction/decode, auto      {ratio:7.2f}")
+    return {"decode_ms": statistics.median(t_dec) * 1e3,
+            "extract_ms": statistics.median(t_ext) * 1e3,
+            "extract_grey_ms": statistics.median(t_grey) * 1e3, "ratio": ratio}
+
+
 def main(repeats: int = 7, n_frames: int = 4) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = {}
         for orientation in ("rows", "columns"):
             out[orientation] = _run(orientation, repeats, n_frames, Path(tmp))
+        out["colour"] = _run_colour(repeats, n_frames, Path(tmp))
     return out
 
 

@@ -65,13 +65,24 @@ def decode_image(path: Path | str, flags: int = cv2.IMREAD_GRAYSCALE
 def read_grey(path: Path) -> np.ndarray:
     """Read an image as 8-bit grey; an unreadable or damaged file is a one-line error naming it
     (a damaged file is not used even when the decoder returned part of it)."""
-    img, damage = decode_image(path)
+    return read_image(path, colour=False)
+
+
+def read_image(path: Path | str, *, colour: bool = True) -> np.ndarray:
+    """Read an image as it is stored: colour (H, W, 3) BGR, or grey (H, W) if the file is grey
+    (``colour=False``: always 8-bit grey, as :func:`read_grey`); 8- or 16-bit as stored with
+    ``colour=True``, an alpha channel dropped. An unreadable or damaged file is a one-line
+    error naming it."""
+    flags = (cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH) if colour else cv2.IMREAD_GRAYSCALE
+    img, damage = decode_image(path, flags)
     if img is None:
         why = f": {damage}" if damage else ""
         raise UserError(f"{path}: cannot read image (corrupt or not an image{why})")
     if damage is not None:
         raise UserError(f"{path}: damaged image, the decoder reported '{damage}';"
                         " replace or remove it")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = np.ascontiguousarray(img[..., :3])
     return img
 
 

@@ -289,10 +289,11 @@ def test_band_rejects_a_brighter_reflection():
     free = extract_stripe(on, off)
     assert free.ambiguous[105:175].all() and not free.ambiguous[:95].any()
     assert np.all(np.abs(free.position_px - truth) < 0.5)
-    # ... but one along the whole stripe is taken, unless the band excludes it
+    # ... but one along the whole stripe is as continuous as the stripe: the brightest piece
+    # takes it, the path has no reason to prefer either; the band excludes it
     scene = Scene(reflection=(0, 320, 30.0, 250.0))
     on, off, truth = render(scene, 4)
-    free = extract_stripe(on, off)
+    free = extract_stripe(on, off, choose="brightest")
     assert np.all(np.abs(free.position_px - 30.0) < 2)
     band = band_from_line(truth, scene.width, shift_px=-25.0, margin_px=6.0)
     s = extract_stripe(on, off, band=band)
@@ -361,8 +362,16 @@ def test_bad_arguments():
         extract_stripe(on, off, orientation="diagonal")
     with pytest.raises(ValueError, match="band"):
         extract_stripe(on, off, band=np.zeros((3, 2)))
-    with pytest.raises(ValueError, match="grey"):
-        extract_stripe(np.dstack([on] * 3), np.dstack([off] * 3))
+    with pytest.raises(ValueError, match="grey or colour"):
+        extract_stripe(np.dstack([on] * 2), np.dstack([off] * 2))
+    with pytest.raises(ValueError, match="colour image"):
+        extract_stripe(on, off, channel="red")
+    with pytest.raises(ValueError, match="choose"):
+        extract_stripe(on, off, choose="nearest")
+    # a colour frame of a grey scene gives the grey answer
+    grey = extract_stripe(on, off, channel="grey")
+    colour = extract_stripe(np.dstack([on] * 3), np.dstack([off] * 3), channel="grey")
+    assert np.allclose(grey.position_px, colour.position_px, equal_nan=True)
 
 
 def test_estimators_share_one_interface():

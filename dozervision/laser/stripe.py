@@ -1,25 +1,31 @@
 """Laser stripe extraction from one scan-camera image (A.6.3, SPEC pipeline 3).
 
-The steps, for one laser-on image and the scan's laser-off image:
+The steps, for one laser-on image and the scan's laser-off image (grey, or colour BGR):
 
-1. **Beam only**: ``on - off``, saturating at 0 (:func:`subtract_background`); 8-bit images are
+1. **Signals**: the grey images the laser is bright in (:mod:`.stripe_channels`: a grey image
+   itself; for colour, the ``channel`` rule, ``auto`` by default: grey and the laser colour's
+   excess over the other channels).
+2. **Beam only**: ``on - off``, saturating at 0 (:func:`subtract_background`); 8-bit images are
    never subtracted in ``uint8`` arithmetic, which wraps. Without a laser-off image the
-   background is estimated from the laser-on image itself (:func:`estimate_background`).
-2. **Search band**: every *line* of the image (a column when the stripe runs across the image,
+   background is estimated from the laser-on image itself (:func:`estimate_background`, an
+   opening sized from the saturated plateaus' width).
+3. **Search band**: every *line* of the image (a column when the stripe runs across the image,
    a row when it runs down it, see ``orientation``) is searched only between its band limits,
    the stretch the stripe can physically occupy (:func:`band_from_line`). A reflection
    brighter than the stripe outside the band is never taken.
-3. **Peak and threshold**: the brightest pixel of the line; the beam is what lies above
-   ``threshold_fraction`` of that peak (15 % by default, A.6.3 step 2). Lines whose peak is
-   below ``min_peak`` have no stripe (NaN).
-4. **Sub-pixel centre**: one of :data:`ESTIMATORS` (:mod:`dozervision.laser.estimators`) on
-   the beam section around the peak (the cut through the beam along the line): the reference
-   rig's mean of the thresholded pixels (``"mean"``, A.6.3 step 3), an intensity
-   weighted centroid (``"centroid"``, the default), a 3-point Gaussian fit (``"gauss3"``) or a
-   1-D Steger line detector (``"steger"``).
-5. **Two pieces**: a line with a second beam piece more than ``max_beam_width_px`` away keeps
-   the piece nearer the running mean of the stripe (A.6.3 step 4) and is flagged ``ambiguous``.
-6. **Reference line and c'**: a robust fit of the stripe on the known bare floor
+4. **Candidates**: up to ``candidates`` pieces per line, its brightest local maxima above
+   ``noise_k`` times the image's own noise sd and ``threshold_fraction`` of the line's peak
+   (:func:`~.stripe_path.find_candidates`).
+5. **Choice across lines**: the strong, continuous path through the candidates (dynamic
+   programming, :func:`~.stripe_path.best_path`), without clutter and faded ends
+   (:func:`~.stripe_path.keep_segments`); or the thesis's running-mean rule (A.6.3 step 4).
+6. **Sub-pixel centre**: one of :data:`ESTIMATORS` (:mod:`dozervision.laser.estimators`) on
+   the beam section around the chosen peak: the reference rig's mean of the thresholded
+   pixels (``"mean"``, A.6.3 step 3), an intensity weighted centroid (``"centroid"``, the
+   default), a 3-point Gaussian fit (``"gauss3"``) or a 1-D Steger line detector
+   (``"steger"``); the beam above ``threshold_fraction`` (15 %, A.6.3 step 2) of the peak; a
+   saturated plateau (two or more pixels at the image's top level) given one level.
+7. **Reference line and c'**: a robust fit of the stripe on the known bare floor
    (:func:`fit_reference_line`, A.6.3 step 5) and every point's offset from it
    (:func:`offsets`, the c' of A.24-A.26).
 
@@ -40,6 +46,7 @@ chooses per rig.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import partial
@@ -54,8 +61,21 @@ from dozervision.laser.estimators import (
     Estimator,
     _run_through_centre,
 )
+from dozervision.laser.stripe_channels import CHANNELS, laser_signals
+from dozervision.laser.stripe_path import (
+    Candidates,
+    PathCosts,
+    best_path,
+    choice_windows,
+    find_candidates,
+    keep_segments,
+    noise_sd,
+    refine_centres,
+)
 
 __all__ = [
+    "CHANNELS",
+    "CHOICES",
     "DEFAULT_ESTIMATOR",
     "ESTIMATORS",
     "ORIENTATIONS",
@@ -67,6 +87,7 @@ __all__ = [
     "estimate_background",
     "extract_stripe",
     "fit_reference_line",
+    "guess_orientation",
     "offsets",
     "orientation_from_direction",
     "subtract_background",
@@ -74,7 +95,11 @@ __all__ = [
 
 ORIENTATIONS: tuple[str, ...] = ("columns", "rows")
 
-_GAP_CLOSE_PX = 2  # this few below-threshold px (speckle holes) do not split a beam piece
+#: how a line's piece is chosen among its candidates (:func:`extract_stripe`'s ``choose``)
+CHOICES: tuple[str, ...] = ("path", "running_mean", "brightest")
+
+_PATH_MARGIN_LINES = 10  # the path is chosen over the lines with a choice and this many around
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -94,11 +119,21 @@ class Stripe:
       line it is the saturation level minus the background there, a lower bound.
     - ``width_px``: width of the beam piece above the threshold, px (pixels counted).
     - ``saturated``: the laser-on image reached ``saturation_level`` inside the beam piece.
-    - ``ambiguous``: a second beam piece more than ``max_beam_width_px`` away was present; the
-      piece nearer the running mean of the stripe was kept (A.6.3 step 4).
+    - ``ambiguous``: another candidate piece more than ``max_beam_width_px`` away was present
+      (the choice among them: :func:`extract_stripe`'s ``choose``).
     - ``orientation``: ``"columns"`` (one position per image column; the stripe runs roughly
       along the image rows) or ``"rows"`` (the transpose).
     - ``estimator``: the name in :data:`ESTIMATORS` that gave ``position_px``.
+
+    Each point's quality and the candidates it was chosen from (empty when not recorded):
+
+    - ``snr``: the chosen piece's peak over the image's noise sd (0 where no stripe);
+    - ``signal``: index into ``signals`` of the image the point was measured in (-1: none);
+    - ``signals``: names of the searched images (:mod:`~dozervision.laser.stripe_channels`:
+      ``"grey"``, ``"red"``, ``"red-excess"``, ...);
+    - ``candidates_px``: (n_lines, k) peak pixel of every candidate piece along the search
+      axis, full-image px, strongest first (NaN: none);
+    - ``candidate_snr``: (n_lines, k) their signal-to-noise ratios.
     """
 
     position_px: np.ndarray
@@ -108,12 +143,25 @@ class Stripe:
     ambiguous: np.ndarray
     orientation: str
     estimator: str
+    snr: np.ndarray | None = None
+    signal: np.ndarray | None = None
+    signals: tuple[str, ...] = ("grey",)
+    candidates_px: np.ndarray | None = None
+    candidate_snr: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.orientation not in ORIENTATIONS:
             raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {self.orientation!r}")
         n = len(self.position_px)
-        for name in ("peak", "width_px", "saturated", "ambiguous"):
+        fills = {"snr": np.zeros(n, np.float32),
+                 "signal": np.where(np.isfinite(self.position_px), 0, -1).astype(np.int8),
+                 "candidates_px": np.full((n, 0), np.nan),
+                 "candidate_snr": np.zeros((n, 0), np.float32)}
+        for name, value in fills.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        for name in ("peak", "width_px", "saturated", "ambiguous", "snr", "signal",
+                     "candidates_px", "candidate_snr"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"Stripe.{name} has {len(getattr(self, name))} entries, not {n}")
 
@@ -314,12 +362,22 @@ class _Slab:
     lo: np.ndarray
     hi: np.ndarray
     s0: int
+    sigma: float = 1.0
+
+
+def _noise_of(on_s: np.ndarray, off_s: np.ndarray, orientation: str) -> float:
+    """The pixel noise sd, grey levels, of the beam-only image before it saturates at 0:
+    from the signed ``on - off`` on every 4th line (:func:`~.stripe_path.noise_sd`)."""
+    take = np.s_[:, ::4] if orientation == "columns" else np.s_[::4]
+    sub = on_s[take].astype(np.float32) - np.asarray(off_s)[take].astype(np.float32)
+    return noise_sd(sub.T if orientation == "columns" else sub, step=1)
 
 
 def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
-                 max_beam_width_px: float) -> _Slab:
-    """Steps 1 and 2: the beam only (``on - off``, or ``on`` minus its estimated background)
-    on the slab of the image that holds every line's band, with the band applied."""
+                 open_px: int) -> _Slab:
+    """Steps 1 and 2: the beam only (``on - off``, or ``on`` minus its estimated background,
+    an opening ``open_px`` long) on the slab of the image that holds every line's band, with
+    the band applied."""
     n_lines, n_search = (on.shape[1], on.shape[0]) if orientation == "columns" else on.shape
     limits = _band_limits(band, n_lines, n_search)
     if limits is None:
@@ -334,11 +392,14 @@ def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
     cut = np.s_[s0:s1] if orientation == "columns" else np.s_[:, s0:s1]
     on_s = on[cut]
     if off is None:
-        off_s = estimate_background(on_s, orientation=orientation,
-                                    max_beam_width_px=max_beam_width_px)
+        off_s = estimate_background(on_s, orientation=orientation, length_px=open_px)
+        sigma = None  # on - its opening is never negative: measured on the beam below
     else:
         off_s = np.asarray(off)[cut]
+        sigma = _noise_of(on_s, off_s, orientation)
     beam = _lines_view(subtract_background(on_s, off_s), orientation)  # (n_lines, S)
+    if sigma is None:
+        sigma = noise_sd(beam)
     lo, hi = lo - s0, hi - s0
     if band is None:
         masked = beam.copy()
@@ -347,7 +408,7 @@ def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
         inband = (idx >= lo.astype(np.int16)[:, None])
         inband &= idx <= hi.astype(np.int16)[:, None]
         masked = np.where(inband, beam, beam.dtype.type(0))
-    return _Slab(beam, masked, lo, hi, s0)
+    return _Slab(beam, masked, lo, hi, s0, sigma)
 
 
 def _beam_sections(
@@ -360,12 +421,14 @@ def _beam_sections(
     rows: np.ndarray,
     centre: np.ndarray,
     sigma: float | None,
+    plateau: bool = False,
 ) -> BeamSections:
     """Cut the beam sections of lines ``rows`` around their peak pixel ``centre`` (slab index).
 
     ``on`` is the whole laser-on image (C-contiguous), for the saturation test; ``radius``
     px either side of the peak; ``sigma`` the beam sd, px, or None to measure it on these
-    lines (:func:`_measured_sigma`).
+    lines (:func:`_measured_sigma`); ``plateau``: a pixel is saturated only where two or more
+    in a row reach ``saturation_level`` (the image's top level found, not given).
     """
     n_search = slab.beam.shape[1]
     offs = np.arange(-radius, radius + 1)
@@ -380,6 +443,11 @@ def _beam_sections(
         rows[:, None] * on.shape[1] + full
     raw = np.take(on.reshape(-1), flat)
     sat = (raw >= saturation_level) & inside
+    if plateau:
+        pair = sat[:, 1:] & sat[:, :-1]
+        sat[:, 1:-1] &= pair[:, 1:] | pair[:, :-1]
+        sat[:, 0] &= pair[:, 0]
+        sat[:, -1] &= pair[:, -1]
     any_sat_px = bool(sat.any())
     if any_sat_px:
         # a saturated pixel's value above background is unknown (>= saturation - background,
@@ -447,42 +515,12 @@ class _Found:
         self.saturated[lines] = (sections.saturated & sections.run).any(axis=1)
         self.peak[lines] = sections.values[:, sections.radius]
 
-    def stripe(self, orientation: str, estimator: str) -> Stripe:
-        return Stripe(self.position, self.peak, self.width, self.saturated, self.ambiguous,
-                      orientation, estimator)
-
-
-def _second_pieces(
-    masked: np.ndarray, arg: np.ndarray, peak: np.ndarray, sel: np.ndarray, *,
-    threshold_fraction: float, min_peak: float, max_beam_width_px: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Step 5's candidates: the lines of ``sel`` with a second, distinct beam piece.
-
-    Each line's peak ``arg`` +- ``max_beam_width_px`` is blanked (and restored after); the
-    brightest pixel left is a second piece if it counts (>= the threshold and ``min_peak``)
-    and a gap below the threshold separates it from the first (else it is the wide skirt or
-    plateau of the same beam). Returns those lines and their second peaks (slab indices).
-    """
-    half = int(math.floor(max_beam_width_px))
-    n_cut = masked.shape[1]
-    near = np.clip(arg[sel, None] + np.arange(-half, half + 1)[None, :], 0, n_cut - 1)
-    kept = masked[sel[:, None], near]
-    masked[sel[:, None], near] = 0
-    arg2 = np.argmax(masked[sel], axis=1)
-    rest = masked[sel, arg2].astype(np.float32)
-    masked[sel[:, None], near] = kept
-    is_cand = rest >= np.maximum(threshold_fraction * peak[sel], min_peak)
-    if not is_cand.any():
-        return np.empty(0, np.int64), np.empty(0, np.int64)
-    cand, arg2 = sel[is_cand], arg2[is_cand]
-    below = masked[cand] <= (threshold_fraction * peak[cand])[:, None]
-    prefix = np.zeros((len(cand), n_cut + 1), np.int32)
-    np.cumsum(below, axis=1, out=prefix[:, 1:])
-    a = np.minimum(arg[cand], arg2) + 1
-    b = np.maximum(arg[cand], arg2)
-    r = np.arange(len(cand))
-    distinct = prefix[r, b] - prefix[r, a] > _GAP_CLOSE_PX
-    return cand[distinct], arg2[distinct].astype(np.int64)
+    def clear(self, lines: np.ndarray) -> None:
+        """No stripe on ``lines`` (an index or bool mask)."""
+        self.position[lines] = np.nan
+        self.peak[lines] = 0.0
+        self.width[lines] = 0.0
+        self.saturated[lines] = False
 
 
 def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarray:
@@ -510,21 +548,142 @@ def _running_reference(pos: np.ndarray, good: np.ndarray, half: int) -> np.ndarr
     return mean
 
 
-def _checked_image(on: np.ndarray, off: np.ndarray | None, orientation: str, estimator: str,
-                   threshold_fraction: float) -> np.ndarray:
-    """``on`` as a C-contiguous grey image, after checking the arguments (ValueError)."""
-    _check_orientation(orientation)
+def _checked_args(orientation: str, estimator: str, threshold_fraction: float,
+                  choose: str) -> None:
+    """ValueError on a wrong argument of :func:`extract_stripe`."""
+    if orientation != "auto":
+        _check_orientation(orientation)
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown stripe estimator {estimator!r}; choose from "
                          f"{', '.join(ESTIMATORS)}")
     if not 0.0 < threshold_fraction < 1.0:
         raise ValueError(f"threshold_fraction must be in (0, 1), got {threshold_fraction}")
-    on = np.ascontiguousarray(on)
-    if on.ndim != 2:
-        raise ValueError(f"expected a grey image, got shape {on.shape}")
-    if off is not None and np.shape(off) != on.shape:
-        raise ValueError(f"laser-on image is {on.shape}, laser-off image is {np.shape(off)}")
-    return on
+    if choose not in CHOICES:
+        raise ValueError(f"choose must be one of {', '.join(CHOICES)}, got {choose!r}")
+
+
+def guess_orientation(img: np.ndarray) -> str:
+    """``"columns"`` or ``"rows"`` for a stripe in grey image ``img``, without a laser
+    geometry: the brightest 0.2 % of the pixels of the image's top-hat (minus an 11 px square
+    opening, on every 2nd pixel; wide bright areas go) are mostly the stripe, and they spread
+    along it: ``"rows"`` (one position per row) when their rows spread more than their
+    columns. Prefer the geometry's (:func:`orientation_from_direction`) when there is one."""
+    sub = np.ascontiguousarray(np.asarray(img)[::2, ::2])
+    if sub.dtype not in (np.uint8, np.uint16, np.float32):
+        sub = sub.astype(np.float32)
+    hat = cv2.morphologyEx(sub, cv2.MORPH_TOPHAT, np.ones((11, 11), np.uint8))
+    level = np.quantile(hat, 0.998)
+    r, c = np.nonzero(hat > level) if (hat > level).sum() >= 10 else np.nonzero(hat >= level)
+    if r.size < 2:
+        return "columns"
+    return "rows" if np.std(r) > np.std(c) else "columns"
+
+
+def _top_level(img: np.ndarray) -> float:
+    """Saturation level of ``img`` when none is given: its top level, less 1 % (at least one
+    level): colour-to-grey conversion and colour cameras clip at 252-254, not 255."""
+    top = float(np.max(img))
+    return top - max(1.0, 0.01 * top)
+
+
+def _plateau_width(on: np.ndarray, orientation: str, step: int = 4) -> float:
+    """Width, px, of the saturated plateaus of a raw laser-on image along the search axis
+    (90th percentile of the runs of two or more pixels at its top level, on every
+    ``step``-th line; 0 if under 1 % of the lines have one): a saturated core can be far wider
+    than the beam's nominal width, and sizes the background opening and the candidates."""
+    lines = _lines_view(on, orientation)[::step]
+    sat = lines >= _top_level(lines)
+    edges = np.diff(np.pad(sat, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    starts = np.flatnonzero(edges.ravel() == 1)
+    ends = np.flatnonzero(edges.ravel() == -1)
+    runs = ends - starts
+    runs = runs[runs >= 2]
+    if runs.size < 0.01 * len(lines):
+        return 0.0
+    return float(np.quantile(runs, 0.9))
+
+
+def _candidates_of(signals, orientation: str, band, max_beam_width_px: float,
+                   threshold_fraction: float, min_peak: float | None, noise_k: float,
+                   k: int) -> tuple[list[_Slab], Candidates, int]:
+    """Steps 1-3 on every signal: its slab, and the ``k`` strongest candidates of all signals
+    per line (slab indices; every slab has the same extent). Also the half-window, px, of a
+    candidate's local maximum."""
+    w = _plateau_width(signals[0].on, orientation) if signals[0].off is None else 0.0
+    mbw = int(math.ceil(max_beam_width_px))
+    half = max(mbw, int(math.ceil(0.5 * w)) + 1)
+    open_px = max(4 * mbw + 1, int(2 * math.ceil(w)) + 2 * mbw + 1)
+    slabs, parts = [], []
+    for i, sg in enumerate(signals):
+        slab = _search_slab(np.ascontiguousarray(sg.on), sg.off, orientation, band, open_px)
+        slabs.append(slab)
+        if not sg.search:
+            continue
+        floor = float(min_peak) if min_peak is not None else noise_k * slab.sigma
+        parts.append(find_candidates(slab.masked, k=k, half_px=half, floor=floor,
+                                     sigma=slab.sigma, threshold_fraction=threshold_fraction,
+                                     signal=i))
+    lines = np.zeros(len(parts[0].index), bool)  # where the path is chosen: centres needed
+    for a, b in choice_windows(sum(p.valid.sum(axis=1) for p in parts) > 1, _PATH_MARGIN_LINES):
+        lines[a:b] = True
+    parts = [refine_centres(p, [sl.masked for sl in slabs], lines, half) for p in parts]
+    if len(parts) == 1:
+        return slabs, parts[0], half
+    cands = Candidates.merge(parts, k, 2.0 * half + 2.0)
+    level = _colour_near(slabs[1], cands, 2 * half + 2)
+    best = parts[1].peak[:, 0]
+    typical = float(np.median(best[best > 0])) if (best > 0).any() else 1.0
+    colour = np.minimum(level / max(typical, 1e-6), 1.0).astype(np.float32)
+    return slabs, dataclasses.replace(cands, colour=colour), half
+
+
+def _colour_near(slab: _Slab, cands: Candidates, near: int) -> np.ndarray:
+    """(n_lines, k) the highest level of the colour excess's beam-only image ``slab`` within
+    ``near`` px of every candidate of the first signal (0 for the others): a white core has
+    no excess itself, its red halo has, and so has a core inside red-saturated light (the
+    excess is 0 on the core, high beside it)."""
+    raw = slab.beam
+    n, k = cands.index.shape
+    offs = np.arange(-near, near + 1)
+    at = np.clip(cands.index[:, :, None] + offs, 0, raw.shape[1] - 1).reshape(n, -1)
+    vals = np.take_along_axis(raw, at, axis=1).reshape(n, k, -1).max(axis=2)
+    return np.where((cands.signal == 0) & cands.valid, vals, 0).astype(np.float32)
+
+
+def _chosen(cands: Candidates, choose: str, costs: PathCosts, half: int,
+            running_mean_lines: int) -> np.ndarray:
+    """Step 5: the chosen candidate (column of ``cands``) of every line, -1 for none."""
+    valid = cands.valid
+    if choose == "path":
+        pos = np.where(valid, cands.centre, np.nan).astype(np.float64)
+        score = np.minimum(cands.snr / costs.snr_full, 1.0)
+        if cands.colour is not None:  # colour evidence (stripe_path.PathCosts.colour)
+            w = costs.colour
+            score = np.where(cands.signal > 0, w * score, (1.0 - w) * score + w * cands.colour)
+        pick = np.where(valid.any(axis=1), 0, -1)
+        multi = valid[:, 1:].any(axis=1) if valid.shape[1] > 1 else np.zeros(len(pick), bool)
+        for a, b in choice_windows(multi, _PATH_MARGIN_LINES):  # a choice to make
+            pick[a:b] = best_path(pos[a:b], score[a:b], costs)
+        return pick
+    pick = np.where(valid[:, 0], 0, -1)
+    if choose == "brightest" or valid.shape[1] < 2:
+        return pick
+    # "running_mean": the thesis's rule (A.6.3 step 4) for a line with a second distinct piece
+    second = valid[:, 1] & (np.abs(cands.index[:, 1] - cands.index[:, 0]) > half)
+    ref = _running_reference(cands.index[:, 0].astype(np.float64), valid[:, 0] & ~second,
+                             running_mean_lines)
+    swap = second & (np.abs(cands.index[:, 1] - ref) < np.abs(cands.index[:, 0] - ref))
+    return np.where(swap, 1, pick)
+
+
+def _ambiguous(cands: Candidates, pick: np.ndarray, half: int) -> np.ndarray:
+    """Lines with a candidate more than ``half`` px from the chosen one (another piece)."""
+    if cands.index.shape[1] < 2:
+        return np.zeros(len(pick), bool)
+    rows = np.arange(len(pick))
+    at = cands.index[rows, np.maximum(pick, 0)]
+    far = cands.valid & (np.abs(cands.index - at[:, None]) > half)
+    return far.any(axis=1) & (pick >= 0)
 
 
 def extract_stripe(
@@ -536,67 +695,165 @@ def extract_stripe(
     threshold_fraction: float = 0.15,
     max_beam_width_px: float = 5.0,
     estimator: str = DEFAULT_ESTIMATOR,
-    saturation_level: float = 255,
-    min_peak: float = 20.0,
+    saturation_level: float | None = None,
+    min_peak: float | None = None,
     beam_sigma_px: float | None = None,
     running_mean_lines: int = 25,
+    channel: str = "auto",
+    wavelength_nm: float | None = None,
+    choose: str = "path",
+    noise_k: float = 9.5,
+    candidates: int = 3,
+    path_costs: PathCosts | None = None,
+    relative_snr: float = 0.05,
 ) -> Stripe:
-    """Find the laser stripe in one laser-on image (A.6.3 steps 1-4).
+    """Find the laser stripe in one laser-on image (A.6.3 steps 1-5).
 
-    - ``on``, ``off``: grey images (H, W) of one dtype, full-image px. ``off=None`` estimates
-      the background from ``on`` (:func:`estimate_background`, which says what it assumes).
+    - ``on``, ``off``: grey (H, W) or colour (H, W, 3, BGR) images of one shape and dtype,
+      full-image px. ``off=None`` estimates the background from ``on``
+      (:func:`estimate_background`, with a segment of 3 beam widths, at least
+      ``4 * max_beam_width_px + 1``).
+    - ``channel``, ``wavelength_nm``: which image of a colour frame is searched
+      (:mod:`dozervision.laser.stripe_channels`: ``"auto"`` searches grey and the laser
+      colour's excess, the colour from ``wavelength_nm`` or the frame); ignored for grey.
     - ``orientation``: ``"columns"`` gives one position per image column (the stripe runs
-      roughly along the rows); ``"rows"`` one per image row. Take it from the laser geometry
-      (:func:`orientation_from_direction`) or the rig config; it is never guessed here.
+      roughly along the rows); ``"rows"`` one per image row; ``"auto"`` guesses it from the
+      image (:func:`guess_orientation`); prefer the laser geometry's
+      (:func:`orientation_from_direction`) or the rig config's.
     - ``band``: search limits along the search axis, inclusive, full-image px: ``(lo, hi)`` for
       every line or an (n_lines, 2) array (NaN: do not search that line); see
       :func:`band_from_line`. None searches the whole line.
-    - ``threshold_fraction``: the beam is what lies above this fraction of each line's peak.
-    - ``max_beam_width_px``: a second piece whose peak is further than this from the kept
-      piece's makes the line ``ambiguous``; it also sizes the beam-section window.
+    - ``threshold_fraction``: the beam is what lies above this fraction of each line's peak;
+      a candidate piece needs this fraction of the line's brightest.
+    - ``max_beam_width_px``: pieces closer than this are one; it sizes the sections too.
     - ``estimator``: a name in :data:`ESTIMATORS`.
-    - ``saturation_level``: grey level at which the laser-on image is saturated.
-    - ``min_peak``: grey levels above background a line's peak needs to count as stripe (and a
-      second piece to count as one); below it the line has no stripe.
+    - ``saturation_level``: grey level at which the laser-on image is saturated; None: the
+      image's own top level less 1 %, where two or more pixels in a row reach it (a plateau).
+    - ``min_peak``: grey levels above background a piece needs to be a candidate; None (the
+      default): ``noise_k`` times the image's noise sd (:func:`~.stripe_path.noise_sd`).
     - ``beam_sigma_px``: beam sd along the search axis, px, for the centroid window and the
       Steger smoothing; None measures it on this image (median width at the threshold).
-    - ``running_mean_lines``: half-length, in lines, of the running mean that decides between
-      two pieces.
+    - ``choose``: how a line's piece is chosen among its ``candidates`` (at most that many per
+      line): ``"path"`` (the default) the strong, continuous path over the lines
+      (:func:`~.stripe_path.best_path` with ``path_costs``); ``"running_mean"`` the thesis's
+      rule, the piece nearer the running mean of ``running_mean_lines`` lines either side
+      (A.6.3 step 4); ``"brightest"`` no rule (the highest signal-to-noise ratio).
+    - ``relative_snr``: a chosen point whose signal-to-noise ratio is below this fraction of
+      the median of the chosen points' is dropped (a stripe's faded end, light scattered
+      where the stripe is hidden); 0 keeps every point.
 
-    Vectorised over lines, the two-piece rule included: of the pieces of a line, the brightest
-    and the brightest one apart from it are the candidates (pieces dimmer than the threshold
-    or ``min_peak`` do not count).
+    Vectorised over lines; only the path's dynamic programming loops over lines, and only
+    when a line has more than one candidate.
     """
-    on = _checked_image(on, off, orientation, estimator, threshold_fraction)
-    slab = _search_slab(on, off, orientation, band, max_beam_width_px)
-    n_lines = slab.masked.shape[0]
-    arg = np.argmax(slab.masked, axis=1)
-    peak = slab.masked[np.arange(n_lines), arg].astype(np.float32)
-    found = _Found.empty(n_lines)
-    sel = np.flatnonzero(peak >= min_peak)
-    if sel.size == 0:
-        return found.stripe(orientation, estimator)
-    radius = int(math.ceil(max_beam_width_px)) + 4
+    _checked_args(orientation, estimator, threshold_fraction, choose)
+    signals = laser_signals(on, off, channel, wavelength_nm)
+    if orientation == "auto":  # on the most laser-specific signal, the beam only if known
+        last = [sg for sg in signals if sg.search][-1]
+        orientation = guess_orientation(
+            last.on if last.off is None else subtract_background(last.on, last.off))
+    slabs, cands, half = _candidates_of(signals, orientation, band, max_beam_width_px,
+                                        threshold_fraction, min_peak, noise_k, candidates)
+    costs = path_costs or PathCosts(step_px=max(6.0, 2.0 * half))
+    pick = _chosen(cands, choose, costs, half, running_mean_lines)
+    rows = np.arange(len(pick))
+    if choose == "path":
+        pick = _trimmed(pick, cands, half, relative_snr)
+    col = np.maximum(pick, 0)
+    at = np.where(pick >= 0, cands.index[rows, col], -1)
+    sig = np.where(pick >= 0, cands.signal[rows, col], -1).astype(np.int8)
+    radius = max(int(math.ceil(max_beam_width_px)) + 4, 2 * half + 4)
     if beam_sigma_px is not None:
         radius = max(radius, int(math.ceil(3.0 * beam_sigma_px)) + 2)
-    cut = partial(_beam_sections, slab, on, orientation, radius, threshold_fraction,
-                  saturation_level)
-    fn = ESTIMATORS[estimator]
-    first = cut(sel, arg[sel], beam_sigma_px)
-    found.fill(first, sel, fn)
-    amb, second = _second_pieces(slab.masked, arg, peak, sel,
-                                 threshold_fraction=threshold_fraction, min_peak=min_peak,
-                                 max_beam_width_px=max_beam_width_px)
-    if amb.size:
-        found.ambiguous[amb] = True
-        ref = _running_reference(found.position, np.isfinite(found.position) & ~found.ambiguous,
-                                 running_mean_lines)[amb]
-        # no reference to compare with (NaN): keep the brightest piece
-        swap = np.abs(second + slab.s0 - ref) < np.abs(arg[amb] + slab.s0 - ref)
-        moved = amb[swap]
-        if moved.size:
-            found.fill(cut(moved, second[swap], float(first.sigma_px[0])), moved, fn)
-    return found.stripe(orientation, estimator)
+    found = _Found.empty(len(pick))
+    sigma = beam_sigma_px
+    cut = partial(_cut_sections, orientation=orientation, radius=radius,
+                  threshold_fraction=threshold_fraction, saturation_level=saturation_level)
+    for i, sg in enumerate(signals):  # step 4, on each signal's points
+        sel = np.flatnonzero(sig == i)
+        if sel.size == 0:
+            continue
+        sections = cut(slabs[i], sg, sel, at[sel], sigma)
+        found.fill(sections, sel, ESTIMATORS[estimator])
+        sigma = float(sections.sigma_px[0]) if sigma is None else sigma
+    own = [i for i, sg in enumerate(signals) if not sg.search]
+    if own and (sig >= 0).any():  # measured again in the laser's own channel, unclipped
+        i = own[0]
+        sel = np.flatnonzero(sig >= 0)
+        peak_at = _peak_near(slabs[i].masked, sel, at[sel], half)
+        sections = cut(slabs[i], signals[i], sel, peak_at, None)
+        clear = ~(sections.saturated & sections.run).any(axis=1) & ~found.saturated[sel]
+        clear &= sections.values[:, sections.radius] >= noise_k * slabs[i].sigma
+        if clear.any():
+            found.fill(_subset(sections, clear), sel[clear], ESTIMATORS[estimator])
+            sig[sel[clear]] = i
+    snr = np.where(pick >= 0, cands.snr[rows, col], 0.0).astype(np.float32)
+    if choose == "path":
+        gone = _diffuse(found, snr)
+        pick[gone], sig[gone], snr[gone] = -1, -1, 0.0
+        found.clear(gone)
+    found.ambiguous[:] = _ambiguous(cands, pick, half)
+    cand_px = np.where(cands.valid, cands.index + slabs[0].s0, np.nan)
+    return Stripe(found.position, found.peak, found.width, found.saturated, found.ambiguous,
+                  orientation, estimator, snr=snr, signal=sig,
+                  signals=tuple(sg.name for sg in signals), candidates_px=cand_px,
+                  candidate_snr=cands.snr.astype(np.float32))
+
+
+def _cut_sections(slab: _Slab, sg, rows: np.ndarray, centre: np.ndarray, sigma: float | None,
+                  *, orientation: str, radius: int, threshold_fraction: float,
+                  saturation_level: float | None) -> BeamSections:
+    """:func:`_beam_sections` of signal ``sg`` (its saturation level found if not given)."""
+    raw = np.ascontiguousarray(sg.on)
+    level = saturation_level if saturation_level is not None else _top_level(raw)
+    return _beam_sections(slab, raw, orientation, radius, threshold_fraction, level, rows,
+                          centre, sigma, plateau=saturation_level is None)
+
+
+def _peak_near(masked: np.ndarray, rows: np.ndarray, at: np.ndarray, half: int) -> np.ndarray:
+    """Slab index of the brightest pixel of ``masked`` within ``half`` px of ``at`` on
+    ``rows``."""
+    cols = np.clip(at[:, None] + np.arange(-half, half + 1)[None, :], 0, masked.shape[1] - 1)
+    vals = np.take(masked.reshape(-1), rows[:, None] * masked.shape[1] + cols)
+    return cols[np.arange(len(rows)), np.argmax(vals, axis=1)]
+
+
+def _subset(p: BeamSections, keep: np.ndarray) -> BeamSections:
+    """The sections of the lines ``keep`` (bool) of ``p``."""
+    q = BeamSections(p.values[keep], p.offsets, p.centre[keep], p.threshold[keep],
+                     p.saturated[keep], p.core_lo[keep], p.core_hi[keep], p.sigma_px[keep])
+    q._cache["run"] = p.run[keep]
+    return q
+
+
+def _trimmed(pick: np.ndarray, cands: Candidates, half: int, relative_snr: float
+             ) -> np.ndarray:
+    """The path's points without clutter and faded ends (:func:`~.stripe_path.keep_segments`)
+    and without points under ``relative_snr`` of the median signal-to-noise ratio."""
+    if not (pick >= 0).any():
+        return pick
+    rows = np.arange(len(pick))
+    col = np.maximum(pick, 0)
+    snr = cands.snr[rows, col]
+    med = float(np.median(snr[pick >= 0]))
+    pos = np.where(pick >= 0, cands.centre[rows, col], np.nan)
+    seg = partial(keep_segments, break_px=max(2.0 * half, 6.0), min_lines=8, strong=0.5 * med)
+    keep = seg(pos, snr) & (snr >= relative_snr * med)
+    keep &= seg(np.where(keep, pos, np.nan), snr)  # what the weak points held together
+    return np.where(keep, pick, -1)
+
+
+def _diffuse(found: _Found, snr: np.ndarray, weak: float = 0.25, wide: float = 2.0
+             ) -> np.ndarray:
+    """Bool per line: weak points (under ``weak`` of the median signal-to-noise ratio) on a
+    piece more than ``wide`` times the stripe's usual width (the median over the points of
+    at least half the median ratio): light scattered where the stripe is hidden."""
+    have = np.isfinite(found.position)
+    if not have.any():
+        return have
+    med = float(np.median(snr[have]))
+    strong = have & (snr >= 0.5 * med)
+    usual = float(np.median(found.width[strong])) if strong.any() else 0.0
+    return have & (snr < weak * med) & (found.width > wide * max(usual, 1.0))
 
 
 # --------------------------------------------------------------------------------------------

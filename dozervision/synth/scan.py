@@ -71,6 +71,7 @@ __all__ = [
     "SCENES",
     "Box",
     "BoxesField",
+    "RealLook",
     "FlatField",
     "FloorTexture",
     "GridField",
@@ -810,6 +811,40 @@ class StripeLook:
     lighting: Lighting = field(default_factory=lambda: Lighting((600.0, -250.0), 2500.0))
 
 
+@dataclass(frozen=True)
+class RealLook:
+    """What real laser images have that the default renders do not (every option off by
+    default; :meth:`ScanRenderer.frame_like` renders with them, the scan sets never do, so
+    their files and cache keys are unchanged). Grey levels on the 0-255 scale.
+
+    - ``colour``: a colour camera (BGR frames) with a red laser: the ambient light is slightly
+      warm (channel gains ``ambient_bgr``), the laser lights the red channel and, through the
+      filters' crosstalk, green and blue by ``crosstalk_bg`` of that; a bright enough stripe
+      turns white (all three channels clip) inside a red halo.
+    - ``laser_gain``: the stripe's radiance times this (> 1: its core clips over a width that
+      grows with the gain, wider than the beam's nominal width at 5 and more).
+    - ``bloom_px``: sd, px, of the blooming around clipped light (the charge that spills
+      into neighbouring pixels), added before the sensor clips; 0: none.
+    - ``specular``: a reflection of the stripe on a shiny surface, ``specular`` times as
+      bright, ``specular_offset_px`` px along the search axis from it, on the lines
+      ``specular_lines`` (fractions of the image's lines); 0: none.
+    - ``clutter``: bright small spots in the scene's light (markers, glare on stones), about
+      this many per 1000 px^2, radius 1-4 px, ``clutter_levels`` brighter than the scene;
+      they are in the laser-off frame too (a laser-off subtraction removes them).
+    """
+
+    colour: bool = False
+    ambient_bgr: tuple[float, float, float] = (0.85, 1.0, 1.1)
+    crosstalk_bg: tuple[float, float] = (0.06, 0.12)
+    laser_gain: float = 1.0
+    bloom_px: float = 0.0
+    specular: float = 0.0
+    specular_offset_px: float = 40.0
+    specular_lines: tuple[float, float] = (0.3, 0.6)
+    clutter: float = 0.0
+    clutter_levels: tuple[float, float] = (40.0, 160.0)
+
+
 @dataclass(frozen=True, eq=False)
 class ScanScene:
     """Everything that defines a synthetic scan.
@@ -1074,6 +1109,67 @@ class ScanRenderer:
         """The 8-bit image at ``microstep``; ``index`` (the frame's number) seeds its noise and
         the speckle's change; ``sensor`` overrides the scene's sensor model."""
         return self.sensor(self.ideal(microstep, index), index, sensor)
+
+    # --- frames as real images look (RealLook) -------------------------------------------------
+    def _clutter(self, look: RealLook) -> np.ndarray:
+        """(H, W) the clutter spots' light, grey levels (fixed for the scene)."""
+        w, h = self.size
+        out = np.zeros((h, w), np.float32)
+        if look.clutter <= 0:
+            return out
+        rng = np.random.default_rng([self.scene.seed, 0xC1A7])
+        n = int(look.clutter * w * h / 1000.0)
+        xs, ys = rng.uniform(0, w, n), rng.uniform(0, h, n)
+        rad, lev = rng.uniform(1.0, 4.0, n), rng.uniform(*look.clutter_levels, n)
+        for x, y, r, v in zip(xs, ys, rad, lev, strict=True):  # a few hundred spots, once
+            cv2.circle(out, (int(x), int(y)), int(round(r)), float(v), -1)
+        return cv2.GaussianBlur(out, (0, 0), 0.7)
+
+    def _like(self, stripe: np.ndarray | None, key: int, look: RealLook,
+              sensor: SensorModel | None) -> np.ndarray:
+        """The sensor's image of ambient + clutter (+ ``stripe``) with the options of ``look``:
+        grey (H, W) or BGR (H, W, 3) uint8."""
+        amb = self.ambient + self._clutter(look) if look.clutter > 0 else self.ambient
+        las = np.zeros_like(amb) if stripe is None else stripe
+        if not look.colour:
+            return self._sensor_bloom(amb + las, key, look, sensor)
+        gains = (*look.crosstalk_bg, 1.0)
+        chans = [self._sensor_bloom(g_a * amb + g_l * las, 3 * key + c + 3, look, sensor)
+                 for c, (g_a, g_l) in enumerate(zip(look.ambient_bgr, gains, strict=True))]
+        return np.dstack(chans)
+
+    def _sensor_bloom(self, ideal: np.ndarray, key: int, look: RealLook,
+                      sensor: SensorModel | None) -> np.ndarray:
+        if look.bloom_px > 0:  # the light above full scale spills into the neighbours
+            over = np.maximum(ideal - 255.0, 0.0)
+            ideal = ideal + cv2.GaussianBlur(over, (0, 0), look.bloom_px)
+        return self.sensor(ideal, key, sensor)
+
+    def _specular(self, stripe: np.ndarray, look: RealLook) -> np.ndarray:
+        """The stripe's reflection of :class:`RealLook` (``specular`` > 0), (H, W)."""
+        horizontal = self.scene.orientation == "columns"  # positions along v: shift rows
+        shift = int(round(look.specular_offset_px))
+        moved = np.roll(stripe, shift, axis=0 if horizontal else 1)
+        n = stripe.shape[1] if horizontal else stripe.shape[0]
+        a, b = (int(f * n) for f in look.specular_lines)
+        mask = np.zeros(n, np.float32)
+        mask[a:b] = look.specular
+        return moved * (mask[None, :] if horizontal else mask[:, None])
+
+    def frame_like(self, microstep: int, index: int = 0, look: RealLook = RealLook(),
+                   sensor: SensorModel | None = None) -> np.ndarray:
+        """The frame at ``microstep`` as a real camera would give it (:class:`RealLook`): grey
+        (H, W) or, with ``look.colour``, BGR (H, W, 3), uint8. The truth is :meth:`truth`'s
+        (the reflection and the clutter are not stripe). ``RealLook()`` gives :meth:`frame`."""
+        stripe = self.stripe(microstep, index) * look.laser_gain
+        if look.specular > 0:
+            stripe = stripe + self._specular(stripe, look)
+        return self._like(stripe, index, look, sensor)
+
+    def laser_off_like(self, look: RealLook = RealLook(),
+                       sensor: SensorModel | None = None) -> np.ndarray:
+        """The laser-off frame of :meth:`frame_like` (clutter included)."""
+        return self._like(None, -1, look, sensor)
 
     # --- truth ----------------------------------------------------------------------------------
     def pixel_hits(self) -> np.ndarray:

@@ -141,6 +141,9 @@ class TargetsConfig:
     small_diameter_mm: float
     centre_to_blade_mm: float
     centre_to_blade_tolerance_mm: float
+    polarity: str = "bright"  # "bright" targets on a darker plate, or "dark" on a lighter one
+    level_contrast: float = 40.0  # grey levels a target must stand out by (automatic levels)
+    level_relative: float = 0.4  # of the strongest target-sized contrast in the frame
 
 
 @dataclass(frozen=True)
@@ -413,6 +416,21 @@ SCHEMA: dict[str, Section] = {
         "centre_to_blade_tolerance": Key(
             "centre_to_blade_tolerance_mm", "length",
             "Accepted deviation of the measured target distance from centre_to_blade.", ge=0.0
+        ),
+        "polarity": Key(
+            "polarity", "str",
+            "'bright' targets on a darker background, or 'dark' ones on a lighter one.",
+            choices=("bright", "dark"),
+        ),
+        "level_contrast": Key(
+            "level_contrast", "float",
+            "Automatic levels: grey levels a target must stand out from its surroundings by.",
+            ge=0.0, le=255.0,
+        ),
+        "level_relative": Key(
+            "level_relative", "float",
+            "Automatic levels: fraction of the strongest target-sized contrast in the frame a "
+            "target must have (lamps, holes and pillars set none).", ge=0.0, le=1.0,
         ),
     }),
     "robot": Section(RobotConfig, "Robot geometry and limits.", {

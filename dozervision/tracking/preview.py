@@ -1,4 +1,5 @@
-"""The tracker's preview: the ROI, the fitted target edges and the heading arrow (Fig. A.6).
+"""The tracker's preview: the ROI, the fitted target edges and the heading arrow (Fig. A.6),
+and, when given, every candidate blob with the reason it was not a target.
 
 :func:`draw` is pure (grey frame + result -> BGR image); :class:`PreviewWriter` writes the
 pictures to a directory of PNGs or to a video file, safely.
@@ -7,7 +8,7 @@ pictures to a directory of PNGs or to a video file, safely.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -17,6 +18,7 @@ from dozervision.errors import UserError, full_disk_note
 from dozervision.images import write_picture
 from dozervision.native import captured, plain
 from dozervision.outputs import check_outputs, check_parent, temporary_path, write_with
+from dozervision.tracking.targets import Candidate
 from dozervision.tracking.tracker import FrameResult
 
 _ROI = (0, 200, 255)  # BGR: orange
@@ -24,6 +26,7 @@ _LARGE = (80, 220, 80)
 _SMALL = (255, 200, 0)
 _CAND = (160, 160, 160)
 _ARROW = (0, 0, 255)
+_REJECT = (60, 60, 230)  # a rejected candidate's outline and reason
 _SHIFT = 4  # drawing with 1/16 px precision
 
 
@@ -31,15 +34,19 @@ def _pt(u: float, v: float) -> tuple[int, int]:
     return (int(round(u * (1 << _SHIFT))), int(round(v * (1 << _SHIFT))))
 
 
-def draw(grey: np.ndarray, result: FrameResult) -> np.ndarray:
-    """A BGR picture of one frame with what the tracker found."""
+def draw(grey: np.ndarray, result: FrameResult,
+         candidates: Sequence[Candidate] | None = None) -> np.ndarray:
+    """A BGR picture of one frame with what the tracker found; with ``candidates``
+    (:func:`dozervision.tracking.candidates.frame_candidates`) each one's outline and, for a
+    rejected one, its reason (red) instead of the tracker's own candidate outlines."""
     img = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
     u0, v0, u1, v1 = result.roi
     cv2.rectangle(img, (u0, v0), (u1 - 1, v1 - 1), _ROI, 1)
-    for b in result.candidates:
-        (cu, cv_), (w, h), ang = b.ellipse.as_cv()
-        cv2.ellipse(img, _pt(cu, cv_), _pt(w / 2, h / 2), ang, 0, 360, _CAND, 1, cv2.LINE_AA,
-                    _SHIFT)
+    if candidates is None:
+        for b in result.candidates:
+            _outline(img, b.ellipse.as_cv(), _CAND)
+    else:
+        _draw_reasons(img, candidates)
     pose = result.pose
     if pose is not None:
         for fit, colour in ((pose.large, _LARGE), (pose.small, _SMALL)):
@@ -59,6 +66,26 @@ def draw(grey: np.ndarray, result: FrameResult) -> np.ndarray:
     cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
                 cv2.LINE_AA)
     return img
+
+
+def _outline(img: np.ndarray, ellipse, colour: tuple[int, int, int]) -> None:
+    (cu, cv_), (w, h), ang = ellipse
+    cv2.ellipse(img, _pt(cu, cv_), _pt(w / 2, h / 2), ang, 0, 360, colour, 1, cv2.LINE_AA,
+                _SHIFT)
+
+
+def _draw_reasons(img: np.ndarray, candidates: Sequence[Candidate]) -> None:
+    """Each candidate's outline; a rejected one's reason beside it (red)."""
+    for c in candidates:
+        accepted = c.reason in ("", "target")
+        _outline(img, c.ellipse.as_cv(), _CAND if accepted else _REJECT)
+        if accepted:
+            continue
+        org = (int(c.ellipse.u_px + 0.5 * c.ellipse.major_px) + 2, int(c.ellipse.v_px) + 4)
+        cv2.putText(img, c.reason, org, cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 2,
+                    cv2.LINE_AA)
+        cv2.putText(img, c.reason, org, cv2.FONT_HERSHEY_SIMPLEX, 0.35, _REJECT, 1,
+                    cv2.LINE_AA)
 
 
 VIDEO_SUFFIXES = {".mp4": "mp4v", ".avi": "MJPG", ".mkv": "mp4v"}

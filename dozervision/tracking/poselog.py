@@ -9,7 +9,12 @@ A row is a :class:`~dozervision.tracking.tracker.FrameResult`: :func:`format_row
 :func:`read_pose_log` gives them back (with the :class:`~dozervision.tracking.tracker.Pose`
 of every found frame, without the target fits and search region the log does not hold).
 
-After ``status`` a log may carry the material-profile columns :data:`OPTIONAL_COLUMNS`
+After ``status`` come the targets' heights (:data:`HEIGHT_COLUMNS`: ``target_z_c_mm,
+target_z_b_mm,pitch_deg,height_status``, the :class:`~dozervision.tracking.tracker.Pose`'s
+``z_c_mm, z_b_mm, pitch_deg, height_status``); a log written before them (:data:`LEGACY_COLUMNS`)
+reads the same, its heights unknown.
+
+After those a log may carry the material-profile columns :data:`OPTIONAL_COLUMNS`
 (``dozervision aux`` appends them, in that order, any of them left out):
 :func:`read_pose_log_columns` gives their fields back too, and :func:`read_pose_log` reads a log
 with or without them.
@@ -29,7 +34,12 @@ from dozervision.tracking.tracker import LOST, STATUSES, FrameResult, Pose
 #: the pose's columns and the decimals they are written with (mm to 1 um, heading to 1e-4 deg)
 POSE_COLUMNS = (("x_c_mm", 3), ("y_c_mm", 3), ("x_b_mm", 3), ("y_b_mm", 3), ("heading_deg", 4),
                 ("v_b_mm_s", 2), ("x_a_mm", 3))
-COLUMNS = ("t_s", "frame", *(name for name, _ in POSE_COLUMNS), "status")
+LEGACY_COLUMNS = ("t_s", "frame", *(name for name, _ in POSE_COLUMNS), "status")
+#: the targets' heights (mm to 1 um) and the pitch (deg to 1e-4), then where they come from:
+#: "measured", "assumed" or "unknown" (lost rows: empty heights, "unknown")
+HEIGHT_COLUMNS = (("target_z_c_mm", 3, "z_c_mm"), ("target_z_b_mm", 3, "z_b_mm"),
+                  ("pitch_deg", 4, "pitch_deg"))
+COLUMNS = (*LEGACY_COLUMNS, *(name for name, _, _ in HEIGHT_COLUMNS), "height_status")
 #: columns a log may carry after ``status``, in this order: the profile variables at the pose
 #: (mm), the smallest known share of their regions, their ``valid_mask`` bits, and the post-pass
 #: heights under the blade and the robot centre (mm)
@@ -46,9 +56,11 @@ def format_row(result: FrameResult) -> list[str]:
     p = result.pose
     row = [f"{result.t_s:.6f}", str(result.frame)]
     if p is None:
-        return row + [""] * len(POSE_COLUMNS) + [result.status]
+        return row + [""] * len(POSE_COLUMNS) + [result.status] + [""] * len(
+            HEIGHT_COLUMNS) + ["unknown"]
     return row + [_num(getattr(p, name), digits) for name, digits in POSE_COLUMNS] + [
-        result.status]
+        result.status] + [_num(getattr(p, attr), digits) for _, digits, attr in HEIGHT_COLUMNS
+                          ] + [p.height_status]
 
 
 class PoseLogWriter:
@@ -119,17 +131,19 @@ def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str
         raise UserError(f"{path}: cannot read the pose log: {exc.strerror}") from None
     reader = csv.reader(text.splitlines())
     header = next(reader, None)
-    extra = () if header is None else tuple(header[len(COLUMNS):])
-    if header is None or tuple(header[:len(COLUMNS)]) != COLUMNS or not _in_order(extra):
+    base = COLUMNS if header is not None and tuple(header[:len(COLUMNS)]) == COLUMNS \
+        else LEGACY_COLUMNS
+    extra = () if header is None else tuple(header[len(base):])
+    if header is None or tuple(header[:len(base)]) != base or not _in_order(extra):
         raise UserError(f"{path}: not a pose log (expected the header {','.join(COLUMNS)}, "
                         f"then optionally some of {','.join(OPTIONAL_COLUMNS)} in that order)")
     results, columns = [], {name: [] for name in extra}
     for line_no, fields in enumerate(reader, start=2):
-        if len(fields) != len(COLUMNS) + len(extra):
-            raise UserError(f"{path}:{line_no}: expected {len(COLUMNS) + len(extra)} fields, "
+        if len(fields) != len(base) + len(extra):
+            raise UserError(f"{path}:{line_no}: expected {len(base) + len(extra)} fields, "
                             f"got {len(fields)}")
-        results.append(_parse_row(path, line_no, fields[:len(COLUMNS)]))
-        for name, f in zip(extra, fields[len(COLUMNS):], strict=True):
+        results.append(_parse_row(path, line_no, fields[:len(base)]))
+        for name, f in zip(extra, fields[len(base):], strict=True):
             columns[name].append(f)
     return results, columns
 
@@ -143,17 +157,29 @@ def _in_order(names: tuple[str, ...]) -> bool:
 
 
 def _parse_row(path: Path, line_no: int, fields: list[str]) -> FrameResult:
-    """One row; empty pose fields are NaN, and a lost row has no pose (whatever its fields)."""
-    if len(fields) != len(COLUMNS):
+    """One row (:data:`COLUMNS` or :data:`LEGACY_COLUMNS`); empty pose fields are NaN, and a
+    lost row has no pose (whatever its fields)."""
+    n = len(LEGACY_COLUMNS)
+    if len(fields) not in (n, len(COLUMNS)):
         raise UserError(f"{path}:{line_no}: expected {len(COLUMNS)} fields, got {len(fields)}")
-    status = fields[-1]
+    status, heights = fields[n - 1], fields[n:]
     if status not in STATUSES:
         raise UserError(f"{path}:{line_no}: unknown status {status!r}")
+    if heights and heights[-1] not in HEIGHT_STATUSES:
+        raise UserError(f"{path}:{line_no}: unknown height_status {heights[-1]!r}")
     try:
         t_s, frame = float(fields[0]), int(fields[1])
         values = {name: float(f) if f else math.nan
-                  for (name, _), f in zip(POSE_COLUMNS, fields[2:-1], strict=True)}
+                  for (name, _), f in zip(POSE_COLUMNS, fields[2:n - 1], strict=True)}
+        if heights:
+            values.update({attr: float(f) if f else math.nan
+                           for (_, _, attr), f in zip(HEIGHT_COLUMNS, heights, strict=False)})
+            values["height_status"] = heights[-1]
     except ValueError:
         raise UserError(f"{path}:{line_no}: a field is not a number") from None
     pose = None if status == LOST else Pose(t_s, frame, **values)
     return FrameResult(t_s, frame, status, pose)
+
+
+#: the words of the ``height_status`` column
+HEIGHT_STATUSES = ("measured", "assumed", "unknown")

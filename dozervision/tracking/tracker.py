@@ -16,6 +16,12 @@ doubles the window about its centre, step by step, back to the full frame. Every
 exactly one result: ``tracked`` (found in the window that followed them), ``reacquired`` (found
 by a larger search after a lost frame, or first found), or ``lost`` (no pose; never a stale one).
 
+Target heights (:mod:`dozervision.tracking.target_height`): the targets are found on the plane
+of the rig's target height; unless the model is built with ``fixed_height``, each pose's targets
+are then moved along their rays to the heights measured from their images (the first posed
+frames, on the bare floor, calibrate each target's effective radius), and the pose carries the
+heights, the pitch they imply and where they came from (``height_status``).
+
 World frame and units: see docs/coordinate-frames.md: mm, heading in degrees from +X towards +Y.
 """
 
@@ -28,6 +34,7 @@ import numpy as np
 
 from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig
+from dozervision.tracking import target_height as th
 from dozervision.tracking.targets import (
     Blob,
     Ellipse,
@@ -35,6 +42,7 @@ from dozervision.tracking.targets import (
     PlaneMapper,
     TargetFit,
     TargetGeometry,
+    agree_tilt,
     find_blobs,
     refine_targets,
 )
@@ -64,6 +72,11 @@ class Pose:
     difference of x_b over the previous frame's timestamp (NaN when the previous frame had no
     pose); ``x_a_mm`` = x_b + delta_a cos(heading), where h_a is taken. ``large`` and ``small``
     are the target fits the pose was measured from; a pose read back from a pose log has none.
+    ``z_c_mm``, ``z_b_mm``: the large and small target's heights (world Z, mm); ``pitch_deg``
+    = asin((z_b - z_c) / centre_to_blade), blade end up positive; ``height_status`` where
+    they come from: "measured" (from this frame's images, filtered), "assumed" (the rig's
+    target height, pitch 0: ``--fixed-height``, or while the heights calibrate) or "unknown"
+    (NaN; a pose log written before the heights were logged).
     """
 
     t_s: float
@@ -77,6 +90,10 @@ class Pose:
     x_a_mm: float
     large: TargetFit | None = None
     small: TargetFit | None = None
+    z_c_mm: float = math.nan
+    z_b_mm: float = math.nan
+    pitch_deg: float = math.nan
+    height_status: str = th.UNKNOWN
 
     @property
     def separation_mm(self) -> float:
@@ -107,6 +124,7 @@ class TrackerState:
     last_pose: Pose | None = None  # the previous frame's pose, None if it was lost
     # image motion (du, dv) px of the large and small target over the last frame, if known
     motion_px: tuple[tuple[float, float], tuple[float, float]] | None = None
+    heights: th.HeightState = th.HeightState()  # the height calibration and filters
 
 
 @dataclass(frozen=True)
@@ -115,6 +133,10 @@ class TrackerModel:
 
     ``fixed_level``: the rig config's fixed threshold (None: automatic local levels).
     ``margin_px``: motion margin added around the targets for the next frame's window.
+    ``heights``: how the targets' heights are measured (None: ``fixed_height``, every target
+    on the rig's target height, as the thesis assumes). ``height_map``: a pre-pass height map
+    (a HeightMap or its prepared tables) whose material under the tracks predicts the heights
+    (:func:`~dozervision.tracking.target_height.predict_from_map`, ``robot_width_mm`` wide).
     """
 
     camera: CameraModel
@@ -124,10 +146,22 @@ class TrackerModel:
     delta_a_mm: float
     fixed_level: float | None
     margin_px: float
+    heights: th.HeightModel | None = None
+    height_map: object | None = None
+    robot_width_mm: float = 200.0
 
     @classmethod
-    def from_rig(cls, camera: CameraModel, rig: RigConfig) -> TrackerModel:
-        """Build from a calibrated camera (with floor pose) and the rig configuration."""
+    def from_rig(cls, camera: CameraModel, rig: RigConfig, *, fixed_height: bool = False,
+                 height_calibration_frames: int = th.DEFAULT_CALIBRATION_FRAMES,
+                 height_map: object | None = None) -> TrackerModel:
+        """Build from a calibrated camera (with floor pose) and the rig configuration.
+
+        ``fixed_height``: every target on the rig's target height (no height measurement);
+        ``height_calibration_frames``: posed frames at the start, the robot on the bare floor,
+        that calibrate each target's effective radius (0: the rig's diameters as they are);
+        ``height_map``: a pre-pass HeightMap fused with the image's heights (not with
+        ``fixed_height``).
+        """
         t = rig.targets
         mapper = PlaneMapper(camera, t.height_mm)
         geometry = TargetGeometry(
@@ -135,6 +169,8 @@ class TrackerModel:
             small_diameter_mm=t.small_diameter_mm,
             height_mm=t.height_mm,
             height_variation_mm=t.height_variation_mm,
+            polarity=t.polarity, level_min_contrast=t.level_contrast,
+            level_relative=t.level_relative,
             # a target 30 mm lower than nominal looks 1.4 % smaller at 2.2 m: keep the margin
             radius_tolerance=0.03 + t.height_variation_mm / max(
                 float(camera.centre_world_mm[2]) - t.height_mm, 1.0),
@@ -151,6 +187,12 @@ class TrackerModel:
             delta_a_mm=rig.robot.delta_a_mm,
             fixed_level=None if thr == "auto" else float(thr),
             margin_px=margin,
+            heights=None if fixed_height else th.HeightModel.create(
+                camera.centre_world_mm, mapper.z_mm, t.height_mm, t.centre_to_blade_mm,
+                t.large_diameter_mm, t.small_diameter_mm, rig.robot.max_speed_mm_per_s,
+                height_calibration_frames),
+            height_map=None if fixed_height else height_map,
+            robot_width_mm=rig.robot.robot_width_mm,
         )
 
     @property
@@ -167,6 +209,7 @@ def track_frame(
     Returns the frame's result and the state for the next frame. Pure: no I/O, no globals.
     """
     roi = state.roi or model.full_frame
+    edges = model.heights is not None  # the heights are measured from the edge points
     pair = None
     blobs: list[Blob] = []
     fits: list[TargetFit] = []
@@ -175,25 +218,26 @@ def track_frame(
         # (last ellipse moved by the last frame's motion); the same edge, circle, radius and
         # pair checks as a full detection decide, and a miss falls back to the ROI search
         blobs = _predicted_blobs(model, state)
-        fits = [f for f in refine_targets(grey, (0, 0), blobs, model.finder) if f]
+        fits = [f for f in refine_targets(grey, (0, 0), blobs, model.finder, edges) if f]
         pair = _best_pair(model, fits, state.last_pose)
     if pair is None:
         u0, v0, u1, v1 = roi
         region = grey[v0:v1, u0:u1]
         blobs = find_blobs(region, (u0, v0), model.finder, model.fixed_level)
-        fits = [f for f in refine_targets(region, (u0, v0), blobs, model.finder) if f]
+        fits = [f for f in refine_targets(region, (u0, v0), blobs, model.finder, edges) if f]
         pair = _best_pair(model, fits, state.last_pose)
     if pair is None:
-        nxt = TrackerState(_grow(model, state.roi), None)
+        nxt = TrackerState(_grow(model, state.roi), None, heights=th.lost(state.heights))
         return FrameResult(t_s, frame, LOST, None, roi, tuple(blobs), tuple(fits)), nxt
-    large, small = pair
-    pose = _pose(model, large, small, t_s, frame, state.last_pose)
+    large, small = agree_tilt(*pair)  # the two plates of one body tilt together
+    heights, height_state = _heights(model, state.heights, large, small, t_s)
+    pose = _pose(model, large, small, t_s, frame, state.last_pose, heights)
     followed = state.roi is not None and state.last_pose is not None
     status = TRACKED if followed else REACQUIRED
     motion = None
     if state.last_pose is not None:
         motion = (_shift(state.last_pose.large, large), _shift(state.last_pose.small, small))
-    nxt = TrackerState(_window(model, large, small), pose, motion)
+    nxt = TrackerState(_window(model, large, small), pose, motion, height_state)
     return FrameResult(t_s, frame, status, pose, roi, tuple(blobs), tuple(fits)), nxt
 
 
@@ -236,18 +280,61 @@ def _best_pair(
     return best
 
 
+def _heights(
+    model: TrackerModel, state: th.HeightState, large: TargetFit, small: TargetFit, t_s: float,
+) -> tuple[th.FrameHeights | None, th.HeightState]:
+    """This frame's measured heights (None: fixed height, or still calibrating) and the next
+    height state. The rims are the fits' edge points mapped onto the fitting plane, about
+    the fits' circle centres there (a plate fitted as tilted: about their own circle)."""
+    if model.heights is None or large.edge_px is None or small.edge_px is None:
+        return None, state
+    to_plane = model.finder.mapper.to_plane_complex
+    fits = (large, small)
+    level = all(getattr(f, "tilt_deg", 0.0) == 0.0 for f in fits)
+    centres = np.array([complex(f.centre_mm[0], f.centre_mm[1]) for f in fits]) if level \
+        else None
+    # the edge points on the fitting plane: as the fit mapped them, else mapped here
+    plane = [f.edge_plane if f.edge_plane is not None
+             else to_plane(f.edge_px[:, 0] + 1j * f.edge_px[:, 1]) for f in fits]
+    if len(plane[0]) == len(plane[1]):
+        rims = th.measure_rims(np.stack(plane), centres)
+    else:
+        rims = [th.measure_rims(plane[i][None, :], None if centres is None
+                                else centres[i:i + 1])[0] for i in range(2)]
+    d = rims[1].centre - rims[0].centre
+    heading = math.degrees(math.atan2(d.imag, d.real))
+    predicted = None
+    if model.height_map is not None and state.calibration is not None:
+        # where the robot is: the large target moved along its ray to its last height
+        z = model.heights.nominal_z_mm if state.z_track is None else state.z_track.value
+        hm = model.heights
+        xy = th.centre_at_height((rims[0].centre.real, rims[0].centre.imag), hm.camera_xyz_mm,
+                                 hm.plane_z_mm, z)
+        predicted = th.predict_from_map(model.height_map, hm, float(xy[0]), float(xy[1]),
+                                        heading, model.robot_width_mm)
+    return th.update(model.heights, state, rims[0], rims[1], heading, t_s, predicted)
+
+
 def _pose(
     model: TrackerModel, large: TargetFit, small: TargetFit, t_s: float, frame: int,
-    last: Pose | None,
+    last: Pose | None, heights: th.FrameHeights | None = None,
 ) -> Pose:
-    x_c, y_c = large.centre_mm[0], large.centre_mm[1]
-    x_b, y_b = small.centre_mm[0], small.centre_mm[1]
+    """The pose of a pair: at the measured ``heights`` (their centres), else on the plane."""
+    if heights is None:
+        x_c, y_c = large.centre_mm[0], large.centre_mm[1]
+        x_b, y_b = small.centre_mm[0], small.centre_mm[1]
+        z = model.finder.mapper.z_mm
+        z_c, z_b, pitch, status = z, z, 0.0, th.ASSUMED
+    else:
+        (x_c, y_c), (x_b, y_b) = heights.centre_c_mm, heights.centre_b_mm
+        z_c, z_b, pitch, status = heights.z_c_mm, heights.z_b_mm, heights.pitch_deg, th.MEASURED
     heading = math.atan2(y_b - y_c, x_b - x_c)  # A.17
     v_b = math.nan
     if last is not None and t_s > last.t_s:
         v_b = (x_b - last.x_b_mm) / (t_s - last.t_s)  # backward difference of x_b
     x_a = x_b + model.delta_a_mm * math.cos(heading)
-    return Pose(t_s, frame, x_c, y_c, x_b, y_b, math.degrees(heading), v_b, x_a, large, small)
+    return Pose(t_s, frame, x_c, y_c, x_b, y_b, math.degrees(heading), v_b, x_a, large, small,
+                z_c, z_b, pitch, status)
 
 
 def _window(model: TrackerModel, large: TargetFit, small: TargetFit) -> tuple[int, int, int, int]:

@@ -142,3 +142,51 @@ def test_bad_inputs_are_one_line_errors(inputs, tmp_path):
     one_line_error(run("--heightmap", inputs["pre"], "--poses", inputs["log"], "--rig", rig,
                        "-o", out), str(rig), "blade_width")
     assert not out.exists()
+
+
+def test_plot_and_the_exact_method(inputs, tmp_path):
+    out, png = tmp_path / "aux.csv", tmp_path / "plots" / "aux.png"
+    png.parent.mkdir()
+    p = run("--heightmap", inputs["pre"], "--poses", inputs["log"], "--post", inputs["post"],
+            "--method", "fast", "-o", out, "--plot", png)
+    assert p.returncode == 0, p.stderr
+    assert f"wrote {png}" in p.stdout
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] > img.shape[1] * 0.7  # map above, curves below
+    exact = tmp_path / "exact.csv"
+    p = run("--heightmap", inputs["pre"], "--poses", inputs["log"], "--post", inputs["post"],
+            "--method", "exact", "-o", exact)
+    assert p.returncode == 0, p.stderr
+    for a, b in zip(read_csv(exact), read_csv(out), strict=True):  # the same numbers
+        assert a.keys() == b.keys()
+        for key in a:
+            assert (a[key] == b[key] or abs(float(a[key]) - float(b[key])) <= 1e-3), key
+    # --plot over an input is refused before anything is written
+    again = tmp_path / "again.csv"
+    one_line_error(run("--heightmap", inputs["pre"], "--poses", inputs["log"], "-o", again,
+                       "--plot", inputs["pre"]), str(inputs["pre"]), "also an input")
+    assert not again.exists()
+
+
+def test_the_removal_edge_is_the_rigs_x_max_not_the_maps_end(inputs, tmp_path):
+    """The task space ends at [heightmap] x_max (the removal edge, mode 7): h_a with x_a past
+    it is unknown with its own bit, though the map has heights there."""
+    rig = tmp_path / "rig.toml"
+    rig.write_text(DEFAULT_RIG_PATH.read_text().replace('x_max = "1200 mm"', 'x_max = "900 mm"'))
+    log = write_log(tmp_path / "edge.csv", [pose(0.0, 1, 700.0, -250.0, 0.0),
+                                            pose(0.0625, 2, 800.0, -250.0, 0.0),
+                                            pose(0.125, 3, 800.0, -250.0, 89.0)])
+    out = tmp_path / "aux.csv"
+    p = run("--heightmap", inputs["pre"], "--poses", log, "--rig", rig, "-o", out)
+    assert p.returncode == 0, p.stderr
+    before, past, turned = read_csv(out)
+    assert float(before["h_a_mm"]) == pytest.approx(5 + 0.01 * 850, abs=1e-3)  # x_a = 850
+    assert int(before["flags"]) == 0x7F
+    assert past["h_a_mm"] == "" and past["h_b_mm"] != ""  # x_a = 950 > 900
+    assert int(past["flags"]) == (0x7F & ~ProfileValid.H_A) | ProfileValid.H_A_PAST_EDGE
+    # heading 89 deg: x_a = 800 + 150 cos 89 deg = 802.6 mm, before the edge
+    assert int(turned["flags"]) & ProfileValid.H_A and turned["h_a_mm"] != ""

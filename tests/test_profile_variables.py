@@ -117,14 +117,15 @@ def random_map(seed: int, unknown: float = 0.15, filled: float = 0.1,
     return make_map(h, rng.random(X.shape) < filled)
 
 
+@pytest.mark.parametrize("method", ["exact", "fast"])
 @pytest.mark.parametrize("form", ["rotated", "thesis"])
-def test_exact_method_matches_polygon_clip_on_random_cells(form):
+def test_both_methods_match_polygon_clip_on_random_cells(form, method):
     hm = random_map(3)
     rng = np.random.default_rng(4)
     xb = rng.uniform(250, 950, HEADINGS.size)
     yb = rng.uniform(-380, -120, HEADINGS.size)
     xb[3], yb[3] = 1.0 + 300 * CELL, -500 + 165 * CELL  # the patch under the blade
-    res = profile_variables(hm, poses_at(xb, yb, HEADINGS), GEOM, form)
+    res = profile_variables(hm, poses_at(xb, yb, HEADINGS), GEOM, form, method)
     checked = 0
     for i, th in enumerate(HEADINGS):
         for name in REGION_VARIABLES:

@@ -31,6 +31,8 @@ from dozervision.camera.calibration import (
 )
 from dozervision.camera.chessboard import Detection, detect_chessboard
 from dozervision.camera.files import (
+    DEFAULT_PLACEMENT,
+    BoardPlacement,
     camera_file_check,
     load_camera,
     ros_camera_info_text,
@@ -194,8 +196,9 @@ class StagedFiles:
                 directory.rmdir()  # only if it stayed empty
 
 
-def _stage_camera(files: StagedFiles, camera: CameraModel, path: Path) -> None:
-    files.write_with(path, lambda tmp: write_camera_yaml(camera, tmp),
+def _stage_camera(files: StagedFiles, camera: CameraModel, path: Path,
+                  placement: BoardPlacement | None = None) -> None:
+    files.write_with(path, lambda tmp: write_camera_yaml(camera, tmp, placement),
                      check=camera_file_check(camera, path))
 
 
@@ -272,8 +275,13 @@ def calibrate_floor_images(
     detector: str = "classic",
     warn: Callable[[str], None] | None = None,
     rig: RigConfig | None = None,
+    placement: str = DEFAULT_PLACEMENT,
 ) -> FloorResult:
     """The floor pose from images of one chessboard lying on the floor, added to a camera file.
+
+    ``placement``: the name of where the board lay, recorded in the file with the pattern and
+    square (:class:`~dozervision.camera.files.BoardPlacement`): the floor poses of the scan
+    and the tracking camera must share one placement to share one world frame.
 
     Checks the output first (it may be ``camera_file`` itself: it is replaced only once the
     new file is written whole), reads the calibrated camera ``camera_file``, detects the board
@@ -307,7 +315,8 @@ def calibrate_floor_images(
                                  task_space_mm=task)
     res = replace(res, warnings=tuple(checks))
     with StagedFiles() as files:
-        _stage_camera(files, res.camera, output)
+        _stage_camera(files, res.camera, output,
+                      BoardPlacement(placement, tuple(pattern), float(square_mm)))
     return res
 
 

@@ -17,6 +17,7 @@ their ``truth.json``, and key their caches on it.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -26,6 +27,62 @@ from dozervision.camera.model import CalibrationInfo, CameraModel
 from dozervision.errors import UserError, full_disk_note
 from dozervision.native import captured
 from dozervision.outputs import write_text, write_with
+
+#: the board placement name ``calibrate-floor`` records when none is given
+DEFAULT_PLACEMENT = "unnamed"
+
+
+@dataclass(frozen=True)
+class BoardPlacement:
+    """Where the floor board lay when a floor pose was taken: the name the user gave at
+    ``calibrate-floor`` (``--placement``), the board's inner corners (columns, rows) and its
+    square (mm). Two floor poses are in one world frame only if they come from one placement
+    (the same name, pattern and square)."""
+
+    name: str
+    pattern: tuple[int, int]
+    square_mm: float
+
+    def describe(self) -> str:
+        """E.g. ``'lab-1' (7x5, 30 mm squares)``."""
+        return f"'{self.name}' ({self.pattern[0]}x{self.pattern[1]}, {self.square_mm:g} mm squares)"
+
+
+def placement_warning(a: BoardPlacement | None, a_file: str, b: BoardPlacement | None,
+                      b_file: str) -> str | None:
+    """One line when two files' floor poses come from different board placements (None when
+    they agree or either file records none)."""
+    if a is None or b is None or a == b:
+        return None
+    return (f"{a_file} has the floor board placement {a.describe()} but {b_file} has "
+            f"{b.describe()}: the two are not in one world frame unless the board lay in the "
+            "same place")
+
+
+def read_placement(path: str | os.PathLike) -> BoardPlacement | None:
+    """The board placement an OpenCV camera file records (``floor_placement``,
+    ``floor_board_width``, ``floor_board_height``, ``floor_square_size``); None for a file
+    without one (older files, ROS files, a file that cannot be read)."""
+    path = Path(path)
+    try:
+        if _is_ros_text(path.read_text(errors="replace")):
+            return None
+        with captured():
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (OSError, cv2.error):
+        return None
+    try:
+        if not fs.isOpened() or fs.getNode("floor_placement").empty():
+            return None
+        name = fs.getNode("floor_placement").string()
+        w, h = fs.getNode("floor_board_width"), fs.getNode("floor_board_height")
+        sq = fs.getNode("floor_square_size")
+        pattern = (int(w.real()), int(h.real())) if not (w.empty() or h.empty()) else (0, 0)
+        return BoardPlacement(name, pattern, float(sq.real()) if not sq.empty() else float("nan"))
+    finally:
+        with captured():
+            fs.release()
+
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
                    "s1", "s2", "s3", "s4", "tx", "ty")
@@ -212,12 +269,14 @@ def _read_info(fs: cv2.FileStorage, path: Path) -> CalibrationInfo:
     )
 
 
-def save_camera(cam: CameraModel, path: str | os.PathLike) -> None:
+def save_camera(cam: CameraModel, path: str | os.PathLike,
+                placement: BoardPlacement | None = None) -> None:
     """Write ``cam`` as an OpenCV FileStorage YAML file (``%YAML:1.0``), safely: a temporary
     file beside ``path``, read back and compared with ``cam``, then renamed over ``path``
     (:func:`dozervision.outputs.write_with`); on any failure the old file is untouched and the
-    error is one line naming ``path``."""
-    write_with(path, lambda tmp: write_camera_yaml(cam, tmp),
+    error is one line naming ``path``. ``placement``: the floor board's placement, recorded
+    with the floor pose."""
+    write_with(path, lambda tmp: write_camera_yaml(cam, tmp, placement),
                check=camera_file_check(cam, Path(path)))
 
 
@@ -249,9 +308,11 @@ def camera_file_check(cam: CameraModel, target: Path):
     return check
 
 
-def write_camera_yaml(cam: CameraModel, path: Path) -> None:
+def write_camera_yaml(cam: CameraModel, path: Path,
+                      placement: BoardPlacement | None = None) -> None:
     """Write ``cam`` to ``path`` as OpenCV FileStorage YAML, directly (no temporary file: the
-    writer for :func:`save_camera` and for sets of files committed together)."""
+    writer for :func:`save_camera` and for sets of files committed together); ``placement``
+    (with a floor pose only): the board placement it came from."""
     with captured():
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
     if not fs.isOpened():
@@ -290,6 +351,13 @@ def write_camera_yaml(cam: CameraModel, path: Path) -> None:
         if info.floor_error_mm:
             fs.writeComment("floor corners at Z=0: mean|dX| sd|dX| mean|dY| sd|dY|, mm")
             fs.write("floor_world_error_mm", np.array(info.floor_error_mm).reshape(-1, 1))
+        if placement is not None:
+            fs.writeComment("the floor board's placement (calibrate-floor --placement), its "
+                            "inner corners and square (mm)")
+            fs.write("floor_placement", placement.name)
+            fs.write("floor_board_width", int(placement.pattern[0]))
+            fs.write("floor_board_height", int(placement.pattern[1]))
+            fs.write("floor_square_size", float(placement.square_mm))
     with captured():
         fs.release()
     # OpenCV 5 writes "%YAML 1.2"; the header of OpenCV 4 and of its sample files, which

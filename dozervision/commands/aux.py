@@ -27,10 +27,16 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--regions", choices=("rotated", "thesis"), default="rotated",
                    help="rotated: the rectangles the pose defines (default); thesis: X within "
                         "+-epsilon, Y between the edges' Y (A.39-A.41, exact only at heading 0)")
+    p.add_argument("--method", choices=("auto", "exact", "fast"), default="auto",
+                   help="region sums: fast (prefix tables along the regions' edges) or exact "
+                        "(cell overlap areas); the same numbers within 1e-8 mm (auto: fast)")
     p.add_argument("--rig", type=Path, default=None, metavar="FILE",
                    help="rig configuration: [robot] widths and distances (default: packaged)")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="AUX.csv",
                    help="the pose log with the variables appended")
+    p.add_argument("--plot", type=Path, default=None, metavar="AUX.png",
+                   help="also draw the map with the path and the regions at a few poses, and "
+                        "h_a, h_b, h_r (and z_b, z_c) along x_b")
     p.set_defaults(func=run)
 
 
@@ -38,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
     from dozervision.profile.aux_run import run_aux
 
     s = run_aux(args.heightmap, args.poses, args.output, post=args.post, regions=args.regions,
-                rig=args.rig)
+                rig=args.rig, method=args.method, plot=args.plot)
     known = ", ".join(f"{name[:-3]} {n}" for name, n in s.known.items())
     print(f"{s.rows} rows, {s.found} with a pose; known: {known}")
     print(f"wrote {s.output}")
+    if s.plot is not None:
+        print(f"wrote {s.plot}")
     return 0

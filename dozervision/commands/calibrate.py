@@ -86,6 +86,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--rig", type=Path, default=None,
                    help="rig configuration the floor pose is checked against (default: "
                         "packaged)")
+    f.add_argument("--placement", default="unnamed", metavar="NAME",
+                   help="a name for where the board lies (e.g. lab-2026-12-17), recorded with "
+                        "the pattern and square: the scan and tracking cameras share one world "
+                        "frame only if calibrated with the board in one placement (default: "
+                        "unnamed)")
     f.add_argument("--detector", choices=DETECTORS, default="classic")
     f.add_argument("--json", action="store_true", help="print a machine-readable summary")
     f.set_defaults(func=run_calibrate_floor)
@@ -146,7 +151,7 @@ def run_calibrate_floor(args: argparse.Namespace) -> int:
 
     res = calibrate_floor_images(args.images, args.camera, args.pattern, args.square,
                                  args.output, detector=args.detector, warn=_warn,
-                                 rig=load_rig(args.rig))
+                                 rig=load_rig(args.rig), placement=args.placement)
     if args.json:
         print(json.dumps(floor_summary(res, args.output), indent=2))
         return 0

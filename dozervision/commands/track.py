@@ -54,11 +54,21 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heightmap", type=Path, default=None, metavar="PRE.npz",
                    help="pre-pass height map: publish every frame's profile variables at its "
                         "pose as PROFILE (with --serial) and add them to the pose log")
+    p.add_argument("--candidates", type=Path, default=None, metavar="FILE.csv",
+                   help="log every candidate blob of every frame's search: position, size, "
+                        "axis ratio, fill, circle fit and why it was not a target")
+    p.add_argument("--fixed-height", action="store_true",
+                   help="map every target on the rig's target height (the thesis's assumption) "
+                        "instead of measuring each target's height from its image")
+    p.add_argument("--height-calibration-frames", type=_natural_int, default=15, metavar="N",
+                   help="the first N posed frames, the robot on the bare floor, calibrate each "
+                        "target's effective diameter (default 15; 0: the rig's diameters)")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
 
 _positive_int = number("a whole number", integer=True, low=1)
+_natural_int = number("a whole number", integer=True, low=0)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
             timestamps_path=args.timestamps, realtime=args.realtime, serial_port=args.serial,
             serial_log_path=args.serial_log, record_path=args.record,
             ctrl_c_ends_run=getattr(args, "ctrl_c_ends_run", True),
-            heightmap_path=args.heightmap)
+            heightmap_path=args.heightmap, candidates_path=args.candidates,
+            fixed_height=args.fixed_height,
+            height_calibration_frames=args.height_calibration_frames)
     except SessionStopped as stopped:
         if stopped.result.summary.frames:
             _report(stopped.result, args.quiet)

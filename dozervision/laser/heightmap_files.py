@@ -23,7 +23,14 @@ key                   shape        dtype    meaning
 ``points_outside``    ()           int64    points outside the grid or not finite (optional)
 ``format``            ()           str      ``"dozervision.laser.heightmap"`` (optional)
 ``version``           ()           int64    1 (optional)
+``placement_name``    ()           str      the floor board placement of the scan camera's floor
+                                            pose (``calibrate-floor --placement``; optional)
+``placement_pattern`` (2,)         int64    that board's inner corners, columns and rows
+``placement_square``  ()           float64  that board's square, mm
 ====================  ===========  =======  =====================================================
+
+A file without the ``placement_*`` keys (written before they existed, or from a camera file
+without a placement) reads the same; :func:`load_placement` gives None for it.
 """
 
 from __future__ import annotations
@@ -35,11 +42,15 @@ import zipfile
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dozervision.errors import UserError
 from dozervision.laser.heightmap import HeightMap, height_difference, mean_height_along_x
+
+if TYPE_CHECKING:
+    from dozervision.camera.files import BoardPlacement
 
 FORMAT = "dozervision.laser.heightmap"
 VERSION = 1
@@ -55,16 +66,38 @@ DIFF_CMAP = "RdBu"  # red: surface lowered (material removed), blue: raised (add
 # --------------------------------------------------------------------------------------------
 
 
-def npz_bytes(hm: HeightMap) -> bytes:
-    """The ``.npz`` file of a height map (compressed; keys in the module docstring)."""
+def npz_bytes(hm: HeightMap, placement: BoardPlacement | None = None) -> bytes:
+    """The ``.npz`` file of a height map (compressed; keys in the module docstring), with the
+    scan camera's floor board ``placement`` when given."""
     buf = io.BytesIO()
+    extra = {} if placement is None else {
+        "placement_name": np.str_(placement.name),
+        "placement_pattern": np.array(placement.pattern, dtype=np.int64),
+        "placement_square": np.float64(placement.square_mm)}
     np.savez_compressed(
         buf, height_mm=hm.height_mm, x_mm=hm.x_mm, y_mm=hm.y_mm, count=hm.count,
         filled=hm.filled, cell_mm=np.float64(hm.cell_mm),
         points_outside=np.int64(hm.points_outside), format=np.str_(FORMAT),
-        version=np.int64(VERSION),
+        version=np.int64(VERSION), **extra,
     )
     return buf.getvalue()
+
+
+def load_placement(path: str | os.PathLike[str]) -> BoardPlacement | None:
+    """The floor board placement a height map file records (None if it records none or cannot
+    be read: :func:`load_npz` reports a bad file)."""
+    from dozervision.camera.files import BoardPlacement
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "placement_name" not in data.files:
+                return None
+            pattern = data["placement_pattern"].astype(int).tolist()
+            return BoardPlacement(str(data["placement_name"]), (pattern[0], pattern[1]),
+                                  float(data["placement_square"]))
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
+            zipfile.BadZipFile, zlib.error, EOFError):
+        return None
 
 
 def _save(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -82,9 +115,11 @@ def _save(path: str | os.PathLike[str], data: bytes) -> Path:
     return write_bytes(path, data)
 
 
-def save_npz(hm: HeightMap, path: str | os.PathLike[str]) -> Path:
-    """Write a height map to ``path`` (``.npz``, compressed; keys in the module docstring)."""
-    return _save(path, npz_bytes(hm))
+def save_npz(hm: HeightMap, path: str | os.PathLike[str],
+             placement: BoardPlacement | None = None) -> Path:
+    """Write a height map to ``path`` (``.npz``, compressed; keys in the module docstring),
+    with the scan camera's floor board ``placement`` when given."""
+    return _save(path, npz_bytes(hm, placement))
 
 
 #: how the files a height map could be mistaken for begin

@@ -19,7 +19,7 @@ from dozervision.config import default_rig, load_rig
 from dozervision.errors import UserError
 from dozervision.laser.heightmap import HeightMap
 from dozervision.laser.heightmap_files import load_npz
-from dozervision.outputs import check_outputs, write_text
+from dozervision.outputs import check_outputs, write_bytes, write_text
 from dozervision.profile.variables import (
     VARIABLES,
     PoseArrays,
@@ -46,10 +46,14 @@ class AuxSummary:
     rows: int
     found: int
     known: dict[str, int]
+    plot: Path | None = None
 
 
 def _mm(x: float) -> str:
-    return "" if not math.isfinite(x) else f"{x:.3f}"
+    if not math.isfinite(x):
+        return ""
+    text = f"{x:.3f}"
+    return "0.000" if text == "-0.000" else text
 
 
 def _covers_any(hm: HeightMap, poses: PoseArrays) -> bool:
@@ -83,14 +87,17 @@ def aux_csv_text(results: list, prof: ProfileArrays,
 
 def run_aux(heightmap: PathLike, poses: PathLike, output: PathLike, *,
             post: PathLike | None = None, regions: str = "rotated",
-            rig: PathLike | None = None) -> AuxSummary:
+            rig: PathLike | None = None, method: str = "auto",
+            plot: PathLike | None = None) -> AuxSummary:
     """Compute the variables at every pose of the pose log ``poses`` on the pre-pass map
     ``heightmap`` (and z_b, z_c on ``post``) and write ``output`` (aux.csv) safely.
+    ``method``: the region sums' method (:data:`dozervision.profile.variables.METHODS`);
+    ``plot``: also write this PNG (:func:`dozervision.profile.plot.aux_plot_png`).
 
     Raises :class:`UserError` (one line naming the file) for a malformed or unreadable input,
     a map whose grid covers none of the poses, or an output that cannot be written.
     """
-    check_outputs([output], [heightmap, poses, post, rig])
+    check_outputs([output, plot], [heightmap, poses, post, rig])
     geometry = RobotGeometry.from_rig(default_rig() if rig is None else load_rig(rig))
     results = read_pose_log(poses)
     if not results:
@@ -109,8 +116,16 @@ def run_aux(heightmap: PathLike, poses: PathLike, output: PathLike, *,
             x0, x1, y0, y1 = hm.extent
             raise UserError(f"{path}: the height map's grid (X {x0:g}..{x1:g} mm, Y {y0:g}.."
                             f"{y1:g} mm) covers none of the poses of {poses}")
-    prof = profile_variables(pre, pa, geometry, regions)
-    z = post_heights(post_map, pa, geometry, regions) if post_map is not None else None
+    prof = profile_variables(pre, pa, geometry, regions, method)
+    z = post_heights(post_map, pa, geometry, regions, method) if post_map is not None else None
+    png = None
+    if plot is not None:  # drawn before anything is written: a failure leaves no aux.csv
+        from dozervision.profile.plot import aux_plot_png
+
+        png = aux_plot_png(pre, pa, prof, geometry, regions, z)
     write_text(output, aux_csv_text(results, prof, z))
+    if png is not None:
+        write_bytes(plot, png)  # type: ignore[arg-type]
     known = {n: int(np.count_nonzero(np.isfinite(prof.values[n]))) for n in VARIABLES}
-    return AuxSummary(Path(output), len(results), int(np.count_nonzero(~pa.lost)), known)
+    return AuxSummary(Path(output), len(results), int(np.count_nonzero(~pa.lost)), known,
+                      None if plot is None else Path(plot))

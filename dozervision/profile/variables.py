@@ -35,6 +35,18 @@ area(P n cell) = -sum over the edges of the oriented integral over the edge's X 
 [X0, X1]) of clamp(y(x), Y0, Y1) - Y0 (Green's theorem; the upper edges run towards -X). Along an
 edge y(x) is linear, and the integral of a clamped linear function is closed-form, so every cell
 of every region of every pose is evaluated at once with numpy (in chunks of poses).
+
+Two methods give these sums (``method=``): ``"exact"``, the cell-by-cell overlap areas above
+(work ~ the cells of each region's bounding box), and ``"fast"``
+(:mod:`dozervision.profile.fast`: prefix tables of the map, integrated along each region's
+edges by Green's theorem; work ~ the grid lines the edges cross). Both are exact up to rounding
+(measured: the fast method within 1e-8 mm of the exact one at any heading, see
+docs/profile-variables.md), so ``"auto"`` (the default) is the fast method, except for a few
+poses (under 64) on a bare :class:`HeightMap`, where building the tables would cost more than
+the exact sums. A function given a :class:`HeightMap` with the fast method builds the map's
+tables on each call (~0.1 s); build them once with :func:`prepare` (a
+:class:`~dozervision.profile.fast.ProfileTables`) and pass that instead for many calls (a live
+run).
 """
 
 from __future__ import annotations
@@ -42,7 +54,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -56,7 +68,11 @@ from dozervision.link.protocol import (
 if TYPE_CHECKING:
     from dozervision.config import RigConfig
     from dozervision.laser.heightmap import GridSpec, HeightMap
+    from dozervision.profile.fast import ProfileTables
     from dozervision.tracking.tracker import FrameResult, Pose
+
+#: a height map, or its fast-method tables (:func:`prepare`)
+MapSource = Union["HeightMap", "ProfileTables"]
 
 #: the variables in the PROFILE message's order (bit k of ``valid_mask`` is the k-th)
 VARIABLES: tuple[str, ...] = (
@@ -66,6 +82,8 @@ VARIABLES: tuple[str, ...] = (
 REGION_VARIABLES: tuple[str, ...] = VARIABLES[:5]
 #: the region forms: rotated rectangles (default) or the thesis's axis-aligned form
 REGION_FORMS: tuple[str, ...] = ("rotated", "thesis")
+#: the methods of the region sums: ``auto`` (the default: ``fast``), ``exact``, ``fast``
+METHODS: tuple[str, ...] = ("auto", "exact", "fast")
 
 #: elements (poses x edges x cells) evaluated at once; bounds the working memory (~0.3 GB)
 _CHUNK_ELEMENTS = 2_000_000
@@ -321,12 +339,49 @@ def _window_cells(grid: GridSpec, rects: Rects) -> np.ndarray:
     return np.nan_to_num(span_x * span_y, nan=0.0)
 
 
-def region_stats(hm: HeightMap, rects: Rects) -> RegionStats:
-    """Exact area-weighted statistics of each rectangle on ``hm`` (cells outside it unknown).
+def prepare(hm: HeightMap) -> ProfileTables:
+    """The fast method's tables of ``hm``, to pass as the map to every function here."""
+    from dozervision.profile.fast import profile_tables
 
-    The rectangles go in groups of similar windows (sorted by window size), so that one large
-    window (a turned strip) does not widen every other one's.
+    return profile_tables(hm)
+
+
+#: ``auto`` on a bare height map (no tables) with fewer regions than this takes the exact
+#: method: building the tables (~0.1 s) costs more than the exact sums of so few
+_AUTO_EXACT_BELOW = 320
+
+
+def _resolve(source: MapSource, method: str, regions_: int = 0
+             ) -> tuple[HeightMap, ProfileTables | None]:
+    """(the height map, its tables if the method is the fast one) for ``regions_`` regions."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    hm = getattr(source, "heightmap", source)
+    if method == "exact" or (method == "auto" and hm is source
+                             and regions_ < _AUTO_EXACT_BELOW):
+        return hm, None
+    return hm, source if hm is not source else prepare(hm)  # type: ignore[return-value]
+
+
+def region_stats(source: MapSource, rects: Rects, method: str = "auto") -> RegionStats:
+    """Area-weighted statistics of each rectangle on the map (cells outside it unknown).
+
+    ``method``: see the module. The exact method takes the rectangles in groups of similar
+    windows (sorted by window size), so that one large window (a turned strip) does not widen
+    every other one's.
     """
+    hm, tables = _resolve(source, method, len(rects.cx))
+    if tables is not None:
+        from dozervision.profile.fast import polygon_sums
+
+        c = rects.corners()
+        value, known, filled = polygon_sums(tables, c[..., 0], c[..., 1]).T
+        return _stats(np.stack([known, filled, value]), rects)
+    return _stats(_exact_sums(hm, rects), rects)
+
+
+def _exact_sums(hm: HeightMap, rects: Rects) -> np.ndarray:
+    """(3, P) by the exact method: see :func:`_group_sums`."""
     size = _window_cells(hm.grid, rects)
     order = np.argsort(size, kind="stable")
     sums = np.zeros((3, len(size)))
@@ -339,6 +394,12 @@ def region_stats(hm: HeightMap, rects: Rects) -> RegionStats:
         idx = order[start:stop]
         sums[:, idx] = _group_sums(hm, _take(rects, idx))
         start = stop
+    return sums
+
+
+def _stats(sums: np.ndarray, rects: Rects) -> RegionStats:
+    """The statistics of the rectangles from their (3, P) known area, filled area (mm^2) and
+    area-weighted sum of known heights (mm^3)."""
     w_known, w_filled, sum_h = sums
     total = rects.area
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -420,10 +481,13 @@ def _derive(values: dict[str, np.ndarray], flags: np.ndarray, name: str,
 _STACK_POSES = 16
 
 
-def _all_region_stats(hm: HeightMap, rects: dict[str, Rects], n: int) -> dict[str, RegionStats]:
-    if n > _STACK_POSES:
-        return {name: region_stats(hm, rect) for name, rect in rects.items()}
-    every = region_stats(hm, _stacked(list(rects.values())))
+def _all_region_stats(source: MapSource, rects: dict[str, Rects], n: int,
+                      method: str) -> dict[str, RegionStats]:
+    hm, tables = _resolve(source, method, n * len(rects))
+    if tables is None and n > _STACK_POSES:
+        return {name: region_stats(hm, rect, "exact") for name, rect in rects.items()}
+    every = region_stats(tables if tables is not None else hm, _stacked(list(rects.values())),
+                         "exact" if tables is None else "fast")
     parts = {}
     for k, name in enumerate(rects):
         part = slice(k * n, (k + 1) * n)
@@ -433,16 +497,18 @@ def _all_region_stats(hm: HeightMap, rects: dict[str, Rects], n: int) -> dict[st
 
 
 def profile_variables(
-    hm: HeightMap, poses: PoseArrays, geometry: RobotGeometry, form: str = "rotated"
+    hm: MapSource, poses: PoseArrays, geometry: RobotGeometry, form: str = "rotated",
+    method: str = "auto",
 ) -> ProfileArrays:
-    """The variables at every pose, by the exact area-weighted method (see the module)."""
+    """The variables at every pose: area-weighted means on the map ``hm`` (a height map or its
+    :func:`prepare` tables) by ``method`` (see the module)."""
     rects = regions(poses, geometry, form)
     lost = poses.lost
     values: dict[str, np.ndarray] = {}
     known_share: dict[str, np.ndarray] = {}
     filled_share: dict[str, np.ndarray] = {}
     flags = np.zeros(len(poses), dtype=np.int64)
-    stats = _all_region_stats(hm, rects, len(poses))
+    stats = _all_region_stats(hm, rects, len(poses), method)
     for name, rect in rects.items():
         st = stats[name]
         enough = st.known_share >= geometry.min_known_share - _SHARE_TOLERANCE
@@ -469,23 +535,120 @@ def profile_variables(
 
 
 def post_heights(
-    post: HeightMap, poses: PoseArrays, geometry: RobotGeometry, form: str = "rotated"
+    post: MapSource, poses: PoseArrays, geometry: RobotGeometry, form: str = "rotated",
+    method: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """(z_b, z_c), each (P,) mm: the post-pass map's mean heights over h_b's and h_c's regions
     (the elevation estimates of thesis section 5.3.2); NaN where too little of the region is
     known or the pose is lost."""
     rects = regions(poses, geometry, form)
-    st = region_stats(post, _stacked([rects["h_b_mm"], rects["h_c_mm"]]))
+    st = region_stats(post, _stacked([rects["h_b_mm"], rects["h_c_mm"]]), method)
     enough = st.known_share >= geometry.min_known_share - _SHARE_TOLERANCE
     z = np.where(enough & ~np.concatenate([poses.lost, poses.lost]), st.mean_mm, np.nan)
     return z[:len(poses)], z[len(poses):]
 
 
 def profile_at(
-    hm: HeightMap, pose: Pose | None, geometry: RobotGeometry, form: str = "rotated"
+    hm: MapSource, pose: Pose | None, geometry: RobotGeometry, form: str = "rotated",
+    method: str = "auto",
 ) -> ProfileArrays:
-    """The variables at one pose (None: lost), as :class:`ProfileArrays` of length 1."""
-    return profile_variables(hm, PoseArrays.from_poses([pose]), geometry, form)
+    """The variables at one pose (None: lost), as :class:`ProfileArrays` of length 1.
+
+    Given the map's tables (:func:`prepare`) and the fast method, this is a live frame's path:
+    the regions and the rules in plain Python around one call of the fast method's sums (the
+    same numbers as :func:`profile_variables`)."""
+    if method == "exact" or getattr(hm, "heightmap", None) is None:
+        return profile_variables(hm, PoseArrays.from_poses([pose]), geometry, form, method)
+    return _one_pose(hm, pose, geometry, form)  # type: ignore[arg-type]
+
+
+_CORNER_SIGNS = ((1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0))
+
+
+def _region_corners(pose: Pose, g: RobotGeometry, form: str
+                    ) -> tuple[list[float], list[float], list[float], float]:
+    """The corners (x, y: 20 each, 4 per region of :data:`REGION_VARIABLES`, CCW), the areas
+    (mm^2) and h_a's centre X of one pose, in plain Python (the same as :func:`regions`)."""
+    th = math.radians(pose.heading_deg)
+    ux, uy = math.cos(th), math.sin(th)
+    xb, yb = pose.x_b_mm, pose.y_b_mm
+    side = (g.blade_width_mm + g.ridge_width_mm) / 2
+    centres = ((xb + g.delta_a_mm * ux, yb + g.delta_a_mm * uy, g.blade_width_mm),
+               (xb, yb, g.blade_width_mm), (pose.x_c_mm, pose.y_c_mm, g.robot_width_mm),
+               (xb - side * uy, yb + side * ux, g.ridge_width_mm),
+               (xb + side * uy, yb - side * ux, g.ridge_width_mm))
+    if form == "thesis":
+        scale = 0.0 if abs(ux) < 1e-12 else abs(ux)
+        ux, uy = 1.0, 0.0
+    else:
+        scale = 1.0
+    a = g.epsilon_mm
+    xs, ys, areas = [], [], []
+    for cx, cy, across in centres:
+        c = across / 2 * scale
+        areas.append(4 * a * c)
+        for sa, sc in _CORNER_SIGNS:
+            xs.append(cx + sa * a * ux - sc * c * uy)
+            ys.append(cy + sa * a * uy + sc * c * ux)
+    return xs, ys, areas, centres[0][0]
+
+
+def _one_pose(tables: ProfileTables, pose: Pose | None, g: RobotGeometry,
+              form: str) -> ProfileArrays:
+    """:func:`profile_at` on the fast method's tables (see there)."""
+    from dozervision.profile.fast import few_polygon_sums
+
+    if form not in REGION_FORMS:
+        raise ValueError(f"regions must be one of {REGION_FORMS}, got {form!r}")
+    nan = math.nan
+    lost = pose is None or not all(math.isfinite(v) for v in (
+        pose.x_b_mm, pose.y_b_mm, pose.heading_deg, pose.x_c_mm, pose.y_c_mm))
+    if lost:
+        return _one_result([nan] * 7, [nan] * 5, [nan] * 5, 0)
+    xs, ys, areas, x_a = _region_corners(pose, g, form)  # type: ignore[arg-type]
+    sums = few_polygon_sums(tables, xs, ys).tolist()
+    values, known, filled = [], [], []
+    flags = 0
+    for k, (name, (s_h, s_k, s_f), area) in enumerate(zip(REGION_VARIABLES, sums, areas,
+                                                            strict=True)):
+        share_k = s_k / area if area > 0 else 0.0
+        known.append(share_k)
+        filled.append(s_f / area if area > 0 else 0.0)
+        bit = _BIT[name]
+        if k == 0 and x_a > g.removal_edge_x_mm:
+            values.append(nan)
+            flags |= bit << PROFILE_PAST_EDGE_SHIFT
+        elif s_k > 0 and share_k >= g.min_known_share - _SHARE_TOLERANCE:
+            values.append(s_h / s_k)
+            flags |= bit
+        else:
+            values.append(nan)
+            flags |= bit << PROFILE_SPARSE_SHIFT
+    named = dict(zip(REGION_VARIABLES, values, strict=True))
+    for name, (p, q), combine in (
+            ("h_r_mm", ("h_r_l_mm", "h_r_r_mm"), lambda a, b: (a + b) / 2),
+            ("h_dr_mm", ("h_r_mm", "h_b_mm"), lambda a, b: a - b)):
+        bp, bq, bit = _BIT[p], _BIT[q], _BIT[name]
+        if flags & bp and flags & bq:
+            named[name] = combine(named[p], named[q])
+            flags |= bit
+        else:
+            named[name] = nan
+            past = (bp | bq) << PROFILE_PAST_EDGE_SHIFT
+            flags |= bit << (PROFILE_PAST_EDGE_SHIFT if flags & past else PROFILE_SPARSE_SHIFT)
+    return _one_result([named[n] for n in VARIABLES], known, filled, flags)
+
+
+def _one_result(values: list[float], known: list[float], filled: list[float],
+                flags: int) -> ProfileArrays:
+    """A :class:`ProfileArrays` of one pose from plain numbers (one array, sliced)."""
+    flat = np.array(values + known + filled + [min(known)])
+    col = [flat[i:i + 1] for i in range(flat.size)]
+    regions_ = REGION_VARIABLES
+    return ProfileArrays(dict(zip(VARIABLES, col[:7], strict=True)),
+                         dict(zip(regions_, col[7:12], strict=True)),
+                         dict(zip(regions_, col[12:17], strict=True)),
+                         np.array([flags], dtype=np.int64), col[17])
 
 
 def profile_message(result: ProfileArrays, index: int, frame: int,

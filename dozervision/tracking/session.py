@@ -237,8 +237,14 @@ def pose_message(result: FrameResult, capture_s: float) -> protocol.Pose:
     if pose is None:
         return p.Pose.lost(capture_us, 0, result.frame)
     status = p.PoseStatus.TRACKED if result.status == TRACKED else p.PoseStatus.REACQUIRED
+    # the targets' heights and pitch with where they come from (a pose without them: UNKNOWN)
+    heights = p.HeightStatus[pose.height_status.upper()]
+    z_c, z_b, pitch = pose.z_c_mm, pose.z_b_mm, pose.pitch_deg
+    if heights == p.HeightStatus.UNKNOWN or not all(map(math.isfinite, (z_c, z_b, pitch))):
+        heights, z_c, z_b, pitch = p.HeightStatus.UNKNOWN, math.nan, math.nan, math.nan
     return p.Pose(capture_us, 0, result.frame, pose.x_c_mm, pose.y_c_mm, pose.x_b_mm,
-                  pose.y_b_mm, pose.heading_deg, pose.v_b_mm_s, pose.x_a_mm, status)
+                  pose.y_b_mm, pose.heading_deg, pose.v_b_mm_s, pose.x_a_mm, status,
+                  z_c, z_b, pitch, heights)
 
 
 def run_session(
@@ -248,7 +254,8 @@ def run_session(
     realtime: bool | None = None, serial_port: str | None = None,
     serial_log_path: Path | None = None, record_path: Path | None = None,
     ctrl_c_ends_run: bool = True, warn: Callable[[str], None] | None = None,
-    heightmap_path: Path | None = None,
+    heightmap_path: Path | None = None, candidates_path: Path | None = None,
+    fixed_height: bool = False, height_calibration_frames: int = 15,
 ) -> SessionResult:
     """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
     options).
@@ -265,7 +272,12 @@ def run_session(
     one-line warnings (default: stderr). ``heightmap_path``: a pre-pass height map: every
     frame's profile variables at its pose go to PC1 as PROFILE (after its POSE, same frame
     number and capture time; a lost frame's with no valid bit) and into the pose log's
-    columns (:mod:`dozervision.profile.variables`).
+    columns (:mod:`dozervision.profile.variables`); the material under the tracks predicts
+    the targets' heights too, fused with the image's. ``candidates_path``: the candidates log
+    (:mod:`dozervision.tracking.candidates`), every blob each frame's search looked at.
+    ``fixed_height``: every target on the rig's target height (POSE heights ASSUMED), else
+    measured from the images after ``height_calibration_frames`` posed frames on the bare
+    floor (:mod:`dozervision.tracking.target_height`).
 
     Bad input (rig, camera, source) and every output that cannot be written are a
     :class:`UserError` before the first frame is tracked. A failure during the run (a full
@@ -275,8 +287,12 @@ def run_session(
     warn = warn or print_warning
     rig = load_rig(rig_path)
     camera = load_tracking_camera(*_camera_to_load(camera_path, rig))
-    model = TrackerModel.from_rig(camera, rig)
     profiler = _open_profiler(heightmap_path, rig)
+    if profiler is not None:  # one line when the map's floor board placement is not the camera's
+        profiler.check_placement(_camera_to_load(camera_path, rig)[0], warn)
+    model = TrackerModel.from_rig(camera, rig, fixed_height=fixed_height,
+                                  height_calibration_frames=height_calibration_frames,
+                                  height_map=None if profiler is None else profiler.height_map)
     frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
                          timestamps=timestamps_path, realtime=realtime, warn=warn)
     summary = Summary()
@@ -297,8 +313,12 @@ def run_session(
             # and the preview come after it
             outputs: list[Output] = [out for out in (link, log) if out is not None]
             outputs += [summary] + ([record] if record is not None else [])
+            explain = _CandidateStage(model) if candidates_path or preview_path else None
+            if candidates_path is not None:
+                outputs.append(stack.enter_context(contextlib.closing(
+                    _CandidatesOutput(candidates_path, explain))))
             open_preview = _preview_opener(
-                preview_path, fps or rig.tracking_camera.frame_rate_hz, stack)
+                preview_path, fps or rig.tracking_camera.frame_rate_hz, stack, explain)
             started = True
             start = time.perf_counter()
             try:
@@ -426,12 +446,29 @@ class _ProfileStage:
 
     def __init__(self, heightmap: Path, rig: RigConfig) -> None:
         from dozervision.laser.heightmap_files import load_npz
-        from dozervision.profile.variables import RobotGeometry
+        from dozervision.profile.variables import RobotGeometry, prepare
 
-        self._map = load_npz(heightmap)
+        self._map = prepare(load_npz(heightmap))  # the fast method's tables, built once
+        self._path = heightmap
         self._geometry = RobotGeometry.from_rig(rig)
         self._frame: int | None = None
         self._last: ProfileArrays | None = None
+
+    @property
+    def height_map(self) -> object:
+        """The pre-pass map's tables: they predict the targets' heights too."""
+        return self._map
+
+    def check_placement(self, camera: Path, warn: Callable[[str], None]) -> None:
+        """Warn when the map's and the tracking camera's floor poses come from different
+        placements of the floor board (:func:`~dozervision.camera.files.placement_warning`)."""
+        from dozervision.camera.files import placement_warning, read_placement
+        from dozervision.laser.heightmap_files import load_placement
+
+        line = placement_warning(load_placement(self._path), str(self._path),
+                                 read_placement(camera), str(camera))
+        if line is not None:
+            warn(line)
 
     def profile_for(self, result: FrameResult) -> ProfileArrays:
         """The variables at ``result``'s pose (one pose; computed once per frame)."""
@@ -515,17 +552,57 @@ class _LinkOutput:
         return getattr(self._link.stats(), "last_open_error", None)
 
 
-class _PreviewOutput:
-    """The preview picture of every frame (ROI, ellipses, heading), PNGs or a video."""
+class _CandidateStage:
+    """Every candidate of a frame's search with its reason, computed once per frame for the
+    candidates log and the preview (after the pose is published: it never delays it)."""
 
-    def __init__(self, target: Path, fps: float, size: tuple[int, int]) -> None:
+    def __init__(self, model: TrackerModel) -> None:
+        self._model = model
+        self._frame: int | None = None
+        self._last: list = []
+
+    def candidates_for(self, arrived: Arrived, result: FrameResult) -> list:
+        from dozervision.tracking.candidates import frame_candidates
+
+        if self._frame != result.frame:
+            image = arrived.frame.image
+            self._last = [] if arrived.frame.error is not None or image.ndim != 2 else (
+                frame_candidates(self._model, image, result))
+            self._frame = result.frame
+        return self._last
+
+
+class _CandidatesOutput:
+    """The candidates log (``--candidates``): every frame's candidate rows."""
+
+    def __init__(self, path: Path, stage: _CandidateStage) -> None:
+        from dozervision.tracking.candidates import CandidatesWriter
+
+        self._stage = stage
+        self._writer = CandidatesWriter(path)
+
+    def write(self, arrived: Arrived, result: FrameResult) -> None:
+        self._writer.write(result, self._stage.candidates_for(arrived, result))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class _PreviewOutput:
+    """The preview picture of every frame (ROI, ellipses, heading, each candidate's reason),
+    PNGs or a video."""
+
+    def __init__(self, target: Path, fps: float, size: tuple[int, int],
+                 stage: _CandidateStage | None = None) -> None:
         from dozervision.tracking.preview import PreviewWriter, draw
 
         self._draw = draw
+        self._stage = stage
         self._writer = PreviewWriter(target, fps, size)
 
     def write(self, arrived: Arrived, result: FrameResult) -> None:
-        self._writer.write(self._draw(arrived.frame.image, result), result.frame)
+        cands = None if self._stage is None else self._stage.candidates_for(arrived, result)
+        self._writer.write(self._draw(arrived.frame.image, result, cands), result.frame)
 
     def close(self) -> None:
         self._writer.close()
@@ -586,7 +663,8 @@ def _open_link(port: str | None, log_path: Path | None, rig: RigConfig,
 
 
 def _preview_opener(
-    path: Path | None, fps: float, stack: contextlib.ExitStack
+    path: Path | None, fps: float, stack: contextlib.ExitStack,
+    stage: _CandidateStage | None = None,
 ) -> Callable[[tuple[int, int]], Output | None]:
     """A function of the frame size (w, h) px that opens the preview at ``path`` (a video at
     ``fps`` Hz), or gives None if there is none to make."""
@@ -594,6 +672,6 @@ def _preview_opener(
     def open_preview(size: tuple[int, int]) -> _PreviewOutput | None:
         if path is None:
             return None
-        return stack.enter_context(contextlib.closing(_PreviewOutput(path, fps, size)))
+        return stack.enter_context(contextlib.closing(_PreviewOutput(path, fps, size, stage)))
 
     return open_preview

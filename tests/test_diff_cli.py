@@ -190,3 +190,18 @@ def test_pictures_directory_that_is_a_file_or_an_input(scans, tmp_path):
     new = tmp_path / "new" / "pass3"  # a directory that does not exist yet is made
     assert run_cli("diff", pre, post, "-o", str(new)).returncode == 0
     assert (new / "diff.png").is_file()
+
+
+def test_align_on_an_exact_floor_changes_nothing(scans, tmp_path):
+    """Both floors at exactly 0: the alignment is the identity and the volumes stay."""
+    proc = run_cli("diff", str(scans / "pre.npz"), str(scans / "post.npz"), "--align",
+                   "-o", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert "removed 150.00 cm^3 (7500 cells lowered, up to 5.00 mm)" in proc.stdout
+    assert "bare-floor cells: lifted +0.00 mm, tilted 0.000 deg" in proc.stdout
+    s = json.loads(run_cli("diff", str(scans / "pre.npz"), str(scans / "post.npz"), "--align",
+                           "--json", "--no-picture").stdout)
+    assert np.allclose(s["alignment"]["transform"], np.eye(4), atol=1e-9)
+    assert s["alignment"]["after_rms_mm"] < 1e-9
+    assert json.loads(run_cli("diff", str(scans / "pre.npz"), str(scans / "post.npz"),
+                              "--json", "--no-picture").stdout)["alignment"] is None

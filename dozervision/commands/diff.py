@@ -33,6 +33,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="compare only cells measured in both maps, not filled ones. Two scans' "
                         "stripes rarely fall in the same cells, so this compares about a third "
                         "of the area and the volumes cover only that third")
+    p.add_argument("--align", action="store_true",
+                   help="align POST onto PRE on their bare floor first (point-to-plane ICP of "
+                        "the cells near the floor plane outside the material): for a scan "
+                        "camera bumped between the two scans")
     p.add_argument("--no-picture", action="store_true", help="print the volumes only")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.set_defaults(func=run)
@@ -46,13 +50,18 @@ def run(args: argparse.Namespace) -> int:
 
     d = diff_height_maps(args.pre, args.post, threshold_mm=args.threshold,
                          measured_only=args.measured_only, picture_dir=args.output,
-                         pictures=not args.no_picture)
+                         pictures=not args.no_picture, align=args.align)
     if args.json:
         print(json.dumps(d.as_dict(), indent=2))
         return 0
     vc = d.change
     print(f"pre  {args.pre}: {d.pre.summary()}")
     print(f"post {args.post}: {d.post.summary()}")
+    a = d.alignment
+    if a is not None:
+        print(f"aligned post on {a.floor_cells} bare-floor cells: lifted {a.lift_mm:+.2f} mm, "
+              f"tilted {a.tilt_deg:.3f} deg; its post - pre {a.before_rms_mm:.2f} mm RMS before, "
+              f"{a.after_rms_mm:.2f} mm after")
     both = "measured in both" if args.measured_only else "known in both"
     filled = ("" if args.measured_only else
               f", {100 * vc.fraction_compared_filled:.0f} % of them filled in either map")

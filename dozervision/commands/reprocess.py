@@ -62,6 +62,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="keep only measured cells: do not interpolate (flagged filled) across "
                         "the gaps between neighbouring stripes (rig heightmap.bridge_gaps)")
     p.add_argument("--no-ply", action="store_true", help="do not write cloud.ply")
+    p.add_argument("--remove-outliers", action="store_true",
+                   help="drop the points statistical outlier removal (open3d, 20 neighbours, "
+                        "2 standard deviations) rejects before gridding: isolated points off "
+                        "edges; no help on the stone pile, so off by default")
     p.add_argument("--quiet", action="store_true", help="no progress bar, summary lines only")
     p.set_defaults(func=run)
 
@@ -72,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     options = sp.ReprocessOptions(
         output=args.output, camera=args.camera, laser=args.laser, rig=args.rig,
         jobs=args.jobs, force=args.force, no_laser_off=args.no_laser_off,
-        estimator=args.estimator, measured_only=args.measured_only, ply=not args.no_ply)
+        estimator=args.estimator, measured_only=args.measured_only, ply=not args.no_ply,
+        remove_outliers=args.remove_outliers)
     bar = None
     try:
         with closing(sp.reprocess_scans(args.scans, options)) as events:

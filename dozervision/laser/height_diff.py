@@ -8,6 +8,11 @@ the cells known in both (measured, or filled between two stripes unless ``measur
 ``diff_mean_height.png`` (the mean height along X before and after,
 :func:`~dozervision.laser.heightmap_files.plot_mean_height_along_x`). World frame, mm.
 
+``align``: POST is first brought onto PRE on their bare floor (point-to-plane ICP,
+:func:`dozervision.laser.cloud.align_on_floor`; its vertical part applied to every cell,
+:func:`~dozervision.laser.cloud.apply_alignment`), for a scan camera bumped between the scans;
+the volumes and pictures are then those of the aligned POST.
+
 The pictures' directory is created if need be and both pictures are checked before either map
 is read (:func:`dozervision.outputs.check_outputs`: not a directory or a device, not PRE or
 POST, the directory writable), then written together (:class:`dozervision.outputs.OutputSet`):
@@ -19,9 +24,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dozervision.errors import UserError, os_reason
 from dozervision.laser.heightmap import GridMismatchError, HeightMap, VolumeChange, volume_change
+
+if TYPE_CHECKING:
+    from dozervision.laser.cloud import FloorAlignment
 
 __all__ = ["DIFF_MEAN_HEIGHT_NAME", "DIFF_NAME", "HeightDiff", "diff_height_maps"]
 
@@ -31,8 +40,9 @@ DIFF_MEAN_HEIGHT_NAME = "diff_mean_height.png"
 
 @dataclass(frozen=True, eq=False)
 class HeightDiff:
-    """Two height maps compared: the files, the maps, the volume change, whether only
-    measured cells were compared, and the pictures written."""
+    """Two height maps compared: the files, the maps (``post`` aligned when ``alignment``),
+    the volume change, whether only measured cells were compared, the pictures written, and
+    the floor alignment (None: not asked for)."""
 
     pre_path: Path
     post_path: Path
@@ -41,6 +51,7 @@ class HeightDiff:
     change: VolumeChange
     measured_only: bool
     pictures: tuple[Path, ...]
+    alignment: FloorAlignment | None = None
 
     def as_dict(self) -> dict:
         """The machine-readable summary (``diff --json``): fractions 0..1, cm^3, mm."""
@@ -51,20 +62,23 @@ class HeightDiff:
             "measured_only": self.measured_only,
             "compared_filled_fraction": self.change.fraction_compared_filled,
             **self.change.as_dict(), "pictures": [str(p) for p in self.pictures],
+            "alignment": None if self.alignment is None else self.alignment.as_dict(),
         }
 
 
 def diff_height_maps(
     pre_path: str | os.PathLike, post_path: str | os.PathLike, *, threshold_mm: float = 0.0,
     measured_only: bool = False, picture_dir: str | os.PathLike | None = None,
-    pictures: bool = True,
+    pictures: bool = True, align: bool = False,
 ) -> HeightDiff:
     """Compare the height maps of two ``.npz`` files, before and after a pass.
 
     ``threshold_mm``: changes of at most this per cell are ignored in removed and added;
     ``measured_only``: compare only cells measured in both (not filled ones); ``pictures``:
     write ``diff.png`` and ``diff_mean_height.png`` into ``picture_dir`` (default: POST's
-    directory). Different grids and no cell known in both are one-line :class:`UserError` s.
+    directory); ``align``: align POST onto PRE on their bare floor first (see the module's
+    description). Different grids, no cell known in both and (with ``align``) too little bare
+    floor known in both are one-line :class:`UserError` s.
     """
     from dozervision.laser.heightmap_files import load_npz
 
@@ -74,11 +88,21 @@ def diff_height_maps(
         _check_pictures(out, (pre_path, post_path))
     pre, post = load_npz(pre_path), load_npz(post_path)
     use_filled = not measured_only
+    alignment = None
     try:
-        vc = volume_change(pre, post, threshold_mm, use_filled)
+        pre.grid.check_same(post.grid)
     except GridMismatchError as exc:
         raise UserError(f"{pre_path} and {post_path}: {exc}; grid both scans with the same "
                         "cell size and task space (the rig config's heightmap.cell_size)") from None
+    if align:
+        from dozervision.laser.cloud import align_on_floor, apply_alignment
+
+        try:
+            alignment = align_on_floor(pre, post)
+        except UserError as exc:
+            raise UserError(f"{pre_path} and {post_path}: {exc}") from None
+        post = apply_alignment(post, alignment)
+    vc = volume_change(pre, post, threshold_mm, use_filled)
     if vc.cells_compared == 0:
         raise UserError(f"{pre_path} and {post_path}: no cell is known in both height maps")
     written: tuple[Path, ...] = ()
@@ -94,7 +118,7 @@ def diff_height_maps(
                 [pre, post], labels=[f"pre ({pre_path.name})", f"post ({post_path.name})"],
                 title="mean height across Y, per X, before and after"))
         written = (out / DIFF_NAME, out / DIFF_MEAN_HEIGHT_NAME)
-    return HeightDiff(pre_path, post_path, pre, post, vc, bool(measured_only), written)
+    return HeightDiff(pre_path, post_path, pre, post, vc, bool(measured_only), written, alignment)
 
 
 def _check_pictures(out: Path, inputs: tuple[Path, ...]) -> None:

@@ -15,7 +15,8 @@ file               contents
 heightmap.npz      height_mm, x_mm, y_mm, count, filled, cell_mm (:mod:`heightmap_files`)
 heightmap.png      colour map of height, mm axes, scale bar; grey: unknown cells
 mean_height.png    mean height of the known cells across Y, per X (thesis Fig. 5.1)
-cloud.ply          every triangulated point, world mm, coloured by height (unless ``ply=False``)
+cloud.ply          every triangulated point, world mm, coloured by height (unless ``ply=False``);
+                   written by open3d (:func:`dozervision.laser.cloud.stage_cloud`)
 reprocess.json     inputs, counts, coverage, time, frames without stripe, missing/extra frames
 =================  ==========================================================================
 
@@ -122,7 +123,9 @@ class ReprocessOptions:
     the packaged rig); ``jobs``: worker processes (1: this process alone); ``force``: redo
     scans already done; ``no_laser_off``: estimate each frame's background instead of
     subtracting the laser-off image; ``estimator``: stripe centre estimator (None: the rig's);
-    ``measured_only``: no bridges between stripes; ``ply``: write ``cloud.ply``.
+    ``measured_only``: no bridges between stripes; ``ply``: write ``cloud.ply``;
+    ``remove_outliers``: drop the points statistical outlier removal rejects
+    (:func:`dozervision.laser.cloud.inlier_mask`, per chunk of frames) before gridding.
     """
 
     output: Path | None = None
@@ -135,6 +138,7 @@ class ReprocessOptions:
     estimator: str | None = None
     measured_only: bool = False
     ply: bool = True
+    remove_outliers: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,24 +223,29 @@ class Job:
 class ChunkResult:
     """What a worker returns for a chunk of a scan's frames (indices ``frames``): the cells it
     measured (with the frames of each, as indices in the manifest's list; sparse, so that a
-    fine grid costs the main process one grid, not one per chunk), points per frame, and the
-    points themselves when a cloud is written."""
+    fine grid costs the main process one grid, not one per chunk), points per frame, the
+    points themselves when a cloud is written (outliers removed when they are) and how many
+    points outlier removal dropped."""
 
     frames: list[int]
     partial: SparseGrid
     counts: np.ndarray
     points: np.ndarray | None  # float32 (N, 3), finite rows, only when a cloud is written
+    outliers: int = 0
 
 
 def process_chunk(scan: Scan, frames: list[int], camera: CameraModel,
                   laser: LaserGeometry | ReferenceLaser, grid: GridSpec, orientation: str,
-                  estimator: str, extract_kw: dict, want_points: bool) -> ChunkResult:
+                  estimator: str, extract_kw: dict, want_points: bool,
+                  remove_outliers: bool = False) -> ChunkResult:
     """Extract, triangulate and grid frames ``frames`` (indices into ``scan.frames``).
 
     ``laser``: a :class:`~dozervision.laser.plane.LaserGeometry` (the exact model) or a
     :class:`~dozervision.laser.laser_files.ReferenceLaser`. The partial grid keeps which
     frames (:attr:`~dozervision.laser.scandir.ScanFrame.index`, the manifest's order) measured
-    each cell, so that no bridge is made across a missing frame.
+    each cell, so that no bridge is made across a missing frame. ``remove_outliers``: the
+    chunk's points go through :func:`dozervision.laser.cloud.inlier_mask` first (the points
+    per frame still count every triangulated point).
     """
     from dozervision.laser.heightmap import accumulate
 
@@ -253,11 +262,20 @@ def process_chunk(scan: Scan, frames: list[int], camera: CameraModel,
                                orientation=orientation, **extract_kw)
         pts, counts = stripes.triangulate(camera, laser), stripes.counts
         point_frames = listed[stripes.frame]
+    dropped = 0
+    if remove_outliers:
+        from dozervision.laser.cloud import inlier_mask
+
+        finite = np.all(np.isfinite(pts), axis=1)
+        pts, point_frames = pts[finite], point_frames[finite]
+        keep = inlier_mask(pts)
+        dropped = int(len(pts) - keep.sum())
+        pts, point_frames = pts[keep], point_frames[keep]
     partial = accumulate(pts, grid, point_frames).sparse()
     cloud = None
     if want_points:
         cloud = pts[np.all(np.isfinite(pts), axis=1)].astype(np.float32)
-    return ChunkResult(list(frames), partial, counts, cloud)
+    return ChunkResult(list(frames), partial, counts, cloud, dropped)
 
 
 def reference_points(scan: Scan, camera: CameraModel, model: Any, orientation: str,
@@ -433,6 +451,7 @@ def resolve_settings(options: ReprocessOptions) -> Settings:
         "threshold_fraction": extract_kw["threshold_fraction"],
         "max_beam_width_px": extract_kw["max_beam_width_px"],
         "grid": dataclasses.asdict(grid), "ply": options.ply,
+        "remove_outliers": options.remove_outliers,
         "report_version": REPORT_VERSION,
     }
     geometry = laser.nominal if isinstance(laser, ReferenceLaser) else laser
@@ -605,29 +624,25 @@ def scan_map(scan: Scan, partial: PartialGrid, geometry: LaserGeometry, bridge: 
                             frames=partial.frames(), missing=missing)
 
 
-def _file_contents(hm: HeightMap, pts: np.ndarray | None, title: str) -> dict[str, bytes]:
-    """Every output but the report, encoded side by side (zlib, PNG encoding and most of numpy
-    release the GIL): {file name: contents}."""
+def _file_contents(hm: HeightMap, title: str, camera: str | None = None) -> dict[str, bytes]:
+    """Every output but the report and the cloud, encoded side by side (zlib, PNG encoding
+    and most of numpy release the GIL): {file name: contents}. ``camera``: the scan camera's
+    file, whose floor-board placement the height map carries (one world frame)."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from dozervision.camera.files import read_placement
     from dozervision.laser import heightmap_files as hf
 
-    def cloud() -> bytes:
-        p = pts.astype(np.float64)
-        # the numpy writer: the same binary PLY layout as open3d's, without its ~1 s import
-        return hf.ply_bytes(p, hf.height_colours(p[:, 2]))
-
+    placement = read_placement(camera) if camera else None
     with ThreadPoolExecutor(max_workers=2) as side:
-        jobs = {HEIGHTMAP_NAME: side.submit(hf.npz_bytes, hm),
+        jobs = {HEIGHTMAP_NAME: side.submit(hf.npz_bytes, hm, placement),
                 MEAN_HEIGHT_NAME: side.submit(
                     hf.mean_height_png, hm,
                     title=f"{title}: mean height of the known cells across Y, per X")}
-        if pts is not None:
-            jobs[CLOUD_NAME] = side.submit(cloud)
         png = hf.height_map_png(hm, title=title)
         out = {name: fut.result() for name, fut in jobs.items()}
     return {HEIGHTMAP_NAME: out[HEIGHTMAP_NAME], HEIGHTMAP_PNG_NAME: png,
-            **{k: v for k, v in out.items() if k != HEIGHTMAP_NAME}}
+            MEAN_HEIGHT_NAME: out[MEAN_HEIGHT_NAME]}
 
 
 def commit_outputs(files: OutputSet, out: Path, written: Sequence[str]) -> None:
@@ -649,9 +664,11 @@ def commit_outputs(files: OutputSet, out: Path, written: Sequence[str]) -> None:
 
 
 def scan_report(job: Job, hm: HeightMap, counts: np.ndarray, n_cloud: int | None,
-                scanned: np.ndarray, jobs: int, elapsed_s: float, phases_s: dict) -> dict:
+                scanned: np.ndarray, jobs: int, elapsed_s: float, phases_s: dict,
+                outliers: int | None = None) -> dict:
     """reprocess.json's contents for one scan: ``n_cloud`` points in cloud.ply (None: not
-    written), ``scanned`` the cells of the scanned area
+    written), ``outliers`` the points outlier removal dropped (None: not done), ``scanned``
+    the cells of the scanned area
     (:func:`~dozervision.laser.heightmap.scanned_area`), ``elapsed_s`` its time, ``phases_s``
     the main process's phases (s)."""
     scan = job.scan
@@ -667,6 +684,7 @@ def scan_report(job: Job, hm: HeightMap, counts: np.ndarray, n_cloud: int | None
         "points": int(counts.sum()), "points_gridded": hm.n_points,
         "points_outside_grid": hm.points_outside,
         "cloud_points": n_cloud,
+        "outliers_removed": outliers,
         "cells": int(hm.count.size), "cells_measured": int(np.count_nonzero(hm.count)),
         "cells_filled": int(np.count_nonzero(hm.filled)),
         "coverage": hm.coverage, "known_fraction": hm.known_fraction,
@@ -707,6 +725,8 @@ def summary_line(scan: Scan, hm: HeightMap, report: dict, elapsed_s: float, out:
         notes.append(f"{len(scan.extra)} extra ignored")
     if scan.laser_off is None:
         notes.append("background estimated")
+    if report.get("outliers_removed") is not None:
+        notes.append(f"{report['outliers_removed']} outlier points removed")
     note = f" [{'; '.join(notes)}]" if notes else ""
     known, measured = report["scanned_known_fraction"], report["scanned_coverage"]
     cover = (f"{100 * known:.1f} % of the scanned area known ({100 * measured:.1f} % measured, "
@@ -720,28 +740,37 @@ def summary_line(scan: Scan, hm: HeightMap, report: dict, elapsed_s: float, out:
 
 
 def finish_scan(job: Job, partial: PartialGrid, counts: np.ndarray, pts: np.ndarray | None,
-                st: Settings, options: ReprocessOptions, t0: float, phases: dict) -> ScanDone:
+                st: Settings, options: ReprocessOptions, t0: float, phases: dict,
+                outliers: int = 0) -> ScanDone:
     """Grid one scan's merged chunks into its map, write its files together and its report;
     ``t0``: when its time began (perf_counter s), ``phases``: the main process's times so far
-    (s)."""
+    (s); ``outliers``: points outlier removal dropped."""
     from dozervision.laser.heightmap import scanned_area
     from dozervision.outputs import OutputSet
 
     t_written = time.perf_counter()
     scan, out = job.scan, job.out
     hm = scan_map(scan, partial, st.geometry, st.bridge)
-    contents = _file_contents(hm, pts, title=f"{scan.directory.name} ({scan.scan_id})")
+    contents = _file_contents(hm, title=f"{scan.directory.name} ({scan.scan_id})",
+                              camera=job.inputs["camera"]["path"])
     scanned = scanned_area(hm.grid, job.camera, st.geometry,
                            np.array([f.microstep for f in scan.listed]))
     with OutputSet(out, last=REPORT_NAME) as files:
         for name, data in contents.items():
             files.write_bytes(name, data)
+        if pts is not None:
+            from dozervision.laser.cloud import stage_cloud
+            from dozervision.laser.heightmap_files import height_colours
+
+            p = pts.astype(np.float64)
+            stage_cloud(files, CLOUD_NAME, p, height_colours(p[:, 2]))
         t_end = time.perf_counter()
         n_cloud = None if pts is None else int(len(pts))
         report = scan_report(job, hm, counts, n_cloud, scanned, options.jobs, t_end - t0,
-                             {**phases, "writing_s": t_end - t_written})
+                             {**phases, "writing_s": t_end - t_written},
+                             outliers if options.remove_outliers else None)
         files.write_text(REPORT_NAME, json.dumps(report, indent=1) + "\n")
-        commit_outputs(files, out, list(contents))
+        commit_outputs(files, out, [*contents, *([CLOUD_NAME] if pts is not None else [])])
     return ScanDone(summary_line(scan, hm, report, t_end - t0, out), report, out)
 
 
@@ -749,14 +778,17 @@ def finish_scan(job: Job, partial: PartialGrid, counts: np.ndarray, pts: np.ndar
 # The run
 
 
-def _gather(job: Job) -> Iterator[FramesDone | tuple[PartialGrid, np.ndarray, np.ndarray | None]]:
+def _gather(job: Job
+            ) -> Iterator[FramesDone | tuple[PartialGrid, np.ndarray, np.ndarray | None, int]]:
     """A job's chunk results as they come, merged into one partial grid (not kept apart: a
-    fine grid is big): a :class:`FramesDone` per chunk, then (partial, counts, points)."""
+    fine grid is big): a :class:`FramesDone` per chunk, then (partial, counts, points,
+    outliers removed)."""
     from dozervision.laser.heightmap import PartialGrid
 
     merged = None
     counts = np.zeros(len(job.scan.frames), np.int64)
     clouds = []
+    outliers = 0
     for k, fut in enumerate(job.futures):
         r = fut.result()
         job.futures[k] = None  # the result goes with its future
@@ -764,10 +796,24 @@ def _gather(job: Job) -> Iterator[FramesDone | tuple[PartialGrid, np.ndarray, np
             merged = PartialGrid.empty(r.partial.grid, r.partial.frame_first is not None)
         merged.add_sparse(r.partial)
         counts[r.frames] = r.counts
+        outliers += r.outliers
         if r.points is not None:
             clouds.append(r.points)
         yield FramesDone(len(r.frames))
-    yield merged, counts, (np.concatenate(clouds) if clouds else None)
+    yield merged, counts, (np.concatenate(clouds) if clouds else None), outliers
+
+
+def _preload_open3d() -> None:
+    """Import open3d (about a second) in a background thread while the workers extract, so
+    that writing the first cloud does not wait for it. Only after the workers are forked: a
+    fork while another thread imports could leave the child with the import lock held."""
+    import threading
+
+    def load() -> None:
+        with contextlib.suppress(Exception):  # stage_cloud's own import reports a failure
+            import open3d  # noqa: F401
+
+    threading.Thread(target=load, name="import-open3d", daemon=True).start()
 
 
 def _run_jobs(todo: list[Job], st: Settings, options: ReprocessOptions, t_start: float
@@ -781,7 +827,10 @@ def _run_jobs(todo: list[Job], st: Settings, options: ReprocessOptions, t_start:
             job.chunks = split_frames(len(job.scan.frames), options.jobs)
             job.futures = [pool.submit(process_chunk, job.scan, c, job.camera, st.laser,
                                        st.grid, job.orientation, st.estimator, st.extract_kw,
-                                       options.ply) for c in job.chunks]
+                                       options.ply, options.remove_outliers)
+                           for c in job.chunks]
+        if options.ply and options.jobs > 1:
+            _preload_open3d()
         yield FramesQueued(sum(len(j.scan.frames) for j in todo))  # after the workers' fork
         t_prev = t_start
         for job in todo:
@@ -790,11 +839,11 @@ def _run_jobs(todo: list[Job], st: Settings, options: ReprocessOptions, t_start:
                 if isinstance(item, FramesDone):
                     yield item
                 else:
-                    partial, counts, pts = item
+                    partial, counts, pts, outliers = item
             yield ScanExtracted(job.scan.directory)
             phases["waiting_for_workers_s"] = time.perf_counter() - t_wait
             done = finish_scan(job, partial, counts, pts if options.ply else None, st, options,
-                               t_prev, phases)
+                               t_prev, phases, outliers)
             release(job)
             t_prev = time.perf_counter()
             phases = {}

@@ -25,13 +25,13 @@ from dozervision.errors import UserError, os_reason
 
 # modules of dozervision.commands; each registers its subcommands with add_parsers(sub)
 COMMANDS = ("calibrate", "demo", "track", "sim_pc1", "diff", "calibrate_laser", "reprocess",
-            "aux")
+            "aux", "stripe", "scan", "view")
 #: the module registering each subcommand: a run of one command imports only its module (the
 #: others' imports, the tracker's and the serial link's, cost about 0.2 s of start-up)
 COMMAND_MODULES = {"calibrate": "calibrate", "calibrate-floor": "calibrate", "demo": "demo",
                    "track": "track", "sim-pc1": "sim_pc1", "diff": "diff",
                    "calibrate-laser": "calibrate_laser", "reprocess": "reprocess",
-                   "aux": "aux"}
+                   "aux": "aux", "stripe": "stripe", "scan": "scan", "view": "view"}
 #: commands for which Ctrl-C is the normal end of a run (when the user ran them directly);
 #: their ``args.ctrl_c_ends_run`` says so
 LIVE_COMMANDS = frozenset({"track", "sim-pc1"})

@@ -70,6 +70,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         way = "received" if name.endswith("rx") else "sent"
         s.add_argument(f"--{name}", type=_fraction, default=0.0, metavar="F",
                        help=f"{what} this fraction of the frames {way}")
+    s.add_argument("--dup-ack", type=_fraction, default=0.0, metavar="F",
+                   help="send this fraction of the STEP_DONEs twice")
+    s.add_argument("--slip", type=_fraction, default=0.0, metavar="F",
+                   help="this fraction of the stepper's moves slips: the motor ends "
+                        "--slip-usteps short while PC1 reports the target (a synthetic scan "
+                        "camera shows it; the wire does not)")
+    s.add_argument("--slip-usteps", type=int, default=1, metavar="USTEPS",
+                   help="how far short a slipping move ends (default 1)")
+    s.add_argument("--motor-state", type=Path, metavar="FILE.json",
+                   help="keep the motor's true state (moves, laser, triggers) in FILE for a "
+                        "synthetic scan camera in another process (simulation only)")
     s.add_argument("--close-after", type=_seconds, metavar="S",
                    help="close the port S seconds after the start (with --close-for)")
     s.add_argument("--close-for", type=_seconds, metavar="S",
@@ -92,6 +103,8 @@ def run_sim_pc1(args: argparse.Namespace) -> int:
         raise UserError("--close-after and --close-for go together")
     if args.baud <= 0:
         raise UserError(f"--baud must be positive, got {args.baud}")
+    if args.slip_usteps < 1:
+        raise UserError(f"--slip-usteps must be >= 1 usteps, got {args.slip_usteps}")
     if args.max_step is not None and args.max_step < 0:
         raise UserError(f"--max-step must be >= 0 usteps, got {args.max_step}")
     if args.pty == "" and args.close_for is not None:
@@ -102,13 +115,16 @@ def run_sim_pc1(args: argparse.Namespace) -> int:
         move_time_s=args.move_time, ack_delay_s=args.ack_delay, max_step=args.max_step,
         hw_trigger=not args.no_trigger_line,
         drop_rx=args.drop_rx, drop_tx=args.drop_tx, corrupt_rx=args.corrupt_rx,
-        corrupt_tx=args.corrupt_tx, close_after_s=args.close_after, close_for_s=args.close_for,
+        corrupt_tx=args.corrupt_tx, dup_ack=args.dup_ack, slip=args.slip,
+        slip_usteps=args.slip_usteps,
+        close_after_s=args.close_after, close_for_s=args.close_for,
         duration_s=args.duration, seed=args.seed, print_rate_hz=args.print_rate,
         quiet=args.quiet,
     )
     # prints as it runs and the summary at the end
     run_pc1_emulator(opts, port=args.port, pty_link=Path(args.pty) if args.pty else None,
-                     log_path=args.log, summary_path=args.summary)
+                     log_path=args.log, summary_path=args.summary,
+                     motor_state_path=args.motor_state)
     return 0
 
 

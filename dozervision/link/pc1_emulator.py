@@ -17,6 +17,13 @@ refused: taking it over would cut the other emulator's PC2 off and delete the li
 symlink to a pty that no longer exists (an emulator that was killed) is taken over. A log that
 cannot be written, at the start or later (disk full), stops the emulator with a one-line
 :class:`~dozervision.errors.UserError`.
+
+For simulation only, the emulator offers the motor's true state (its moves, slips included, the
+laser's switching and the HW_TRIGGER frames) through a side channel that is not the wire:
+:class:`MotorTruth`, an object a synthetic scan camera in the same process reads, which also
+writes the state to a small JSON file (``--motor-state FILE``) for a camera in another process
+(:meth:`MotorTruth.follow` reads it back). All times there are ``time.monotonic()`` s, one clock
+for every process of the machine.
 """
 
 from __future__ import annotations
@@ -38,9 +45,10 @@ from typing import Any, TextIO
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import FrameLog
-from dozervision.link.pc1_model import Note, Pc1Model, Pc1Options, Sent, Trigger
+from dozervision.link.pc1_model import Motion, Note, Pc1Model, Pc1Options, Sent, Trigger
 
-__all__ = ["Pc1Emulator", "Port", "PtyPort", "SerialPort", "run_pc1_emulator", "summary_text"]
+__all__ = ["MotorTruth", "Pc1Emulator", "Port", "PtyPort", "SerialPort", "run_pc1_emulator",
+           "summary_text"]
 
 #: Longest wait for bytes in one turn of the loop, s.
 _MAX_READ_WAIT_S = 0.05
@@ -206,6 +214,118 @@ class SerialPort(Port):
 
 
 # --------------------------------------------------------------------------------------------
+# The motor's true state, for a simulated camera
+# --------------------------------------------------------------------------------------------
+
+
+class MotorTruth:
+    """The motor's true state (moves, laser switches, HW_TRIGGER frames), thread-safe.
+
+    The emulator calls :meth:`update` from its loop whenever the model's truth changed (and
+    writes ``path``, if given, atomically but not fsynced: a JSON object ``{"motions":
+    [[t0_s, t1_s, start, end], ...], "laser": [[t_s, on], ...], "triggers": [[t_s,
+    frame_index, motor_usteps, laser_on], ...]}``, times ``time.monotonic()`` s, positions
+    usteps). A camera calls :meth:`position_at`, :meth:`laser_at` and
+    :meth:`triggers_after`; one made by :meth:`follow` re-reads the file when it changed.
+    """
+
+    def __init__(self, path: Path | None = None) -> None:
+        import threading
+
+        self.path = path
+        self._lock = threading.Lock()
+        self._motions: list[Motion] = []
+        self._laser: list[tuple[float, bool]] = []
+        self._triggers: list[tuple[float, int, int, bool]] = []
+        self._follow: Path | None = None
+        self._stamp: tuple[int, int] | None = None
+
+    @classmethod
+    def follow(cls, path: Path) -> MotorTruth:
+        """A reader of the state file another process's emulator writes."""
+        truth = cls()
+        truth._follow = Path(path)
+        return truth
+
+    def update(self, model: Pc1Model) -> None:
+        """Take the model's truth (and write the file)."""
+        with self._lock:
+            self._motions = list(model.motions)
+            self._laser = list(model.laser_events)
+            self._triggers = [(x.t_s, x.frame_index, x.motor_usteps if x.motor_usteps is not None
+                               else x.position_usteps, x.laser_on) for x in model.trigger_log]
+        if self.path is not None:
+            # a simulation's channel between processes, not a result: replaced atomically but
+            # not fsynced (an fsync per move would put the disk's flushes into PC1's timing)
+            tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(self.to_json()) + "\n", encoding="utf-8")
+            os.replace(tmp, self.path)
+
+    def to_json(self) -> dict[str, Any]:
+        with self._lock:
+            return {"motions": [[m.t0_s, m.t1_s, m.start, m.end] for m in self._motions],
+                    "laser": [[t, on] for t, on in self._laser],
+                    "triggers": [list(x) for x in self._triggers]}
+
+    def _refresh(self) -> None:
+        if self._follow is None:
+            return
+        try:
+            st = os.stat(self._follow)
+        except OSError:
+            return
+        stamp = (st.st_mtime_ns, st.st_ino)
+        if stamp == self._stamp:
+            return
+        try:
+            doc = json.loads(self._follow.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return  # replaced while being read: the next call reads it
+        with self._lock:
+            self._stamp = stamp
+            self._motions = [Motion(float(a), float(b), int(c), int(d))
+                             for a, b, c, d in doc.get("motions", [])]
+            self._laser = [(float(t), bool(on)) for t, on in doc.get("laser", [])]
+            self._triggers = [(float(t), int(k), int(m), bool(on))
+                              for t, k, m, on in doc.get("triggers", [])]
+
+    @property
+    def known(self) -> bool:
+        """Whether any state has arrived (the emulator runs)."""
+        self._refresh()
+        with self._lock:
+            return bool(self._laser or self._motions)
+
+    def position_at(self, t_s: float) -> int:
+        """The motor's true position at ``t_s`` (monotonic s), usteps (0 before any move)."""
+        self._refresh()
+        with self._lock:
+            pos = 0
+            for m in self._motions:
+                if m.t0_s > t_s:
+                    break
+                pos = m.position_at(t_s)
+            return pos
+
+    def laser_at(self, t_s: float) -> bool:
+        """Whether the laser was on at ``t_s`` (monotonic s)."""
+        self._refresh()
+        with self._lock:
+            on = False
+            for t, state in self._laser:
+                if t > t_s:
+                    break
+                on = state
+            return on
+
+    def triggers_after(self, t_s: float) -> list[tuple[float, int, int, bool]]:
+        """HW_TRIGGER frames after ``t_s``: (time s, frame index, motor usteps, laser on)."""
+        self._refresh()
+        with self._lock:
+            return [x for x in self._triggers if x[0] > t_s]
+
+
+# --------------------------------------------------------------------------------------------
 # The loop
 # --------------------------------------------------------------------------------------------
 
@@ -214,12 +334,16 @@ class Pc1Emulator:
     """:class:`~.pc1_model.Pc1Model` on ``port``; :meth:`run` is its loop (one thread).
 
     ``log``: where to log every frame received and sent; ``out``: where to print (default
-    stdout); ``on_trigger``: called with every frame of a HW_TRIGGER scan, in the loop.
+    stdout); ``on_trigger``: called with every frame of a HW_TRIGGER scan, in the loop;
+    ``truth``: where to publish the motor's true state (:class:`MotorTruth`).
     """
 
     def __init__(self, port: Port, opts: Pc1Options, *, log: FrameLog | None = None,
                  out: TextIO | None = None,
-                 on_trigger: Callable[[Trigger], None] | None = None) -> None:
+                 on_trigger: Callable[[Trigger], None] | None = None,
+                 truth: MotorTruth | None = None) -> None:
+        self.truth = truth
+        self._truth_version = -1
         self.port = port
         self.opts = opts
         self.log = log
@@ -240,6 +364,8 @@ class Pc1Emulator:
         o = self.opts
         t0 = time.monotonic()
         self.model = Pc1Model(o, t0)
+        self._truth_version = -1
+        self._publish()
         end = t0 + o.duration_s if o.duration_s is not None else math.inf
         self._close_at = t0 + o.close_after_s if o.close_after_s is not None else None
         print(f"sim-pc1: PC1 emulator on {self.port.describe()} ({o.baud} baud); "
@@ -303,8 +429,15 @@ class Pc1Emulator:
         if data:
             self._emit(self.model.receive(data, time.monotonic()))
 
+    def _publish(self) -> None:
+        """Hand the motor's true state to :attr:`truth` when it changed."""
+        if self.truth is not None and self.model.truth_version != self._truth_version:
+            self._truth_version = self.model.truth_version
+            self.truth.update(self.model)
+
     def _emit(self, outputs: list[p.Frame | Sent | Note | Trigger]) -> None:
         """Log, write and print what the model did, in order."""
+        self._publish()  # before the STEP_DONE goes out: a camera sees the move first
         for x in outputs:
             if isinstance(x, Sent):
                 self._log("tx", x.msg, x.seq, x.fault)
@@ -360,25 +493,28 @@ def run_pc1_emulator(
     summary_path: Path | None = None,
     out: TextIO | None = None,
     on_trigger: Callable[[Trigger], None] | None = None,
+    motor_state_path: Path | None = None,
 ) -> dict[str, Any]:
     """Run the emulator on serial ``port``, or (None) on a new pty (symlinked at ``pty_link``).
 
     Prints to ``out`` (default stdout) as it goes and the summary at the end; logs frames to
-    ``log_path`` and writes the summary as JSON to ``summary_path`` if given. Returns the
+    ``log_path`` and writes the summary as JSON to ``summary_path`` if given; with
+    ``motor_state_path`` it keeps the motor's true state there (:class:`MotorTruth`). Returns the
     summary. Raises :class:`~dozervision.errors.UserError` for a port, log or summary file that
     cannot be opened or written (a log that fails during the run ends it, after the summary).
     """
     from dozervision.outputs import check_outputs
 
     out = out or sys.stdout
-    check_outputs([log_path, summary_path])  # before the port is taken: one line, exit 2
+    check_outputs([log_path, summary_path, motor_state_path])  # before the port is taken
     log = _open_log(log_path) if log_path else None
     try:
         where: Port = SerialPort(port, opts.baud) if port is not None else PtyPort(pty_link)
     except UserError:
         _close_log(log, log_path)
         raise
-    emulator = Pc1Emulator(where, opts, log=log, out=out, on_trigger=on_trigger)
+    truth = MotorTruth(motor_state_path) if motor_state_path is not None else None
+    emulator = Pc1Emulator(where, opts, log=log, out=out, on_trigger=on_trigger, truth=truth)
     try:
         summary = emulator.run()
     finally:
@@ -440,7 +576,9 @@ def summary_text(s: dict[str, Any]) -> str:
         f"ms; longest silence {rx['longest_silence_s']:.3f} s",
         f"  steps: {counts(steps)}; stepper at {s['stepper_position_usteps']} usteps, last "
         f"scan frame {s['last_scan_frame']}; scans: {counts(s['scans'])}, frames triggered "
-        f"{s['frames_triggered']}",
+        f"{s['frames_triggered']}" + (f"; motor slips {s['motor_slips']}, motor at "
+                                      f"{s['motor_position_usteps']} usteps"
+                                      if s.get("motor_slips") else ""),
         f"  PC2 heartbeats {s['pc2']['heartbeats']}, link lost {s['pc2']['link_lost']}, "
         f"other protocol version {s['pc2']['version_mismatches']}; port closed "
         f"{len(s['port_closed'])} time(s)",

@@ -28,13 +28,23 @@ The rules modelled:
   STEP_REQ during such a scan gets NACK BAD_STATE; without ``hw_trigger`` (a PC1 with no
   trigger line) the START gets NACK UNSUPPORTED; with ``max_step``, a schedule whose steps
   are larger gets NACK OUT_OF_RANGE. A START while a scan is under way ends that one (counted
-  aborted);
+  aborted). Every START begins the step sequence afresh: the last completed step is forgotten
+  (heartbeats report ``last_scan_frame`` -1), so the next STEP_REQ moves whatever its frame
+  index (a resumed scan re-enters its sequence this way);
 * PC2 counts as lost once its last HEARTBEAT is ``pc2_lost_s`` old; a PC2 HEARTBEAT of another
   protocol version is counted and, until one of this version arrives, every other frame from
   PC2 is ignored;
 * faults, from a ``random.Random(seed)``: drop or corrupt (one flipped bit, always detected) a
   fraction of the frames received (``drop_rx``, ``corrupt_rx``) or sent (``drop_tx``,
-  ``corrupt_tx``).
+  ``corrupt_tx``); STEP_DONEs sent twice (``dup_ack``); and a slipping motor (``slip``; these
+  two from a second ``random.Random``): that fraction of the moves ends ``slip_usteps`` short
+  of the target while PC1 counts the target reached.
+
+The motor's true state, for a simulated camera only (never on the wire): :attr:`Pc1Model.motions`
+(every move of the motor: from, to, start and end time, slips included), :attr:`Pc1Model.
+laser_events` (when the laser went on or off) and :attr:`Pc1Model.trigger_log` (HW_TRIGGER
+frames with the motor's true position); :attr:`Pc1Model.truth_version` counts their changes.
+The emulator publishes them (:class:`~dozervision.link.pc1_emulator.MotorTruth`).
 
 :meth:`Pc1Model.summary` gives the counters of a run as a JSON-friendly dict.
 """
@@ -44,13 +54,17 @@ from __future__ import annotations
 import collections
 import math
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import message_fields
 
-__all__ = ["Note", "Output", "Pc1Model", "Pc1Options", "Sent", "Trigger", "flip_bit"]
+__all__ = ["Motion", "Note", "Output", "Pc1Model", "Pc1Options", "Sent", "Trigger",
+           "flip_bit"]
+
+#: Moves, laser switches and triggers the model remembers for :attr:`Pc1Model.motions` etc.
+TRUTH_HISTORY = 64
 
 #: Received POSEs make PC1 report TRACKING for this long after the last one, s.
 TRACKING_HOLD_S = 1.0
@@ -74,6 +88,9 @@ class Pc1Options:
     drop_tx: float = 0.0  #: fraction of the sent frames dropped
     corrupt_rx: float = 0.0  #: fraction of the received frames corrupted (one bit)
     corrupt_tx: float = 0.0  #: fraction of the sent frames corrupted (one bit)
+    dup_ack: float = 0.0  #: fraction of the STEP_DONEs sent twice
+    slip: float = 0.0  #: fraction of the moves in which the motor slips (ends short)
+    slip_usteps: int = 1  #: how far short a slipping move ends, usteps
     close_after_s: float | None = None  #: emulator: close the port this long after the start
     close_for_s: float | None = None  #: emulator: for this long
     duration_s: float | None = None  #: emulator: stop after this long (None: when told)
@@ -111,6 +128,28 @@ class Trigger:
     position_usteps: int  #: the stepper's position, usteps
     laser_on: bool  #: the laser's state (off for the dark frames)
     exposure_us: int  #: how long the stepper holds still for the camera, us
+    motor_usteps: int | None = None  #: the motor's true position (differs after a slip), usteps
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One move of the motor as it really happened (a simulated camera's truth, not PC1's
+    count): from ``start`` to ``end`` usteps between ``t0_s`` and ``t1_s`` (the model's clock,
+    s); linear in between."""
+
+    t0_s: float
+    t1_s: float
+    start: int
+    end: int
+
+    def position_at(self, t_s: float) -> int:
+        """The motor's position at ``t_s`` (rounded to a microstep while moving), usteps."""
+        if t_s <= self.t0_s:
+            return self.start
+        if t_s >= self.t1_s or self.t1_s <= self.t0_s:
+            return self.end
+        return round(self.start + (self.end - self.start) * (t_s - self.t0_s)
+                     / (self.t1_s - self.t0_s))
 
 
 Output = p.Frame | Sent | Note | Trigger
@@ -173,6 +212,15 @@ class Pc1Model:
         self.laser_on = False
         self.hw: _HwScan | None = None
         self.triggers = 0
+        # the motor's true state (for a simulated camera)
+        self.slip_rng = random.Random(opts.seed * 7919 + 0x511)
+        self.motor = 0
+        self.motions: collections.deque[Motion] = collections.deque(maxlen=TRUTH_HISTORY)
+        self.laser_events: collections.deque[tuple[float, bool]] = collections.deque(
+            [(t0_s, False)], maxlen=TRUTH_HISTORY)
+        self.trigger_log: collections.deque[Trigger] = collections.deque(maxlen=TRUTH_HISTORY)
+        self.truth_version = 0
+        self.slips = 0
         # counters
         self.rx_frames: collections.Counter[str] = collections.Counter()
         self.tx_frames: collections.Counter[str] = collections.Counter()
@@ -393,8 +441,28 @@ class Pc1Model:
                            f"{o.max_step}, refused")
             return
         self.moving = _Move(key, req.target_position_usteps, now + o.move_time_s)
+        self._move_motor(now, now + o.move_time_s, req.target_position_usteps)
         if o.move_time_s == 0:
             self._finish_move(now)
+
+    def _move_motor(self, t0: float, t1: float, target: int) -> None:
+        """The motor's true move towards ``target`` (PC1's count), slipping at ``slip``."""
+        end = self.motor + (target - self.position)
+        o = self.opts
+        if o.slip and end != self.motor and self.slip_rng.random() < o.slip:
+            end -= o.slip_usteps if end > self.motor else -o.slip_usteps
+            self.slips += 1
+            self._say(t0, f"fault: the motor slipped {o.slip_usteps} usteps (PC1 counts "
+                          f"{target})", always=True)
+        self.motions.append(Motion(t0, t1, self.motor, end))
+        self.motor = end
+        self.truth_version += 1
+
+    def _set_laser(self, now: float, on: bool) -> None:
+        if on != self.laser_on:
+            self.laser_events.append((now, on))
+            self.truth_version += 1
+        self.laser_on = on
 
     def _finish_move(self, now: float) -> None:
         m = self.moving
@@ -408,10 +476,12 @@ class Pc1Model:
                        "usteps")
 
     def _ack(self, now: float, ack: p.StepDone) -> None:
-        if self.opts.ack_delay_s > 0:
-            self.acks.append((now + self.opts.ack_delay_s, ack))
-        else:
-            self._send(ack)
+        copies = 2 if self.opts.dup_ack and self.slip_rng.random() < self.opts.dup_ack else 1
+        for _ in range(copies):
+            if self.opts.ack_delay_s > 0:
+                self.acks.append((now + self.opts.ack_delay_s, ack))
+            else:
+                self._send(ack)
 
     def _on_scan_ctrl(self, msg: p.ScanCtrl, now: float, seq: int = 0) -> None:
         cmd = msg.command
@@ -423,6 +493,7 @@ class Pc1Model:
                 self.scans["aborted"] += 1
                 self.hw = None
             self.scanning, self.scan_id = True, msg.scan_id
+            self.last_done = None  # the step sequence begins afresh
             self.scans["started"] += 1
             if msg.mode == p.ScanMode.HW_TRIGGER:
                 self._start_hw(msg, now)
@@ -433,11 +504,11 @@ class Pc1Model:
             self.scanning = False
             if self.hw is not None:
                 self.hw = None
-                self.laser_on = False
+                self._set_laser(now, False)
         elif cmd == p.ScanCommand.LASER_ON:
-            self.laser_on = True
+            self._set_laser(now, True)
         elif cmd == p.ScanCommand.LASER_OFF:
-            self.laser_on = False
+            self._set_laser(now, False)
         self._say(now, f"SCAN_CTRL scan {msg.scan_id} {name}")
 
     def _hw_possible(self, msg: p.ScanCtrl, seq: int, now: float) -> bool:
@@ -461,23 +532,31 @@ class Pc1Model:
         self.scans["hw_trigger"] += 1
         self.moving = None
         self.last_done = None
-        self.laser_on = msg.dark_frames == 0
+        self._set_laser(now, msg.dark_frames == 0)
         self.hw = _HwScan(msg, msg.frame_positions(), 0, now + self.opts.move_time_s)
+        if msg.start_position_usteps != self.position:
+            self._move_motor(now, now + self.opts.move_time_s, msg.start_position_usteps)
+            self.position = msg.start_position_usteps
 
     def _trigger(self, hw: _HwScan) -> None:
         """Trigger frame ``hw.next_index`` at ``hw.next_at``; schedule the next one."""
         k, t = hw.next_index, hw.next_at
         st = hw.start
+        if hw.positions[k] != self.position:
+            self._move_motor(t - self.opts.move_time_s, t, hw.positions[k])
         self.position = hw.positions[k]
-        self.laser_on = k >= st.dark_frames
+        self._set_laser(t, k >= st.dark_frames)
         self.last_done = (st.scan_id, k)
         self.triggers += 1
-        self._out.append(Trigger(t - self.t0, st.scan_id, k, self.position, self.laser_on,
-                                 st.exposure_us))
+        trig = Trigger(t - self.t0, st.scan_id, k, self.position, self.laser_on,
+                       st.exposure_us, self.motor)
+        self.trigger_log.append(replace(trig, t_s=t))  # on the model's clock
+        self.truth_version += 1
+        self._out.append(trig)
         self._send(p.StepDone(st.scan_id, k, p.StepStatus.OK, self.position))
         hw.next_index = k + 1
         if hw.next_index == len(hw.positions):
-            self.laser_on = False
+            self._set_laser(t + st.exposure_us / 1e6, False)
             self._say(t, f"HW_TRIGGER scan {st.scan_id}: {len(hw.positions)} frames triggered")
             return
         settle = st.exposure_us / 1e6 + (
@@ -562,6 +641,8 @@ class Pc1Model:
             "scans": {k: self.scans.get(k, 0) for k in
                       ("started", "ended", "aborted", "hw_trigger", "refused")},
             "frames_triggered": self.triggers,
+            "motor_slips": self.slips,
+            "motor_position_usteps": self.motor,
             "laser_on": self.laser_on,
             "pc2": {
                 "heartbeats": self.pc2_heartbeats,

@@ -31,6 +31,16 @@
 ``"synth"``, ``"synth:SCENE"``
     The synthetic rig (:func:`dozervision.synth.tracking.live_frames`) rendering a moving
     robot; ``t_s`` is the scene's time, and :attr:`Frame.truth` is the true robot state.
+``"synth-scan:SCENE@STATE.json"``
+    The synthetic laser-scan camera (:class:`dozervision.synth.live_camera.LiveScanCamera`),
+    for ``dozervision scan`` only: it renders the stripe where the PC1 emulator's motor really
+    is, read from the state file ``sim-pc1 --motor-state`` keeps
+    (:func:`dozervision.synth.live_camera.open_live_camera`).
+
+Camera settings (:class:`CameraSettings`): exposure, gain and white balance fixed for a whole
+run (a scan's laser-off and laser-on frames must match), set through the driver where it
+allows (``cv2.CAP_PROP_*``, auto exposure and auto white balance off) and read back
+(:func:`apply_camera_settings`); the values read back are :attr:`CameraSource.settings`.
 
 Choices that matter to the user:
 
@@ -98,6 +108,47 @@ BadFrames = Literal["mark", "raise"]
 Warn = Callable[[str], None]
 
 
+@dataclass(frozen=True)
+class CameraSettings:
+    """Exposure, gain and white balance fixed for a run; None: leave the driver's value.
+
+    ``exposure_us``: exposure time, us; ``gain_db``: sensor gain, dB; ``white_balance_k``:
+    white balance colour temperature, K. Drivers take CAP_PROP_EXPOSURE in their own units
+    (V4L2: 100 us steps); :func:`apply_camera_settings` converts for V4L2 and records what the
+    driver reports back.
+    """
+
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    white_balance_k: float | None = None
+
+    def to_json(self) -> dict[str, float | None]:
+        return {"exposure_us": self.exposure_us, "gain_db": self.gain_db,
+                "white_balance_k": self.white_balance_k}
+
+
+def apply_camera_settings(cap: cv2.VideoCapture, wanted: CameraSettings) -> CameraSettings:
+    """Fix ``wanted`` on an open capture (automatic exposure and white balance off first, where
+    the driver has them) and return what it reports back (None where it reports nothing)."""
+    v4l2 = cap.getBackendName() == "V4L2" if hasattr(cap, "getBackendName") else False
+    unit_us = 100.0 if v4l2 else 1.0  # V4L2 exposure_absolute is in 100 us
+    if wanted.exposure_us is not None:
+        cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1 if v4l2 else 0.25)  # 1 / 0.25: manual
+        cap.set(cv2.CAP_PROP_EXPOSURE, wanted.exposure_us / unit_us)
+    if wanted.gain_db is not None:
+        cap.set(cv2.CAP_PROP_GAIN, wanted.gain_db)
+    if wanted.white_balance_k is not None:
+        cap.set(cv2.CAP_PROP_AUTO_WB, 0)
+        cap.set(cv2.CAP_PROP_WB_TEMPERATURE, wanted.white_balance_k)
+
+    def read(prop: int, scale: float = 1.0) -> float | None:
+        v = cap.get(prop)
+        return None if v is None or not math.isfinite(v) or v <= 0 else float(v) * scale
+
+    return CameraSettings(read(cv2.CAP_PROP_EXPOSURE, unit_us), read(cv2.CAP_PROP_GAIN),
+                          read(cv2.CAP_PROP_WB_TEMPERATURE))
+
+
 def print_warning(message: str) -> None:
     """Default ``warn`` callback: one ``warning: ...`` line on stderr."""
     print(f"warning: {message}", file=sys.stderr, flush=True)
@@ -114,6 +165,8 @@ class Frame:
     ``pass3.mp4:12``, ``cam0:123``, ``synth:path:7``). ``truth`` is the synthetic rig's true
     state for this frame (None for real sources). ``error`` is None for a good frame; for a
     file that could not be decoded it says why, and ``image`` is then all zeros.
+    ``exposed_s``: a camera's own timestamp of the frame (the driver's buffer time on the
+    ``time.monotonic()`` clock, V4L2), when it gives a plausible one; None otherwise.
     """
 
     index: int
@@ -122,6 +175,7 @@ class Frame:
     name: str
     truth: object | None = None
     error: str | None = None
+    exposed_s: float | None = None
 
 
 @dataclass
@@ -285,7 +339,7 @@ class FrameSource:
         self._release()
 
     def _make(self, image: np.ndarray, t_s: float, name: str, *, truth: object | None = None,
-              error: str | None = None) -> Frame:
+              error: str | None = None, exposed_s: float | None = None) -> Frame:
         """Check the size, pace, count and wrap one decoded image."""
         h, w = image.shape[:2]
         if self.size is None:
@@ -298,7 +352,7 @@ class FrameSource:
         if self.realtime:
             self._pace(t_s)
         self._last_t = t_s
-        frame = Frame(self.frames, t_s, image, name, truth, error)
+        frame = Frame(self.frames, t_s, image, name, truth, error, exposed_s)
         self.frames += 1
         return frame
 
@@ -319,8 +373,10 @@ class FrameSource:
 # ------------------------------------------------------------------------------------------
 
 
-def camera_opener(index: int, fps: float | None = None) -> Callable[[], cv2.VideoCapture]:
-    """A function that opens camera ``index`` (one-frame driver buffer, optional rate)."""
+def camera_opener(index: int, fps: float | None = None,
+                  settings: CameraSettings | None = None) -> Callable[[], cv2.VideoCapture]:
+    """A function that opens camera ``index`` (one-frame driver buffer, optional rate, fixed
+    :class:`CameraSettings` applied at every open)."""
 
     def open_camera() -> cv2.VideoCapture:
         cap = cv2.VideoCapture(index)
@@ -328,6 +384,8 @@ def camera_opener(index: int, fps: float | None = None) -> Callable[[], cv2.Vide
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # newest frame, not a stale queue; may be no-op
             if fps is not None:
                 cap.set(cv2.CAP_PROP_FPS, fps)
+            if settings is not None:
+                apply_camera_settings(cap, settings)
         return cap
 
     return open_camera
@@ -358,10 +416,16 @@ class CameraSource(FrameSource):
         if self._cap is None:
             raise UserError(f"{self.description}: cannot open the device"
                             " (not connected, in use by another program, or a wrong index)")
+        #: the exposure, gain and white balance the driver reports (see CameraSettings)
+        self.settings = CameraSettings(
+            *(v if v > 0 else None for v in (self._cap.get(cv2.CAP_PROP_EXPOSURE),
+                                              self._cap.get(cv2.CAP_PROP_GAIN),
+                                              self._cap.get(cv2.CAP_PROP_WB_TEMPERATURE))))
         w = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self.requested_size = (w, h) if w > 0 and h > 0 else None  # what the driver says, px
         self.decoder_warnings = 0  # frames with a complaint of the driver or the decoder
+        self._exposed: float | None = None
         self._gap: Gap | None = None
         self._delay_s = self.backoff_start_s
 
@@ -379,6 +443,9 @@ class CameraSource(FrameSource):
         with captured() as noise:  # the driver's and the MJPEG decoder's complaints
             ok = self._cap.grab()
             t = time.monotonic()
+            stamp = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if ok else 0.0
+            # the driver's buffer time, if on this clock (V4L2: CLOCK_MONOTONIC) and plausible
+            self._exposed = stamp if t - 2.0 < stamp <= t else None
             ok, img = self._cap.retrieve() if ok else (False, None)
         if noise:
             self.decoder_warnings += 1
@@ -399,7 +466,8 @@ class CameraSource(FrameSource):
                                   " reopen attempts)")
                         self._gap = None
                         self._delay_s = self.backoff_start_s
-                    return self._make(to_grey(img), t, f"{self.label}:{self.frames}")
+                    return self._make(to_grey(img), t, f"{self.label}:{self.frames}",
+                                      exposed_s=self._exposed)
                 self.read_errors += 1
                 self._cap.release()
                 self._cap = None
@@ -776,7 +844,8 @@ def open_source(spec: str, *, fps: float | None = None, default_fps: float = DEF
                 timestamps: Path | None = None, reopen_timeout_s: float = 30.0,
                 realtime: bool | None = None, read_ahead: int = READ_AHEAD,
                 bad_frames: BadFrames = "mark", seed: int = 0, loop: bool = True,
-                warn: Warn | None = None) -> FrameSource:
+                warn: Warn | None = None,
+                settings: CameraSettings | None = None) -> FrameSource:
     """Open the frame source named by ``spec`` (the ``--source`` string; forms in the module doc).
 
     ``fps`` (Hz) is the user's explicit rate: image sequences get t_s = index / fps (and no
@@ -789,8 +858,9 @@ def open_source(spec: str, *, fps: float | None = None, default_fps: float = DEF
     ``read_ahead`` is how many images a worker thread decodes ahead (0: none);
     ``bad_frames`` says what a corrupt image does (``"mark"`` or ``"raise"``). ``seed`` and
     ``loop`` are for the synthetic rig. ``warn`` receives one-line reports (camera outages,
-    corrupt frames); the default prints them to stderr. Bad input is a :class:`UserError`
-    naming the file (and line).
+    corrupt frames); the default prints them to stderr. ``settings``: a camera's fixed
+    exposure, gain and white balance (:class:`CameraSettings`). Bad input is a
+    :class:`UserError` naming the file (and line).
     """
     if fps is not None:
         fps = _check_rate(fps, "--fps")
@@ -804,9 +874,12 @@ def open_source(spec: str, *, fps: float | None = None, default_fps: float = DEF
                         f" not to {spec}")
     if re.fullmatch(r"\d+", spec):
         index = int(spec)
-        return CameraSource(camera_opener(index, fps), f"cam{index}",
+        return CameraSource(camera_opener(index, fps, settings), f"cam{index}",
                             reopen_timeout_s=reopen_timeout_s, description=f"camera {index}",
                             warn=warn)
+    if spec.startswith("synth-scan"):
+        raise UserError(f"{spec}: a synthetic scan camera is a source of `dozervision scan` "
+                        "only")
     if spec == "synth" or spec.startswith("synth:"):
         paced = True if realtime is None else realtime
         return _open_synth(spec, fps or default_fps, realtime=paced, seed=seed, loop=loop,

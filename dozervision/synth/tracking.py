@@ -8,6 +8,9 @@ vertical walls of the robot's boxes:
 * **occluder** (optional, per frame): a dark board at ``Occluder.z_mm`` (~600 mm);
 * **targets**: two bright discs at exactly ``target_height_mm`` (190 mm), each on a dark matt
   plate (a larger concentric disc at the same height), so a target's local background is dark;
+  in the ``climb`` scenario each frame's targets are at their own heights (``RobotState.z_c_mm``,
+  ``z_b_mm``) and both plates are tilted by the robot's pitch (``pitch_deg``, about the robot's
+  lateral axis): a disc is then drawn on its tilted plane (exact ray-plane intersection);
 * **robot**: a dark body box and a blade box (lids and walls);
 * **floor** (Z = 0, static): loose stones 4-10 mm under uneven light, plus, if asked for,
   bright distractors lying on it (pebbles, a cable, a ring the image size of the large target,
@@ -69,8 +72,7 @@ __all__ = [
     "tracking_set",
 ]
 
-TRACKING_SET_VERSION = 1  # bump when the scenes or the renderer change what they draw
-SCENARIOS = ("path", "distractors", "leave", "moves", "still")
+SCENARIOS = ("path", "distractors", "leave", "moves", "still", "climb", "pass")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,7 +255,7 @@ class TrackingScene:
 
 @dataclass(frozen=True)
 class RobotState:
-    """Ground truth of one frame. World frame, mm; targets at the scene's target height.
+    """Ground truth of one frame. World frame, mm.
 
     ``large_px`` / ``small_px`` are the true images (u, v) px of the circle centres,
     ``camera.world_to_pixel`` of the 3-D centres (not the image-ellipse centres).
@@ -261,6 +263,11 @@ class RobotState:
     point within [0, W-1] x [0, H-1]) and the occluder hides none of it.
     ``large_occluded`` / ``small_occluded``: fraction (0..1) of the disc hidden by the occluder.
     ``occluded``: "" nothing of either target hidden, "full" both wholly hidden, else "partial".
+    ``z_c_mm`` / ``z_b_mm``: the heights (world Z) of the large and small target centres (the
+    scene's target height on a flat floor; NaN when read from a set written before they were
+    recorded); ``pitch_deg``: the robot's pitch, positive = blade end up, so that
+    z_b = z_c + centre_to_blade sin(pitch) and the blade target is centre_to_blade cos(pitch)
+    ahead of the large one horizontally.
     """
 
     frame: int
@@ -278,16 +285,26 @@ class RobotState:
     centre_to_blade_mm: float = 177.0
     label: str = ""
     occluder: Occluder | None = None
+    z_c_mm: float = math.nan
+    z_b_mm: float = math.nan
+    pitch_deg: float = 0.0
+
+    @property
+    def horizontal_separation_mm(self) -> float:
+        """Horizontal distance of the two target centres: centre_to_blade cos(pitch), mm."""
+        return self.centre_to_blade_mm * math.cos(math.radians(self.pitch_deg))
 
     @property
     def x_b_mm(self) -> float:
-        """Blade target centre X (mm): centre + centre_to_blade along the heading."""
-        return self.x_c_mm + self.centre_to_blade_mm * math.cos(math.radians(self.heading_deg))
+        """Blade target centre X (mm): centre + the horizontal separation along the heading."""
+        return self.x_c_mm + self.horizontal_separation_mm * math.cos(
+            math.radians(self.heading_deg))
 
     @property
     def y_b_mm(self) -> float:
         """Blade target centre Y (mm)."""
-        return self.y_c_mm + self.centre_to_blade_mm * math.sin(math.radians(self.heading_deg))
+        return self.y_c_mm + self.horizontal_separation_mm * math.sin(
+            math.radians(self.heading_deg))
 
 
 def make_scene(
@@ -378,23 +395,33 @@ def make_state(
     t_s: float | None = None,
     occluder: Occluder | None = None,
     label: str = "",
+    rise_c_mm: float = 0.0,
+    pitch_deg: float = 0.0,
 ) -> RobotState:
-    """The ground truth of the robot at (x_c, y_c, heading) in ``scene``: pixels and flags."""
+    """The ground truth of the robot at (x_c, y_c, heading) in ``scene``: pixels and flags.
+
+    ``rise_c_mm``: the large target's height above the scene's target height; ``pitch_deg``:
+    the robot's pitch (blade end up positive), which lifts the small target by
+    centre_to_blade sin(pitch) and tilts both plates (see :class:`RobotState`).
+    """
     cam = scene.camera
     h = scene.target_height_mm
     th = math.radians(heading_deg)
-    xb = x_c_mm + scene.centre_to_blade_mm * math.cos(th)
-    yb = y_c_mm + scene.centre_to_blade_mm * math.sin(th)
+    sep = scene.centre_to_blade_mm * math.cos(math.radians(pitch_deg))
+    xb = x_c_mm + sep * math.cos(th)
+    yb = y_c_mm + sep * math.sin(th)
+    z_c = h + rise_c_mm
+    z_b = z_c + scene.centre_to_blade_mm * math.sin(math.radians(pitch_deg))
     w, hgt = cam.image_size
     centre = cam.centre_world_mm
     scale = (centre[2] - occluder.z_mm) / (centre[2] - h) if occluder is not None else 1.0
     phi = np.linspace(0, 2 * np.pi, 96, endpoint=False)
     out = {}
-    for key, (x, y, r) in {"large": (x_c_mm, y_c_mm, scene.large_radius_mm),
-                           "small": (xb, yb, scene.small_radius_mm)}.items():
-        px = cam.world_to_pixel(np.array([x, y, h]))
-        edge = cam.world_to_pixel(np.stack(
-            [x + r * np.cos(phi), y + r * np.sin(phi), np.full_like(phi, h)], axis=-1))
+    for key, (x, y, z, r) in {"large": (x_c_mm, y_c_mm, z_c, scene.large_radius_mm),
+                              "small": (xb, yb, z_b, scene.small_radius_mm)}.items():
+        px = cam.world_to_pixel(np.array([x, y, z]))
+        edge = cam.world_to_pixel(
+            _disc_points(x, y, z, r, heading_deg, pitch_deg, phi))
         in_image = bool(
             np.all(np.isfinite(edge)) and edge[:, 0].min() >= 0 and edge[:, 0].max() <= w - 1
             and edge[:, 1].min() >= 0 and edge[:, 1].max() <= hgt - 1
@@ -410,8 +437,28 @@ def make_state(
         large_visible=out["large"][1], small_visible=out["small"][1],
         large_px=out["large"][0], small_px=out["small"][0], occluded=occluded,
         large_occluded=fl, small_occluded=fs, centre_to_blade_mm=scene.centre_to_blade_mm,
-        label=label, occluder=occluder,
+        label=label, occluder=occluder, z_c_mm=float(z_c), z_b_mm=float(z_b),
+        pitch_deg=float(pitch_deg),
     )
+
+
+def plate_normal(heading_deg: float, pitch_deg: float) -> np.ndarray:
+    """Unit normal (world) of a target plate on a robot pitched by ``pitch_deg`` about its
+    lateral axis (blade end up positive): the forward axis is (cos p cos hd, cos p sin hd,
+    sin p), the lateral (-sin hd, cos hd, 0), the normal their cross product."""
+    hd, p = math.radians(heading_deg), math.radians(pitch_deg)
+    return np.array([-math.sin(p) * math.cos(hd), -math.sin(p) * math.sin(hd), math.cos(p)])
+
+
+def _disc_points(x: float, y: float, z: float, r: float, heading_deg: float, pitch_deg: float,
+                 phi: np.ndarray) -> np.ndarray:
+    """(n, 3) points of the rim of a disc of radius ``r`` centred at (x, y, z) on its plate,
+    tilted by the pitch about the robot's lateral axis, at angles ``phi`` (world mm)."""
+    hd, p = math.radians(heading_deg), math.radians(pitch_deg)
+    fwd = np.array([math.cos(p) * math.cos(hd), math.cos(p) * math.sin(hd), math.sin(p)])
+    lat = np.array([-math.sin(hd), math.cos(hd), 0.0])
+    return (np.array([x, y, z]) + r * np.cos(phi)[:, None] * fwd
+            + r * np.sin(phi)[:, None] * lat)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -492,6 +539,87 @@ TABLE_A3_MM = (
     ((-68, 188), (638, 162)), ((-79, -110), (618, 396)), ((1237, -141), (5, 532)),
     ((-101, -113), (1028, 661)),
 )
+
+
+#: the climb: the pile's profile along the robot's line (world X mm -> height mm): up from
+#: the floor over 300-800 mm, a 30 mm top to 950 mm, down again to the floor at 1350 mm
+CLIMB_PILE_MM = ((300.0, 800.0), 30.0, (950.0, 1350.0))
+CLIMB_LINE_Y_MM = -150.0  # the robot drives along this line, heading +X
+CLIMB_CONTACT_MM = 100.0  # the tracks touch the ground this far behind and ahead of x_c
+CLIMB_HOLD_FRAMES = 24  # still on the bare floor at the start (the calibration frames)
+
+
+def climb_ground_mm(x_mm: np.ndarray | float) -> np.ndarray:
+    """Height (mm) of the climb's pile at world X (cosine ramps up and down, a flat top)."""
+    (u0, u1), top, (d0, d1) = CLIMB_PILE_MM
+    x = np.asarray(x_mm, dtype=np.float64)
+    up = 0.5 - 0.5 * np.cos(np.pi * np.clip((x - u0) / (u1 - u0), 0.0, 1.0))
+    down = 0.5 + 0.5 * np.cos(np.pi * np.clip((x - d0) / (d1 - d0), 0.0, 1.0))
+    return top * np.where(x < 0.5 * (u1 + d0), up, down)
+
+
+def climb_rows(fps: float) -> list[tuple[float, float, float, str, float, float]]:
+    """The climb's frames: (x_c, y_c, heading, label, rise_c, pitch) from rest to rest.
+
+    The robot stands :data:`CLIMB_HOLD_FRAMES` frames on the bare floor, then drives along
+    Y = :data:`CLIMB_LINE_Y_MM` from X = 100 to 1250 mm over the pile (its tracks touch the
+    ground :data:`CLIMB_CONTACT_MM` behind and ahead of x_c): the pitch is the slope between
+    the two contacts, the large target rises by their mean height. Labels: "floor" for the
+    still frames, "" for the rest.
+    """
+    line = np.stack([np.linspace(100.0, 1250.0, 2000), np.full(2000, CLIMB_LINE_Y_MM)], axis=1)
+    drive = _drive(line, fps, hold_frames=8)
+    a = CLIMB_CONTACT_MM
+    rows = [(100.0, CLIMB_LINE_Y_MM, 0.0, "floor", 0.0, 0.0)] * CLIMB_HOLD_FRAMES
+    for x, y, hd in drive:
+        rear, front = float(climb_ground_mm(x - a)), float(climb_ground_mm(x + a))
+        pitch = math.degrees(math.atan2(front - rear, 2 * a))
+        rows.append((float(x), float(y), float(hd), "", 0.5 * (rear + front), pitch))
+    return rows
+
+
+#: the pass: the robot drives along Y = PASS_LINE_Y_MM, heading +X, from X = PASS_X_MM[0] to
+#: PASS_X_MM[1], over the synthetic scan rig's stone pile (``dozervision.synth.scan.make_pile``
+#: of seed PASS_PILE_SEED, the pile of ``synth-scan:pile``)
+PASS_LINE_Y_MM = -250.0
+PASS_X_MM = (100.0, 1000.0)
+PASS_PILE_SEED = 0
+
+
+def pass_ground_mm(pile_seed: int = PASS_PILE_SEED, width_mm: float = 200.0,
+                   line_y_mm: float = PASS_LINE_Y_MM) -> tuple[np.ndarray, np.ndarray]:
+    """The ground under the robot's tracks on the pass: (x_mm, height_mm) at the pile grid's
+    node columns, the mean height of the scan pile over the robot's width (``width_mm``,
+    centred on the line) smoothed along X over 40 mm (the tracks bridge single stones)."""
+    from dozervision.synth.scan import make_pile
+
+    pile = make_pile(pile_seed)
+    h = np.asarray(pile.heights, dtype=np.float64)
+    ys = pile.y0 + pile.cell * np.arange(h.shape[0])
+    xs = pile.x0 + pile.cell * np.arange(h.shape[1])
+    band = h[np.abs(ys - line_y_mm) <= width_mm / 2].mean(axis=0)
+    r = max(1, int(round(20.0 / pile.cell)))
+    k = np.ones(2 * r + 1) / (2 * r + 1)
+    return xs, np.convolve(np.pad(band, r, mode="edge"), k, mode="valid")
+
+
+def pass_rows(fps: float) -> list[tuple[float, float, float, str, float, float]]:
+    """The pass's frames, as :func:`climb_rows` but over the scan pile: still on the floor for
+    :data:`CLIMB_HOLD_FRAMES` frames, then along Y = :data:`PASS_LINE_Y_MM` over
+    :data:`PASS_X_MM`; the tracks touch :func:`pass_ground_mm` :data:`CLIMB_CONTACT_MM`
+    behind and ahead of x_c."""
+    xs, ground = pass_ground_mm()
+    x0, x1 = PASS_X_MM
+    line = np.stack([np.linspace(x0, x1, 2000), np.full(2000, PASS_LINE_Y_MM)], axis=1)
+    drive = _drive(line, fps, hold_frames=8)
+    a = CLIMB_CONTACT_MM
+    rear = np.interp(drive[:, 0] - a, xs, ground)
+    front = np.interp(drive[:, 0] + a, xs, ground)
+    rows = [(x0, PASS_LINE_Y_MM, 0.0, "floor", 0.0, 0.0)] * CLIMB_HOLD_FRAMES
+    for (x, y, hd), r_, f_ in zip(drive, rear, front, strict=True):
+        pitch = math.degrees(math.atan2(f_ - r_, 2 * a))
+        rows.append((float(x), float(y), float(hd), "", float(0.5 * (r_ + f_)), pitch))
+    return rows
 
 
 def _both_visible(scene: TrackingScene, x: float, y: float, heading: float) -> bool:
@@ -578,6 +706,11 @@ def scenario(
       ten pairs (Y negated) first, then 6 seeded random pairs in the task space; ``label``
       names the pose ("A3-01a", "A3-01b", ..., "R-06b"). The robot jumps between poses.
     * ``still`` (256): one pose, (430, -190) mm, heading 35 deg, for noise statistics.
+    * ``climb`` (~250): the robot on the bare floor (still, :data:`CLIMB_HOLD_FRAMES` frames),
+      then up onto a 30 mm pile, over it and down (:func:`climb_rows`): the targets rise
+      0-~33 mm, the pitch reaches about +-5 deg, both known per frame.
+    * ``pass`` (~210): as ``climb``, but along Y = -250 mm over X 100-1000 mm across the scan
+      rig's stone pile (:func:`pass_rows`): the targets rise with that pile's own heights.
 
     ``n_frames`` truncates the sequence or repeats it cyclically (frames keep counting).
     """
@@ -593,16 +726,27 @@ def scenario(
                                                     hold_frames=8)]
     elif name == "moves":
         rows = _moves(scene, hold=6, n_random=6)
+    elif name == "climb":
+        rows = climb_rows(fps)
+    elif name == "pass":
+        rows = pass_rows(fps)
     else:
         rows = [(430.0, -190.0, 35.0, "")] * 256
     n = len(rows) if n_frames is None else int(n_frames)
     states = [
-        make_state(scene, k, *rows[k % len(rows)][:3], t_s=k / fps, label=rows[k % len(rows)][3])
+        make_state(scene, k, *rows[k % len(rows)][:3], t_s=k / fps, label=rows[k % len(rows)][3],
+                   rise_c_mm=_row_extra(rows[k % len(rows)], 4),
+                   pitch_deg=_row_extra(rows[k % len(rows)], 5))
         for k in range(n)
     ]
     if name == "distractors":
         _occlusion_schedule(scene, states, start=200)
     return scene, states
+
+
+def _row_extra(row: tuple, i: int) -> float:
+    """A trajectory row's rise (i = 4) or pitch (i = 5); 0 on the flat scenes' 4-tuples."""
+    return float(row[i]) if len(row) > i else 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -885,12 +1029,11 @@ class TrackingRenderer:
                     for z in (0.0, top):
                         pts.append([state.x_c_mm + a * c - b * s, state.y_c_mm + a * s + b * c, z])
         pts = np.array(pts)
-        h = sc.target_height_mm
         m = look.plate_margin_mm
+        phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
         plates = np.concatenate([
-            _circle_pts(state.x_c_mm, state.y_c_mm, sc.large_radius_mm + m, h),
-            _circle_pts(state.x_b_mm, state.y_b_mm, sc.small_radius_mm + m, h),
-        ])
+            _disc_points(x, y, z, r + m, state.heading_deg, state.pitch_deg, phi)
+            for x, y, z, r in self._targets(state)])
         box = _pixel_box(sc.camera, np.concatenate([pts, plates]))
         if state.occluder is not None:
             box = _union(box, _pixel_box(sc.camera, _outline(state.occluder), pad=3))
@@ -981,21 +1124,45 @@ class TrackingRenderer:
             v = val[rel]
             v[inside] = grey[inside]
 
+    def _targets(self, state: RobotState) -> list[tuple[float, float, float, float]]:
+        """(x, y, z, radius) mm of the large and the small target of ``state``."""
+        sc = self.scene
+        zc = sc.target_height_mm if math.isnan(state.z_c_mm) else state.z_c_mm
+        zb = sc.target_height_mm if math.isnan(state.z_b_mm) else state.z_b_mm
+        return [(state.x_c_mm, state.y_c_mm, zc, sc.large_radius_mm),
+                (state.x_b_mm, state.y_b_mm, zb, sc.small_radius_mm)]
+
     def _paint_targets(self, val: np.ndarray, box: tuple[int, int, int, int],
                        state: RobotState) -> None:
-        """Composite the two targets on their plates (at the target height) into ``val``."""
+        """Composite the two targets on their plates into ``val``.
+
+        A plate is the plane through its target's centre with :func:`plate_normal`; each
+        sample ray C + t (qx, qy, 1) meets it at t = n.(P - C) / n.(qx, qy, 1) (horizontal
+        plates: t = z - C_z, the flat scenes' drawing exactly). The footprint across the
+        edge is taken on the horizontal plane at the target's height (a tilt of a few degrees
+        changes it by < 0.5 %).
+        """
         sc, look, geom = self.scene, self.scene.robot, self.geom
-        h = sc.target_height_mm
-        for cx, cy, r in ((state.x_c_mm, state.y_c_mm, sc.large_radius_mm),
-                          (state.x_b_mm, state.y_b_mm, sc.small_radius_mm)):
+        n = plate_normal(state.heading_deg, state.pitch_deg)
+        for cx, cy, h, r in self._targets(state):
             rp = r + look.plate_margin_mm
-            p = self._part(box, _circle_pts(cx, cy, rp, h))
+            phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+            p = self._part(box, _disc_points(cx, cy, h, rp, state.heading_deg, state.pitch_deg,
+                                             phi))
             if p is None:
                 continue
             rel, ab = p
-            px, py = geom.plane(ab, h)
-            dx, dy = px - cx, py - cy
-            rho = np.maximum(np.hypot(dx, dy), 1e-12)
+            if state.pitch_deg == 0.0:
+                px, py = geom.plane(ab, h)
+                dx, dy = px - cx, py - cy
+                rho = np.maximum(np.hypot(dx, dy), 1e-12)
+            else:
+                c = geom.c
+                t = (n[0] * (cx - c[0]) + n[1] * (cy - c[1]) + n[2] * (h - c[2])) / (
+                    n[0] * geom.qx[ab] + n[1] * geom.qy[ab] + n[2])
+                px, py = c[0] + t * geom.qx[ab], c[1] + t * geom.qy[ab]
+                dx, dy, dz = px - cx, py - cy, c[2] + t - h
+                rho = np.maximum(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
             nx, ny = dx / rho, dy / rho
             w = geom.footprint(ab, h, nx, ny)
             c_plate = _coverage(rho - rp, w)
@@ -1049,7 +1216,7 @@ CSV_COLUMNS = (
     "frame", "t_s", "x_c_mm", "y_c_mm", "heading_deg", "x_b_mm", "y_b_mm",
     "large_visible", "small_visible", "large_u_px", "large_v_px", "small_u_px", "small_v_px",
     "occluded", "large_occluded", "small_occluded", "centre_to_blade_mm", "label",
-) + tuple(f"occluder_{f}" for f in _OCC_FIELDS)
+) + tuple(f"occluder_{f}" for f in _OCC_FIELDS) + ("z_c_mm", "z_b_mm", "pitch_deg")
 
 
 def _state_row(st: RobotState) -> list:
@@ -1060,11 +1227,12 @@ def _state_row(st: RobotState) -> list:
            repr(st.small_occluded), repr(st.centre_to_blade_mm), st.label]
     occ = st.occluder
     row += [repr(float(getattr(occ, f))) if occ else "" for f in _OCC_FIELDS]
-    return row
+    return row + [repr(st.z_c_mm), repr(st.z_b_mm), repr(st.pitch_deg)]
 
 
 def read_truth(directory: Path | str) -> list[RobotState]:
-    """The per-frame ground truth of a :func:`tracking_set` directory (its ``truth.csv``)."""
+    """The per-frame ground truth of a :func:`tracking_set` directory (its ``truth.csv``); a
+    set written before the heights were recorded reads with NaN heights and pitch 0."""
     out = []
     with open(Path(directory) / "truth.csv", newline="") as fh:
         for r in csv.DictReader(fh):
@@ -1080,7 +1248,8 @@ def read_truth(directory: Path | str) -> list[RobotState]:
                 occluded=r["occluded"], large_occluded=float(r["large_occluded"]),
                 small_occluded=float(r["small_occluded"]),
                 centre_to_blade_mm=float(r["centre_to_blade_mm"]), label=r["label"],
-                occluder=occ,
+                occluder=occ, z_c_mm=float(r.get("z_c_mm") or "nan"),
+                z_b_mm=float(r.get("z_b_mm") or "nan"), pitch_deg=float(r.get("pitch_deg") or 0),
             ))
     return out
 
@@ -1092,12 +1261,12 @@ def tracking_set(
 
     Files: ``frame_00000.png`` ... (8-bit grey), ``truth.csv`` (one row per frame: every
     :class:`RobotState` field, ``large_px`` as ``large_u_px, large_v_px`` etc., the derived
-    ``x_b_mm, y_b_mm``, booleans as 0/1, the occluder's fields or empty; read it back with
+    ``x_b_mm, y_b_mm``, booleans as 0/1, the occluder's fields or empty, then the targets'
+    heights ``z_c_mm, z_b_mm`` and ``pitch_deg``; read it back with
     :func:`read_truth`) and ``truth.json`` (``camera`` with its floor pose, ``scene`` = every
     scene parameter, ``fps``, ``n_frames``, ``files``).
     """
-    params = {"name": name, "seed": seed, "n_frames": n_frames, "fps": fps,
-              "tv": TRACKING_SET_VERSION}
+    params = {"name": name, "seed": seed, "n_frames": n_frames, "fps": fps}
 
     def build(out: Path) -> None:
         scene, states = scenario(name, seed=seed, n_frames=n_frames, fps=fps)
@@ -1116,7 +1285,7 @@ def tracking_set(
                  "scene": scene.to_json(), "fps": fps, "n_frames": len(states), "files": files}
         (out / "truth.json").write_text(json.dumps(truth, indent=1))
 
-    return cached(f"track-{name}", params, build)
+    return cached(f"track-{name}", params, build, producer=__name__)
 
 
 def live_frames(

@@ -345,11 +345,17 @@ def _worker_start(lock_fds: tuple[int, ...] = ()) -> None:
 
 
 def _stop(pool) -> None:
-    """Stop a pool's work now: queued tasks cancelled, running workers terminated."""
+    """Stop a pool's work now: queued tasks cancelled, running workers terminated, and the
+    pool's manager thread waited for (it ends once its workers are gone). Left running, it
+    races the interpreter's exit on Python 3.11: its wake-up pipe closed under the exit
+    handler that writes to it, an "Exception ignored ... Bad file descriptor" traceback after
+    our one-line error."""
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in list((getattr(pool, "_processes", None) or {}).values()):
         with contextlib.suppress(Exception):
             proc.terminate()
+    with contextlib.suppress(Exception):
+        pool.shutdown(wait=True)
 
 
 def _executor(jobs: int, lock_fds: tuple[int, ...] = ()):

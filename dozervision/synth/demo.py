@@ -1,5 +1,6 @@
-"""The demo of ``dozervision demo``: the main job on the built-in synthetic rig, each step run
-as its command would run it, with the truth beside the results.
+"""The offline demo of ``dozervision demo --offline``: the main job on the built-in synthetic
+rig, each step run as its command would run it, with the truth beside the results (the whole
+rig's live run, the default, is :mod:`dozervision.synth.rig_run`).
 
 Its output directory is created and every file it writes there checked
 (:func:`dozervision.outputs.check_outputs`) before anything is rendered: a read-only or

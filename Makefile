@@ -10,9 +10,11 @@ STAMP := $(VENV)/.installed
 demo: $(STAMP)
 	$(BIN)/dozervision demo --out out/demo
 
+# the suite in TEST_WORKERS processes (pytest-xdist); TEST_WORKERS=0: in this process alone
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(BIN)/ruff check dozervision tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py

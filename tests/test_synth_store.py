@@ -151,3 +151,28 @@ def test_the_tests_render_into_their_own_cache_and_subprocesses_inherit_it():
         [sys.executable, "-c", "from dozervision.synth.store import cache_root; "
          "print(cache_root())"], capture_output=True, text=True, check=True).stdout.strip()
     assert out == str(cache_root())
+
+
+def test_two_processes_asking_for_one_new_set_build_it_once(tmp_path):
+    """Parallel test workers (and a demo beside the tests) share the cache: the second asker
+    waits for the first builder instead of rendering the same set again."""
+    script = (
+        "import os, sys, time\n"
+        "from pathlib import Path\n"
+        "from dozervision.synth.store import cached\n"
+        "def build(out):\n"
+        "    (out / 'built_by').write_text(str(os.getpid()))\n"
+        "    time.sleep(1.0)\n"
+        "    (out / 'truth.json').write_text('{}')\n"
+        "d = cached('twice', {'a': 1}, build, producer='dozervision.synth.store')\n"
+        "print(os.getpid(), (d / 'built_by').read_text())\n"
+    )
+    env = {**os.environ, "DOZERVISION_CACHE": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=60)[0].split() for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    builders = {o[1] for o in outs}
+    assert len(builders) == 1 and builders <= {o[0] for o in outs}
+    left = [p.name for p in tmp_path.iterdir()]  # the set alone: no lock, no temporary
+    assert len(left) == 1 and left[0].startswith("twice-")

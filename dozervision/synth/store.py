@@ -10,6 +10,8 @@ bump a version by hand. The cache lives in ``$DOZERVISION_CACHE`` (default
 from __future__ import annotations
 
 import ast
+import contextlib
+import fcntl
 import functools
 import hashlib
 import importlib.util
@@ -17,7 +19,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -126,20 +128,46 @@ def cached(kind: str, params: dict, build: Callable[[Path], None], producer: str
     if (final / "truth.json").exists():
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{kind}-", dir=final.parent))
-    try:
-        build(tmp)
+    # one builder per set: another process asking for it meanwhile (parallel test workers)
+    # waits for it instead of rendering the same frames a second time
+    with _build_lock(final.parent / f".{final.name}.lock"):
+        if (final / "truth.json").exists():
+            return final
+        tmp = Path(tempfile.mkdtemp(prefix=f".{kind}-", dir=final.parent))
         try:
-            tmp.rename(final)
-        except OSError:  # built concurrently by someone else: keep theirs
+            build(tmp)
+            try:
+                tmp.rename(final)
+            except OSError:  # built concurrently by someone else: keep theirs
+                shutil.rmtree(tmp, ignore_errors=True)
+        except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+            raise
     for old in final.parent.glob(f"{kind}-{params_key}-*"):
         if old != final and old.name.count("-") == final.name.count("-"):
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path) -> Iterator[None]:
+    """An exclusive lock (flock) on ``path`` for the block, the file removed at its end; no
+    lock where none can be taken (concurrent builders then both build, and one keeps its
+    set)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        yield
+        return
+    try:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        # removed while held: a waiter then finds the set built (or builds it itself)
+        with contextlib.suppress(OSError):
+            path.unlink()
+        os.close(fd)  # releases the lock
 
 
 def write_png(path: Path, img: np.ndarray, compression: int | None = None) -> None:

@@ -419,18 +419,21 @@ SCHEMA: dict[str, Section] = {
         ),
         "polarity": Key(
             "polarity", "str",
-            "'bright' targets on a darker background, or 'dark' ones on a lighter one.",
+            "'bright' targets on a darker background, or 'dark' ones on a lighter one "
+            "(optional: 'bright').",
             choices=("bright", "dark"),
         ),
         "level_contrast": Key(
             "level_contrast", "float",
-            "Automatic levels: grey levels a target must stand out from its surroundings by.",
+            "Automatic levels: grey levels a target must stand out from its surroundings by "
+            "(optional: 40).",
             ge=0.0, le=255.0,
         ),
         "level_relative": Key(
             "level_relative", "float",
             "Automatic levels: fraction of the strongest target-sized contrast in the frame a "
-            "target must have (lamps, holes and pillars set none).", ge=0.0, le=1.0,
+            "target must have (lamps, holes and pillars set none) (optional: 0.4).",
+            ge=0.0, le=1.0,
         ),
     }),
     "robot": Section(RobotConfig, "Robot geometry and limits.", {
@@ -677,9 +680,13 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
                     f"{_suggest(key_name, section.keys)}"
                 )
         converted: dict[str, Any] = {}
+        defaults = _field_defaults(section.cls)
         for key_name, key in section.keys.items():
             where = f"{source}: [{name}] {key_name}"
             if key_name not in table:
+                if key.field in defaults:  # a key added later: older rig files leave it out
+                    converted[key_name] = defaults[key.field]
+                    continue
                 raise UserError(f"{where}: missing; expected {_expected(key)}")
             converted[key_name] = _convert(table[key_name], key, where)
         values[name] = converted
@@ -691,6 +698,13 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
     _check_laser_start(sections["laser"], source)
     _check_grid_memory(sections["heightmap"], source)
     return RigConfig(**sections, source=source)
+
+
+def _field_defaults(cls: type) -> dict[str, Any]:
+    """The defaults of ``cls``'s dataclass fields that have one: the keys a rig file may leave
+    out (keys added after rig files were written; every other key is required)."""
+    return {f.name: f.default for f in dataclasses.fields(cls)
+            if f.default is not dataclasses.MISSING}
 
 
 def _check_laser_start(laser: LaserConfig, source: str) -> None:

@@ -335,6 +335,24 @@ def test_unknown_key_far_from_any_lists_known_keys(tmp_path: Path) -> None:
     assert "cell_size" in message
 
 
+def test_a_rig_file_from_before_the_target_polarity_keys_still_loads(tmp_path: Path) -> None:
+    """Keys added later ([targets] polarity, level_contrast, level_relative) have defaults: a
+    rig file written before them loads with those, and a wrong value is still an error."""
+    text = DEFAULT_TEXT
+    for key in ("polarity", "level_contrast", "level_relative"):
+        assert re.search(rf"(?m)^{key}\s*=", text), key
+        text = _without(text, key)
+    rig = load_text(tmp_path, text)
+    assert (rig.targets.polarity, rig.targets.level_contrast, rig.targets.level_relative) == (
+        "bright", 40.0, 0.4)
+    assert "[targets] polarity" in error_of(tmp_path, edited("targets", "polarity", '"grey"'))
+
+
+def _without(text: str, key: str) -> str:
+    return "\n".join(line for line in text.splitlines()
+                     if not re.match(rf"^{key}\s*=", line)) + "\n"
+
+
 def test_missing_key_names_it_and_what_it_needs(tmp_path: Path) -> None:
     message = error_of(tmp_path, edited("laser", "frames", None))
     assert "[laser] frames: missing" in message

@@ -9,19 +9,16 @@ message and the command line with the heights.
 
 from __future__ import annotations
 
-import json
 import math
 from functools import lru_cache
 
-import cv2
 import numpy as np
 import pytest
 from conftest import REPO, assert_one_line_error, run_cli
 
 from dozervision.camera.files import load_camera
-from dozervision.config import default_rig
 from dozervision.link import protocol
-from dozervision.synth.evaluate import FALSE_POSE_MM
+from dozervision.synth.evaluate import FALSE_POSE_MM, track_sequence
 from dozervision.tracking.poselog import (
     COLUMNS,
     LEGACY_COLUMNS,
@@ -29,7 +26,6 @@ from dozervision.tracking.poselog import (
     read_pose_log,
 )
 from dozervision.tracking.session import pose_message
-from dozervision.tracking.tracker import TrackerModel, TrackerState, track_frame
 
 CAMERA = REPO / "calib" / "tracking_camera.yaml"  # `make demo`'s calibration
 
@@ -37,18 +33,9 @@ CAMERA = REPO / "calib" / "tracking_camera.yaml"  # `make demo`'s calibration
 @lru_cache(maxsize=4)
 def tracked(name: str, fixed_height: bool):
     """(results, truth) of a whole cached synthetic scene, through the demo's calibration."""
-    from dozervision.synth.tracking import read_truth, tracking_set
+    from dozervision.synth.tracking import tracking_set
 
-    directory = tracking_set(name)
-    files = json.loads((directory / "truth.json").read_text())["files"]
-    model = TrackerModel.from_rig(load_camera(CAMERA), default_rig(), fixed_height=fixed_height)
-    state, results = TrackerState(), []
-    truth = read_truth(directory)
-    for fname, st in zip(files, truth, strict=True):
-        grey = cv2.imread(str(directory / fname), cv2.IMREAD_GRAYSCALE)
-        res, state = track_frame(model, state, grey, st.t_s, st.frame)
-        results.append(res)
-    return results, truth
+    return track_sequence(tracking_set(name), load_camera(CAMERA), fixed_height=fixed_height)
 
 
 def errors(results, truth):
@@ -203,19 +190,10 @@ def climb_map(shift_mm: float = 0.0):
 @lru_cache(maxsize=4)
 def tracked_with_map(shift_mm: float):
     from dozervision.profile.variables import prepare
-    from dozervision.synth.tracking import read_truth, tracking_set
+    from dozervision.synth.tracking import tracking_set
 
-    directory = tracking_set("climb")
-    files = json.loads((directory / "truth.json").read_text())["files"]
-    model = TrackerModel.from_rig(load_camera(CAMERA), default_rig(),
-                                  height_map=prepare(climb_map(shift_mm)))
-    state, results = TrackerState(), []
-    truth = read_truth(directory)
-    for fname, st in zip(files, truth, strict=True):
-        grey = cv2.imread(str(directory / fname), cv2.IMREAD_GRAYSCALE)
-        res, state = track_frame(model, state, grey, st.t_s, st.frame)
-        results.append(res)
-    return results, truth
+    return track_sequence(tracking_set("climb"), load_camera(CAMERA),
+                          height_map=prepare(climb_map(shift_mm)))
 
 
 def test_the_pre_pass_map_wins_over_smooth_material_it_still_describes():

@@ -69,11 +69,13 @@ def camera_errors(
 
 
 def track_sequence(
-    directory: Path, camera: CameraModel | None = None, rig: RigConfig | None = None
+    directory: Path, camera: CameraModel | None = None, rig: RigConfig | None = None,
+    **model_options,
 ) -> tuple[list[FrameResult], list]:
     """Track a cached synthetic sequence (``tracking_set``) frame by frame.
 
-    With the true camera of the set unless ``camera`` (e.g. a calibration of it) is given.
+    With the true camera of the set unless ``camera`` (e.g. a calibration of it) is given;
+    ``model_options`` go to :meth:`TrackerModel.from_rig` (``fixed_height``, ``height_map``).
     Returns the results and the true ``RobotState`` of every frame.
     """
     from dozervision.synth.tracking import read_truth
@@ -81,7 +83,7 @@ def track_sequence(
     meta = json.loads((directory / "truth.json").read_text())
     cam = camera_from_json(meta["camera"], str(directory / "truth.json")) if camera is None \
         else camera
-    model = TrackerModel.from_rig(cam, rig or default_rig())
+    model = TrackerModel.from_rig(cam, rig or default_rig(), **model_options)
     truth = read_truth(directory)
     state = TrackerState()
     results = []

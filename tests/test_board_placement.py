@@ -77,3 +77,70 @@ def test_track_heightmap_warns_when_the_placements_differ(tmp_path):
     warned = [ln for ln in runs["other"].stderr.splitlines() if "placement" in ln]
     assert len(warned) == 1 and "'lab-west'" in warned[0] and "'lab-east'" in warned[0]
     assert "placement" not in runs["same"].stderr and "placement" not in runs["old"].stderr
+
+
+def test_pose_log_records_the_placement_and_aux_warns_when_a_map_differs(tmp_path):
+    """`track --log` writes the tracking camera's placement before the header; `aux` keeps it
+    in aux.csv and warns, one line per map, when a map's placement is another."""
+    from dozervision.synth.rigs import tracking_camera
+    from dozervision.tracking.poselog import (
+        COLUMNS,
+        log_placement,
+        read_pose_log,
+        read_pose_log_meta,
+    )
+
+    east = BoardPlacement("lab-east", (7, 5), 150.0)
+    cam = tmp_path / "tracking.yaml"
+    save_camera(tracking_camera(True), cam, east)
+    log = tmp_path / "poses.csv"
+    p = run_cli("track", "--source", "synth", "--max-frames", "5", "--camera", str(cam),
+                "--log", str(log), "--quiet")
+    assert p.returncode == 0, p.stderr
+    first, header = log.read_text().splitlines()[:2]
+    assert first.startswith("# floor_placement: ") and header.split(",") == list(COLUMNS)
+    assert log_placement(read_pose_log_meta(log)) == east
+    assert len(read_pose_log(log)) == 5
+    same = flat_map(tmp_path / "same.npz", east)
+    other = flat_map(tmp_path / "other.npz", BoardPlacement("lab-east", (9, 6), 30.0))
+    runs = {}
+    for name, post in (("same", same), ("other", other)):
+        out = tmp_path / f"aux_{name}.csv"
+        runs[name] = run_cli("aux", "--heightmap", str(same), "--post", str(post), "--poses",
+                             str(log), "-o", str(out))
+        assert runs[name].returncode == 0, runs[name].stderr
+        assert log_placement(read_pose_log_meta(out)) == east  # carried into aux.csv
+        assert len(read_pose_log(out)) == 5
+    assert "placement" not in runs["same"].stderr
+    warned = [ln for ln in runs["other"].stderr.splitlines() if "placement" in ln]
+    assert len(warned) == 1 and str(other) in warned[0] and "9x6" in warned[0]
+
+
+def test_pose_log_metadata_lines_read_back_and_bad_ones_are_one_line(tmp_path):
+    import pytest
+
+    from dozervision.errors import UserError
+    from dozervision.tracking.poselog import PoseLogWriter, read_pose_log, read_pose_log_meta
+    from dozervision.tracking.tracker import LOST, FrameResult
+
+    log = tmp_path / "p.csv"
+    settings = {"exposure_us": 2000.0, "gain_db": None, "white_balance_k": 4500.0}
+    with PoseLogWriter(log, meta={"camera_settings": settings, "floor_placement": None}) as w:
+        w.write(FrameResult(0.0, 0, LOST, None))
+    assert read_pose_log_meta(log) == {"camera_settings": settings}
+    assert [r.status for r in read_pose_log(log)] == [LOST]
+    lines = log.read_text().splitlines()
+    foreign = tmp_path / "foreign.csv"  # a comment of another tool is skipped, not read
+    foreign.write_text("\n".join(["# exported by a spreadsheet", *lines, "0.1,1,bad"]) + "\n")
+    with pytest.raises(UserError, match=r"foreign\.csv:5: expected"):  # line numbers count it
+        read_pose_log(foreign)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(["# floor_placement: {not json", *lines[1:]]) + "\n")
+    with pytest.raises(UserError, match=r"bad\.csv:1: the floor_placement line is not JSON"):
+        read_pose_log(bad)
+
+
+def test_track_camera_settings_are_refused_for_a_recording(tmp_path):
+    p = run_cli("track", "--source", "synth", "--max-frames", "2", "--exposure", "2000")
+    assert p.returncode == 2
+    assert p.stderr.count("\n") == 1 and "--exposure" in p.stderr and "camera" in p.stderr

@@ -35,3 +35,18 @@ def number(
         return v
 
     return parse
+
+
+_positive = number("a positive number", low=0, low_open=True)
+_any = number("a number")
+
+
+def add_camera_settings(p: argparse.ArgumentParser, exposure_default: str = "the driver's"
+                        ) -> None:
+    """``--exposure US``, ``--gain DB``, ``--white-balance K``: a live camera's settings fixed
+    for the run (:class:`dozervision.tracking.sources.CameraSettings`)."""
+    p.add_argument("--exposure", type=_positive, default=None, metavar="US",
+                   help=f"fixed exposure, us (default: {exposure_default})")
+    p.add_argument("--gain", type=_any, default=None, metavar="DB", help="fixed gain, dB")
+    p.add_argument("--white-balance", type=_positive, default=None, metavar="K",
+                   help="fixed white balance, K")

@@ -7,6 +7,7 @@ The work is :func:`dozervision.profile.aux_run.run_aux`'s; this prints what it w
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     known = ", ".join(f"{name[:-3]} {n}" for name, n in s.known.items())
     print(f"{s.rows} rows, {s.found} with a pose; known: {known}")
     print(f"wrote {s.output}")
+    for line in s.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     if s.plot is not None:
         print(f"wrote {s.plot}")
     return 0

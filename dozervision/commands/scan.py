@@ -12,14 +12,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from dozervision.commands.argtypes import number
+from dozervision.commands.argtypes import add_camera_settings, number
 from dozervision.errors import UserError
 
 _count = number("a whole number >= 0", integer=True, low=0)
 _positive_int = number("a whole number", integer=True, low=1)
 _seconds = number("a time in s", low=0, low_open=True)
 _positive = number("a positive number", low=0, low_open=True)
-_any = number("a number")
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -60,11 +59,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="wait for PC1's first heartbeat (default 3)")
     s.add_argument("--fps", type=_positive, default=30.0,
                    help="camera frame rate, Hz (default 30)")
-    s.add_argument("--exposure", type=_positive, default=None, metavar="US",
-                   help="fixed exposure, us (default: the driver's; synthetic: 4000)")
-    s.add_argument("--gain", type=_any, default=None, metavar="DB", help="fixed gain, dB")
-    s.add_argument("--white-balance", type=_positive, default=None, metavar="K",
-                   help="fixed white balance, K")
+    add_camera_settings(s, "the driver's; synthetic: 4000")
     s.add_argument("--frame-period", type=_positive_int, default=100, metavar="MS",
                    help="--hw-trigger: shortest time between triggers, ms (default 100)")
     s.add_argument("--jobs", type=_positive_int, default=1, metavar="N",

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dozervision.commands.argtypes import number
+from dozervision.commands.argtypes import add_camera_settings, number
 from dozervision.errors import UserError
 
 if TYPE_CHECKING:
@@ -63,6 +63,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--height-calibration-frames", type=_natural_int, default=15, metavar="N",
                    help="the first N posed frames, the robot on the bare floor, calibrate each "
                         "target's effective diameter (default 15; 0: the rig's diameters)")
+    add_camera_settings(p)  # a live camera only; what the driver reports goes into the log
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
@@ -85,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
             ctrl_c_ends_run=getattr(args, "ctrl_c_ends_run", True),
             heightmap_path=args.heightmap, candidates_path=args.candidates,
             fixed_height=args.fixed_height,
-            height_calibration_frames=args.height_calibration_frames)
+            height_calibration_frames=args.height_calibration_frames,
+            camera_settings=(args.exposure, args.gain, args.white_balance))
     except SessionStopped as stopped:
         if stopped.result.summary.frames:
             _report(stopped.result, args.quiet)

@@ -28,7 +28,14 @@ from dozervision.profile.variables import (
     post_heights,
     profile_variables,
 )
-from dozervision.tracking.poselog import COLUMNS, format_row, read_pose_log
+from dozervision.tracking.poselog import (
+    COLUMNS,
+    format_row,
+    log_placement,
+    meta_lines,
+    read_pose_log,
+    read_pose_log_meta,
+)
 
 #: the columns aux.csv appends to the pose log (``z_b_mm, z_c_mm`` follow with a post map)
 AUX_COLUMNS = (*VARIABLES, "known_min", "flags")
@@ -47,6 +54,8 @@ class AuxSummary:
     found: int
     known: dict[str, int]
     plot: Path | None = None
+    #: one line each: the pose log's and a map's floor poses from different board placements
+    warnings: tuple[str, ...] = ()
 
 
 def _mm(x: float) -> str:
@@ -73,10 +82,11 @@ def aux_fields(prof: ProfileArrays, i: int) -> list[str]:
 
 
 def aux_csv_text(results: list, prof: ProfileArrays,
-                 post: tuple[np.ndarray, np.ndarray] | None) -> str:
-    """The text of aux.csv for the pose-log rows ``results`` and their variables."""
+                 post: tuple[np.ndarray, np.ndarray] | None, meta: dict | None = None) -> str:
+    """The text of aux.csv for the pose-log rows ``results`` and their variables, after the
+    pose log's metadata lines ``meta``."""
     header = [*COLUMNS, *AUX_COLUMNS, *(POST_COLUMNS if post is not None else ())]
-    lines = [",".join(header)]
+    lines = [*meta_lines(meta), ",".join(header)]
     for i, r in enumerate(results):
         row = format_row(r) + aux_fields(prof, i)
         if post is not None:
@@ -123,9 +133,22 @@ def run_aux(heightmap: PathLike, poses: PathLike, output: PathLike, *,
         from dozervision.profile.plot import aux_plot_png
 
         png = aux_plot_png(pre, pa, prof, geometry, regions, z)
-    write_text(output, aux_csv_text(results, prof, z))
+    meta = read_pose_log_meta(poses)
+    write_text(output, aux_csv_text(results, prof, z, meta))
     if png is not None:
         write_bytes(plot, png)  # type: ignore[arg-type]
     known = {n: int(np.count_nonzero(np.isfinite(prof.values[n]))) for n in VARIABLES}
     return AuxSummary(Path(output), len(results), int(np.count_nonzero(~pa.lost)), known,
-                      None if plot is None else Path(plot))
+                      None if plot is None else Path(plot), _placement_warnings(poses, meta, maps))
+
+
+def _placement_warnings(poses: PathLike, meta: dict, maps: list) -> tuple[str, ...]:
+    """One line per map whose floor board placement differs from the pose log's (the two
+    are then not in one world frame; nothing when either records none)."""
+    from dozervision.camera.files import placement_warning
+    from dozervision.laser.heightmap_files import load_placement
+
+    mine = log_placement(meta)
+    lines = (placement_warning(load_placement(path), str(path), mine, str(poses))
+             for path, _ in maps)
+    return tuple(line for line in lines if line is not None)

@@ -18,18 +18,31 @@ After those a log may carry the material-profile columns :data:`OPTIONAL_COLUMNS
 (``dozervision aux`` appends them, in that order, any of them left out):
 :func:`read_pose_log_columns` gives their fields back too, and :func:`read_pose_log` reads a log
 with or without them.
+
+Before the header a log may have metadata lines (:data:`META_KEYS`), each
+``# KEY: JSON``: ``floor_placement`` (the tracking camera file's floor board placement,
+:class:`~dozervision.camera.files.BoardPlacement`: ``{"name": ..., "pattern": [cols, rows],
+"square_mm": ...}``) and ``camera_settings`` (what a live camera's driver reported for the
+fixed exposure, gain and white balance: ``{"exposure_us": ..., "gain_db": ...,
+"white_balance_k": ...}``, null where it reports nothing). :func:`read_pose_log_meta` gives
+them back; the row readers skip them.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dozervision.errors import UserError
 from dozervision.streams import LineFile
 from dozervision.tracking.tracker import LOST, STATUSES, FrameResult, Pose
+
+if TYPE_CHECKING:
+    from dozervision.camera.files import BoardPlacement
 
 #: the pose's columns and the decimals they are written with (mm to 1 um, heading to 1e-4 deg)
 POSE_COLUMNS = (("x_c_mm", 3), ("y_c_mm", 3), ("x_b_mm", 3), ("y_b_mm", 3), ("heading_deg", 4),
@@ -45,6 +58,72 @@ COLUMNS = (*LEGACY_COLUMNS, *(name for name, _, _ in HEIGHT_COLUMNS), "height_st
 #: heights under the blade and the robot centre (mm)
 OPTIONAL_COLUMNS = ("h_a_mm", "h_b_mm", "h_c_mm", "h_r_l_mm", "h_r_r_mm", "h_r_mm", "h_dr_mm",
                     "known_min", "flags", "z_b_mm", "z_c_mm")
+
+
+#: the metadata keys a pose log may carry before its header, in this order
+META_KEYS = ("floor_placement", "camera_settings")
+META_PREFIX = "# "
+
+
+def meta_lines(meta: dict[str, dict] | None) -> list[str]:
+    """The ``# KEY: JSON`` lines of ``meta`` (keys of :data:`META_KEYS`; None values left
+    out), in :data:`META_KEYS`' order."""
+    meta = meta or {}
+    unknown = set(meta) - set(META_KEYS)
+    if unknown:
+        raise ValueError(f"unknown pose-log metadata {sorted(unknown)}")
+    return [f"{META_PREFIX}{key}: {json.dumps(meta[key], sort_keys=True)}"
+            for key in META_KEYS if meta.get(key) is not None]
+
+
+def placement_meta(placement: BoardPlacement | None) -> dict | None:
+    """The ``floor_placement`` entry of a board placement (None for None)."""
+    if placement is None:
+        return None
+    return {"name": placement.name, "pattern": list(placement.pattern),
+            "square_mm": placement.square_mm}
+
+
+def _split_meta(path: Path, lines: list[str]) -> tuple[dict[str, dict], int]:
+    """The metadata of a log's first lines and how many lines they take."""
+    meta: dict[str, dict] = {}
+    n = 0
+    for line in lines:
+        if not line.startswith("#"):
+            break
+        n += 1
+        key, sep, value = line[len(META_PREFIX):].partition(": ")
+        if not sep or key not in META_KEYS:
+            continue  # a comment another tool wrote: kept out of the rows, not read
+        try:
+            entry = json.loads(value)
+        except ValueError:
+            raise UserError(f"{path}:{n}: the {key} line is not JSON") from None
+        if not isinstance(entry, dict):
+            raise UserError(f"{path}:{n}: the {key} line is not a JSON object")
+        meta[key] = entry
+    return meta, n
+
+
+def read_pose_log_meta(path: Path | str) -> dict[str, dict]:
+    """The metadata lines of a pose log (``{}`` for a log without them; see the module doc).
+    An unreadable file or a malformed metadata line is a :class:`UserError`."""
+    path = Path(path)
+    return _split_meta(path, _read_text(path).splitlines())[0]
+
+
+def log_placement(meta: dict[str, dict]) -> BoardPlacement | None:
+    """The board placement of a log's metadata (None if it has none or the entry is
+    malformed)."""
+    from dozervision.camera.files import BoardPlacement
+
+    entry = meta.get("floor_placement") or {}
+    try:
+        pattern = entry["pattern"]
+        return BoardPlacement(str(entry["name"]), (int(pattern[0]), int(pattern[1])),
+                              float(entry["square_mm"]))
+    except (TypeError, KeyError, IndexError, ValueError):
+        return None
 
 
 def _num(x: float, digits: int) -> str:
@@ -71,16 +150,19 @@ class PoseLogWriter:
     checked. A write that fails (a full disk) is a :class:`UserError` naming the file; the rows
     before it stay, whole (a torn row is cut off again). ``extra_columns``: optional columns
     (:data:`OPTIONAL_COLUMNS`, in order) after ``status``, filled by :meth:`write`'s ``extra``.
+    ``meta``: the metadata lines written before the header (:func:`meta_lines`).
     """
 
-    def __init__(self, path: Path | str, extra_columns: tuple[str, ...] = ()) -> None:
+    def __init__(self, path: Path | str, extra_columns: tuple[str, ...] = (),
+                 meta: dict[str, dict] | None = None) -> None:
         if not _in_order(extra_columns):
             raise ValueError(f"extra columns must be some of {OPTIONAL_COLUMNS}, in order")
         self.path = Path(path)
         self.extra_columns = extra_columns
+        head = "".join(line + "\r\n" for line in meta_lines(meta))
         self._file = LineFile(self.path, "the pose log")
         try:
-            self._file.append(_line(COLUMNS + extra_columns))
+            self._file.append(head + _line(COLUMNS + extra_columns))
         except UserError:
             self._file.close()
             self.path.unlink(missing_ok=True)  # not even the header fits: leave no empty log
@@ -123,13 +205,9 @@ def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str
     """The rows of a pose log and the fields of each optional column it has (name -> one
     string per row, empty where unknown), as in :func:`read_pose_log`."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not a pose log (not UTF-8 text)") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the pose log: {exc.strerror}") from None
-    reader = csv.reader(text.splitlines())
+    lines = _read_text(path).splitlines()
+    skip = _split_meta(path, lines)[1]
+    reader = csv.reader(lines[skip:])
     header = next(reader, None)
     base = COLUMNS if header is not None and tuple(header[:len(COLUMNS)]) == COLUMNS \
         else LEGACY_COLUMNS
@@ -138,7 +216,7 @@ def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str
         raise UserError(f"{path}: not a pose log (expected the header {','.join(COLUMNS)}, "
                         f"then optionally some of {','.join(OPTIONAL_COLUMNS)} in that order)")
     results, columns = [], {name: [] for name in extra}
-    for line_no, fields in enumerate(reader, start=2):
+    for line_no, fields in enumerate(reader, start=skip + 2):
         if len(fields) != len(base) + len(extra):
             raise UserError(f"{path}:{line_no}: expected {len(base) + len(extra)} fields, "
                             f"got {len(fields)}")
@@ -146,6 +224,15 @@ def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str
         for name, f in zip(extra, fields[len(base):], strict=True):
             columns[name].append(f)
     return results, columns
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text()
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a pose log (not UTF-8 text)") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read the pose log: {exc.strerror}") from None
 
 
 def _in_order(names: tuple[str, ...]) -> bool:

@@ -42,6 +42,7 @@ from dozervision.tracking.sources import (
     IMAGE_SUFFIXES,
     SIDECAR_NAME,
     VIDEO_SUFFIXES,
+    CameraSettings,
     Frame,
     FrameSource,
     open_source,
@@ -256,6 +257,7 @@ def run_session(
     ctrl_c_ends_run: bool = True, warn: Callable[[str], None] | None = None,
     heightmap_path: Path | None = None, candidates_path: Path | None = None,
     fixed_height: bool = False, height_calibration_frames: int = 15,
+    camera_settings: tuple[float | None, float | None, float | None] = (None, None, None),
 ) -> SessionResult:
     """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
     options).
@@ -277,7 +279,10 @@ def run_session(
     (:mod:`dozervision.tracking.candidates`), every blob each frame's search looked at.
     ``fixed_height``: every target on the rig's target height (POSE heights ASSUMED), else
     measured from the images after ``height_calibration_frames`` posed frames on the bare
-    floor (:mod:`dozervision.tracking.target_height`).
+    floor (:mod:`dozervision.tracking.target_height`). ``camera_settings``: a live camera's
+    fixed exposure (us), gain (dB) and white balance (K), None each for the driver's
+    (:class:`~dozervision.tracking.sources.CameraSettings`); the pose log records what the
+    driver reports, and the tracking camera file's floor board placement.
 
     Bad input (rig, camera, source) and every output that cannot be written are a
     :class:`UserError` before the first frame is tracked. A failure during the run (a full
@@ -294,7 +299,8 @@ def run_session(
                                   height_calibration_frames=height_calibration_frames,
                                   height_map=None if profiler is None else profiler.height_map)
     frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
-                         timestamps=timestamps_path, realtime=realtime, warn=warn)
+                         timestamps=timestamps_path, realtime=realtime, warn=warn,
+                         settings=CameraSettings(*camera_settings))
     summary = Summary()
     interrupted = False
     error = None
@@ -306,7 +312,8 @@ def run_session(
             _check_outputs(log_path, preview_path, serial_log_path, record_path, inputs + [
                 p for p in (camera_path, rig_path, timestamps_path, heightmap_path)
                 if p is not None])
-            log = _open_log(log_path, stack, profiler)
+            log = _open_log(log_path, stack, profiler, _log_meta(
+                _camera_to_load(camera_path, rig)[0], frames))
             record = _open_record(record_path, stack)
             link = _open_link(serial_port, serial_log_path, rig, stack, warn, profiler)
             # the summary times a frame up to its pose published and logged: the recording
@@ -487,12 +494,13 @@ def _open_profiler(path: Path | None, rig: RigConfig) -> _ProfileStage | None:
 class _LogOutput:
     """The pose log (CSV), one row per frame (with the profile columns when ``profiler``)."""
 
-    def __init__(self, path: Path, profiler: _ProfileStage | None = None) -> None:
+    def __init__(self, path: Path, profiler: _ProfileStage | None = None,
+                 meta: dict | None = None) -> None:
         from dozervision.profile.aux_run import AUX_COLUMNS
         from dozervision.tracking.poselog import PoseLogWriter
 
         self._profiler = profiler
-        self._writer = PoseLogWriter(path, AUX_COLUMNS if profiler is not None else ())
+        self._writer = PoseLogWriter(path, AUX_COLUMNS if profiler is not None else (), meta)
 
     def write(self, arrived: Arrived, result: FrameResult) -> None:
         if self._profiler is None:
@@ -624,10 +632,22 @@ class _RecordOutput:
 
 
 def _open_log(path: Path | None, stack: contextlib.ExitStack,
-              profiler: _ProfileStage | None = None) -> _LogOutput | None:
+              profiler: _ProfileStage | None = None, meta: dict | None = None
+              ) -> _LogOutput | None:
     if path is None:
         return None
-    return stack.enter_context(contextlib.closing(_LogOutput(path, profiler)))
+    return stack.enter_context(contextlib.closing(_LogOutput(path, profiler, meta)))
+
+
+def _log_meta(camera: Path, frames: FrameSource) -> dict:
+    """The pose log's metadata lines: the tracking camera's floor board placement and what a
+    live camera's driver reports for the fixed settings."""
+    from dozervision.camera.files import read_placement
+    from dozervision.tracking.poselog import placement_meta  # the log's own module
+
+    settings = getattr(frames, "settings", None)
+    return {"floor_placement": placement_meta(read_placement(camera)),
+            "camera_settings": None if settings is None else settings.to_json()}
 
 
 def _open_record(path: Path | None, stack: contextlib.ExitStack) -> _RecordOutput | None:

@@ -126,6 +126,11 @@ class CameraSettings:
         return {"exposure_us": self.exposure_us, "gain_db": self.gain_db,
                 "white_balance_k": self.white_balance_k}
 
+    def any_fixed(self) -> bool:
+        """Whether any of the three is given (not left to the driver)."""
+        return any(v is not None for v in (self.exposure_us, self.gain_db,
+                                           self.white_balance_k))
+
 
 def apply_camera_settings(cap: cv2.VideoCapture, wanted: CameraSettings) -> CameraSettings:
     """Fix ``wanted`` on an open capture (automatic exposure and white balance off first, where
@@ -872,6 +877,9 @@ def open_source(spec: str, *, fps: float | None = None, default_fps: float = DEF
     if timestamps is not None and not is_sequence:
         raise UserError(f"{timestamps}: a timestamps file applies to image sequences only,"
                         f" not to {spec}")
+    if settings is not None and settings.any_fixed() and not re.fullmatch(r"\d+", spec):
+        raise UserError(f"{spec}: --exposure, --gain and --white-balance fix a camera's "
+                        "settings (a camera index such as 0), not a recording's")
     if re.fullmatch(r"\d+", spec):
         index = int(spec)
         return CameraSource(camera_opener(index, fps, settings), f"cam{index}",

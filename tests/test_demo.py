@@ -88,7 +88,10 @@ def test_the_pass_scenario_rises_with_the_scan_pile():
     lost = (pile.heights.astype(float) - cut.field.heights)[cut.swath].sum() * c2
     assert cut.field.heights[cut.swath].max() == 0.0
     assert abs(lost - cut.removed_cm3) < 1e-3 * cut.removed_cm3
-    assert 0.2 * cut.removed_cm3 < cut.added_cm3 < 0.25 * cut.removed_cm3
+    # the whole spill is in the field, the ridges' tails a hair above the floor too
+    assert abs(cut.added_cm3 - cut.spill_share * cut.removed_cm3) < 1e-5 * cut.added_cm3
+    gained = (cut.field.heights.astype(float) - pile.heights)[cut.ridges].sum() * c2
+    assert abs(gained - cut.added_cm3) < 1e-3 * cut.added_cm3
 
 
 @pytest.mark.slow

@@ -149,8 +149,6 @@ def pass_cut(seed: int = 0, rig=None):
     ``pass``'s line (Y = ``PASS_LINE_Y_MM``), its edge at the small target, ``centre_to_blade``
     ahead of the robot centre, from where the robot starts to 1150 mm, over the scan pile of
     ``seed``; ridges of ``[robot] ridge_width``."""
-    from dataclasses import replace
-
     from dozervision.config import default_rig
     from dozervision.synth.pass_scene import cut_pass
     from dozervision.synth.scan import make_pile
@@ -158,18 +156,9 @@ def pass_cut(seed: int = 0, rig=None):
 
     rig = rig or default_rig()
     x_from = PASS_X_MM[0] + rig.targets.centre_to_blade_mm
-    cut = cut_pass(make_pile(seed), y_b_mm=PASS_LINE_Y_MM, x_from_mm=x_from, x_to_mm=1150.0,
-                   blade_width_mm=rig.robot.blade_width_mm,
-                   ridge_width_mm=rig.robot.ridge_width_mm)
-    # the ridges' tails below 0.05 mm are floor: the renderer's ray march crawls over a
-    # surface a hair above the floor (an endless approach to its bound); their volume leaves
-    # the truth with them
-    h = cut.field.heights
-    tails = cut.ridges & (h > 0) & (h < 0.05)
-    lost = float(h[tails].astype(np.float64).sum() * cut.field.cell ** 2 / 1000.0)
-    field = replace(cut.field, heights=np.where(tails, np.float32(0), h).astype(np.float32))
-    return replace(cut, field=field, added_cm3=cut.added_cm3 - lost,
-                   ridges=cut.ridges & ~tails)
+    return cut_pass(make_pile(seed), y_b_mm=PASS_LINE_Y_MM, x_from_mm=x_from, x_to_mm=1150.0,
+                    blade_width_mm=rig.robot.blade_width_mm,
+                    ridge_width_mm=rig.robot.ridge_width_mm)
 
 
 def pile_after_renderer(seed: int = 0, supersample: int = 1) -> ScanRenderer:

@@ -645,9 +645,11 @@ def _march(
             inv_down = np.where(down, -1.0 / np.where(down, dza, -1.0), 0.0)
             for r, bnd in zip(radii, bounds, strict=True):
                 m = qz - bnd
-                # going down, stop at the bound's height unless that is the floor itself
-                s = np.where(down & (bnd > 0), np.minimum(r * inv_dxy[act], m * inv_down),
-                             r * inv_dxy[act])
+                # going down, stop at the bound's height unless that is the floor itself; a
+                # ray already there (within 1 nm: its step to the bound may be below the
+                # resolution of t, and t would never move) takes fine steps from here on
+                to_bound = np.where(down & (bnd > 0), m * inv_down, np.inf)
+                s = np.where(to_bound < 1e-6, 0.0, np.minimum(r * inv_dxy[act], to_bound))
                 step = np.where(m > 0, np.maximum(step, s), step)
         else:
             # a flat floor: nothing to meet above Z = 0

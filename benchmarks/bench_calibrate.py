@@ -21,16 +21,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from dozervision.camera.calibration import calibrate_intrinsics
 from dozervision.camera.calibration_run import detect_views
 from dozervision.camera.files import save_camera
 from dozervision.synth.datasets import calibration_set
 
+#: the plain script, once: run as a whole process (``PLAIN_SCRIPT``) and, its function taken
+#: out, in this process (:func:`plain_opencv`)
+PLAIN_CODE = """
+import cv2, numpy as np
 
-def plain_opencv(files: list[Path]) -> float:
+
+def plain_opencv(files, out=None):
     obj = np.zeros((54, 3), np.float32)
     obj[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 30.0
     objs, imgs = [], []
@@ -44,7 +46,17 @@ def plain_opencv(files: list[Path]) -> float:
             objs.append(obj)
             imgs.append(corners)
     rms, k, d, _r, _t = cv2.calibrateCamera(objs, imgs, grey.shape[::-1], None, None)
+    if out is not None:
+        fs = cv2.FileStorage(out, cv2.FILE_STORAGE_WRITE)
+        fs.write("camera_matrix", k)
+        fs.write("distortion_coefficients", d)
+        fs.release()
     return float(k[0, 0])
+"""
+PLAIN_SCRIPT = PLAIN_CODE + "\nimport sys\nplain_opencv(sys.argv[2:], sys.argv[1])\n"
+_plain: dict = {}
+exec(PLAIN_CODE, _plain)
+plain_opencv = _plain["plain_opencv"]
 
 
 def ours(files: list[Path], out: Path, jobs: int = 2) -> float:
@@ -52,28 +64,6 @@ def ours(files: list[Path], out: Path, jobs: int = 2) -> float:
     res = calibrate_intrinsics([str(f) for f in files], dets, (9, 6), 30.0, size)
     save_camera(res.camera, out)
     return res.camera.fx
-
-
-PLAIN_SCRIPT = """
-import sys, cv2, numpy as np
-obj = np.zeros((54, 3), np.float32)
-obj[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 30.0
-objs, imgs = [], []
-for f in sys.argv[2:]:
-    grey = cv2.imread(f, cv2.IMREAD_GRAYSCALE)
-    ok, corners = cv2.findChessboardCorners(
-        grey, (9, 6), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    if ok:
-        cv2.cornerSubPix(grey, corners, (11, 11), (-1, -1),
-                         (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.1))
-        objs.append(obj)
-        imgs.append(corners)
-rms, k, d, _r, _t = cv2.calibrateCamera(objs, imgs, grey.shape[::-1], None, None)
-fs = cv2.FileStorage(sys.argv[1], cv2.FILE_STORAGE_WRITE)
-fs.write("camera_matrix", k)
-fs.write("distortion_coefficients", d)
-fs.release()
-"""
 
 
 def _wall(cmd: list[str]) -> float:

@@ -22,7 +22,7 @@ from dataclasses import fields
 from pathlib import Path
 
 import pytest
-from conftest import wait_until
+from conftest import fill_fs, wait_until
 
 from dozervision.errors import UserError
 from dozervision.link import protocol as p
@@ -545,19 +545,22 @@ def test_a_port_that_never_opens_or_a_silent_pc1_is_one_line(tmp_path, peer):
                             "(0 B received)")
 
 
-@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_a_log_that_cannot_be_written_stops_the_log_not_the_link(peer):
-    with Link(str(peer.link_path), log="/dev/full", heartbeat_hz=50) as link:
+def test_a_log_that_cannot_be_written_stops_the_log_not_the_link(peer, small_fs):
+    fill_fs(small_fs, leave_bytes=4096)  # a real file system that fills up during the run
+    log = small_fs / "link.jsonl"
+    with Link(str(peer.link_path), log=log, heartbeat_hz=50) as link:
         peer.heartbeat()
         assert link.wait_for_pc1(1.0) is not None
-        for k in range(200):  # enough lines to overflow the log's buffer
+        for k in range(200):  # far more lines than fit
             link.publish_pose(pose(k))
             time.sleep(0.005)
         assert link.flush()
         st = link.stats()
-    assert st.log_error == "cannot write /dev/full: No space left on device"
-    assert st.trouble().endswith("the frame log stopped: cannot write /dev/full: No space "
-                                 "left on device")
+    assert st.log_error == f"{log}: cannot write the frame log (no space left on the device)"
+    assert st.trouble().endswith(f"the frame log stopped: {st.log_error}")
+    # every line in the log is whole (each is in the kernel when written, a torn one cut off)
+    lines = log.read_text().splitlines()
+    assert lines and all(json.loads(line)["t"] > 0 for line in lines)
     # the writer kept going after the log failed: every pose up to the last reached PC1
     # (a few superseded: 200 Hz is more than the line carries)
     assert wait_until(lambda: peer.msgs(p.Pose)[-1].frame == 199)

@@ -352,7 +352,10 @@ def test_log_that_fills_the_disk_during_the_run_is_one_line(tmp_path, small_fs):
     log = small_fs / "pc1.jsonl"
     proc = run_cli("sim-pc1", "--pty", str(tmp_path / "pc1"), "--duration", "30",
                    "--heartbeat-hz", "200", "--log", str(log))
-    assert_one_line_error(proc, f"cannot write log {log}: No space left on device")
+    assert_one_line_error(proc, f"{log}: cannot write the frame log (no space left on the "
+                                "device)")
+    lines = log.read_text().splitlines()  # what was written before is whole
+    assert lines and all(json.loads(line)["dir"] in ("rx", "tx", "event") for line in lines)
     assert "sim-pc1 summary" in proc.stdout  # the run ended, with its summary
     assert not (tmp_path / "pc1").exists()
 

@@ -84,10 +84,11 @@ def test_faults_are_counted_and_never_misread(tmp_path, sims):
     false_accepts = [r for r in received if sent.get((r["msg"], r["seq"])) != r["fields"]]
     assert false_accepts == []
     assert sum(r["msg"] == "POSE" for r in received) == pose["received"] < 80
-    # every corrupted frame was rejected and counted (a corruption of a delimiter may merge
-    # two frames into one rejection); every lost one shows as a gap
+    # every corrupted frame was rejected and counted; a flipped bit that makes a zero byte
+    # splits its frame at a false delimiter into two rejected pieces, so one corruption may
+    # count twice; every lost one shows as a gap
     rejected = rx["crc_errors"] + rx["length_errors"] + rx["cobs_errors"] + rx["unknown_ids"]
-    assert rx["injected_corruptions"] >= rejected >= 0.8 * rx["injected_corruptions"]
+    assert 2 * rx["injected_corruptions"] >= rejected >= 0.8 * rx["injected_corruptions"]
     accepted = len(received)
     assert accepted + rejected + rx["injected_drops"] >= len(sent) - 2  # nothing else lost
     assert rx["seq_gaps"] >= rx["injected_drops"]

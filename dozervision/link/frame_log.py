@@ -13,10 +13,10 @@ import threading
 import time
 from enum import IntEnum, IntFlag
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-from dozervision.errors import UserError
 from dozervision.link import protocol as p
+from dozervision.streams import LineFile
 
 __all__ = ["FrameLog", "message_fields"]
 
@@ -45,17 +45,17 @@ class FrameLog:
     Frame lines: ``{"t": unix s, "dir": "tx"|"rx", "msg": NAME, "seq": n, "fields": {...}}``,
     optionally with ``"fault": "dropped"|"corrupted"`` (the emulator's injected faults).
     Event lines: ``{"t": unix s, "dir": "event", "event": NAME, "detail": text}``.
+
+    A stream (:class:`dozervision.streams.LineFile`): the path is checked first (an existing
+    directory, not a device or a directory itself), every line is in the kernel when the call
+    returns (a crash loses none), and a write that fails (a full disk) is a
+    :class:`~dozervision.errors.UserError` naming the file, with the lines before it whole.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f: IO[str] | None = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
-        except OSError as exc:
-            raise UserError(f"cannot write log {path}: {exc.strerror or exc}") from None
+        self._file = LineFile(self.path, "the frame log")
         self._lock = threading.Lock()
-        self._last_flush = time.monotonic()
         self.lines = 0
 
     def frame(self, direction: str, msg: p.Message, seq: int, fault: str | None = None) -> None:
@@ -74,17 +74,12 @@ class FrameLog:
     def _write(self, rec: dict[str, Any]) -> None:
         line = json.dumps(rec, separators=(",", ":")) + "\n"
         with self._lock:
-            if self._f is None:
+            if self._file.closed:
                 return
-            self._f.write(line)
+            self._file.append(line)
             self.lines += 1
-            now = time.monotonic()
-            if now - self._last_flush > 1.0:
-                self._f.flush()
-                self._last_flush = now
 
     def close(self) -> None:
+        """Close the file (fsynced). Idempotent."""
         with self._lock:
-            if self._f is not None:
-                self._f.close()
-                self._f = None
+            self._file.close()

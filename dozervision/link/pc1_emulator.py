@@ -46,6 +46,7 @@ from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import FrameLog
 from dozervision.link.pc1_model import Motion, Note, Pc1Model, Pc1Options, Sent, Trigger
+from dozervision.streams import LineFile
 
 __all__ = ["MotorTruth", "Pc1Emulator", "Port", "PtyPort", "SerialPort", "run_pc1_emulator",
            "summary_text"]
@@ -462,14 +463,11 @@ class Pc1Emulator:
             return
         try:
             self.log.frame(direction, msg, seq, fault)
-        except OSError as exc:
-            self.log_error = f"cannot write log {self.log.path}: {exc.strerror or exc}"
+        except UserError as exc:
+            self.log_error = str(exc)  # names the file and why
             bad, self.log = self.log, None
             self._stop = True
-            try:
-                bad.close()
-            except OSError:
-                pass
+            bad.close()
 
     def _say(self, text: str) -> None:
         """A line about the port (printed even when quiet)."""
@@ -511,7 +509,7 @@ def run_pc1_emulator(
     try:
         where: Port = SerialPort(port, opts.baud) if port is not None else PtyPort(pty_link)
     except UserError:
-        _close_log(log, log_path)
+        _close_log(log)
         raise
     truth = MotorTruth(motor_state_path) if motor_state_path is not None else None
     emulator = Pc1Emulator(where, opts, log=log, out=out, on_trigger=on_trigger, truth=truth)
@@ -519,10 +517,10 @@ def run_pc1_emulator(
         summary = emulator.run()
     finally:
         where.close()
-        error = _close_log(emulator.log, log_path)
+        _close_log(emulator.log)
     print(summary_text(summary), file=out, flush=True)
-    if emulator.log_error or error:
-        raise UserError(emulator.log_error or error or "")
+    if emulator.log_error:
+        raise UserError(emulator.log_error)
     if summary_path:
         from dozervision.outputs import write_text
 
@@ -532,25 +530,18 @@ def run_pc1_emulator(
 
 def _open_log(path: Path) -> FrameLog:
     """The frame log at ``path``, after a write that proves it can be written (one line)."""
-    try:  # a full disk (or /dev/full) accepts the open and fails the first write
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "w", encoding="utf-8") as f:
-            f.write("\n")
-            f.flush()
-    except OSError as exc:
-        raise UserError(f"cannot write log {path}: {exc.strerror or exc}") from None
+    probe = LineFile(path, "the frame log")  # a full disk accepts the open, fails the write
+    try:
+        probe.append("\n")
+    finally:
+        probe.close()
     return FrameLog(path)  # truncates the probe line again
 
 
-def _close_log(log: FrameLog | None, path: Path | None) -> str | None:
-    """Close ``log``; the one-line reason if its last lines could not be written."""
-    if log is None:
-        return None
-    try:
+def _close_log(log: FrameLog | None) -> None:
+    """Close ``log`` (every line it took is in the file already: nothing can fail here)."""
+    if log is not None:
         log.close()
-    except OSError as exc:
-        return f"cannot write log {path}: {exc.strerror or exc}"
-    return None
 
 
 def summary_text(s: dict[str, Any]) -> str:

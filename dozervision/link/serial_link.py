@@ -794,7 +794,7 @@ class Link:
         if log is not None:
             try:
                 log.event(name, detail)
-            except OSError as exc:
+            except UserError as exc:
                 self._log_failed(exc)
 
     def _log_frame(self, direction: str, msg: p.Message, seq: int) -> None:
@@ -802,22 +802,18 @@ class Link:
         if log is not None:
             try:
                 log.frame(direction, msg, seq)
-            except OSError as exc:
+            except UserError as exc:
                 self._log_failed(exc)
 
-    def _log_failed(self, exc: OSError) -> None:
+    def _log_failed(self, exc: UserError) -> None:
         """The log cannot be written (disk full, file gone): stop logging, never the link."""
-        self._log_error = f"cannot write {self._log_path}: {exc.strerror or exc}"
+        self._log_error = str(exc)  # names the file and why
         self._close_log()
 
     def _close_log(self) -> None:
         log, self._log = self._log, None
         if log is not None:
-            try:
-                log.close()
-            except OSError as exc:
-                self._log_error = self._log_error or (
-                    f"cannot write {self._log_path}: {exc.strerror or exc}")
+            log.close()
 
     def _lose_port(self, ser: serial.SerialBase, why: str) -> None:
         """Mark ``ser`` as gone (called with self._cv held); the reader closes and reopens."""

@@ -356,6 +356,7 @@ def test_log_that_fills_the_disk_during_the_run_is_one_line(tmp_path, small_fs):
                                 "device)")
     lines = log.read_text().splitlines()  # what was written before is whole
     assert lines and all(json.loads(line)["dir"] in ("rx", "tx", "event") for line in lines)
+    assert json.loads(lines[0])["event"] == "log_open"  # the write that proved it writable
     assert "sim-pc1 summary" in proc.stdout  # the run ended, with its summary
     assert not (tmp_path / "pc1").exists()
 

@@ -46,7 +46,6 @@ from dozervision.errors import UserError
 from dozervision.link import protocol as p
 from dozervision.link.frame_log import FrameLog
 from dozervision.link.pc1_model import Motion, Note, Pc1Model, Pc1Options, Sent, Trigger
-from dozervision.streams import LineFile
 
 __all__ = ["MotorTruth", "Pc1Emulator", "Port", "PtyPort", "SerialPort", "run_pc1_emulator",
            "summary_text"]
@@ -529,13 +528,15 @@ def run_pc1_emulator(
 
 
 def _open_log(path: Path) -> FrameLog:
-    """The frame log at ``path``, after a write that proves it can be written (one line)."""
-    probe = LineFile(path, "the frame log")  # a full disk accepts the open, fails the write
-    try:
-        probe.append("\n")
-    finally:
-        probe.close()
-    return FrameLog(path)  # truncates the probe line again
+    """The frame log at ``path``, its first line (the ``log_open`` event) written: it can be
+    written."""
+    log = FrameLog(path)
+    try:  # a full disk accepts the open and fails the first write: find out now
+        log.event("log_open", "sim-pc1")
+    except UserError:
+        log.close()
+        raise
+    return log
 
 
 def _close_log(log: FrameLog | None) -> None:

@@ -199,6 +199,7 @@ class LaserConfig:
     stripe_estimator: str
     wavelength_mm: float
     triangulation: str
+    approach_microsteps: int = 4
 
     @property
     def microstep_deg(self) -> float:
@@ -266,6 +267,7 @@ class SerialConfig:
     baud: int
     ack_timeout_s: float
     pc1_lost_s: float
+    step_retries: int = 5
 
 
 @dataclass(frozen=True)
@@ -529,6 +531,12 @@ SCHEMA: dict[str, Section] = {
             "Height model: 'ray_plane' (exact) or 'reference' (A.24-A.30).",
             choices=("ray_plane", "reference"),
         ),
+        "approach_microsteps": Key(
+            "approach_microsteps", "int",
+            "Backlash: a live scan approaches its first frame (and a resumed one) from this "
+            "many microsteps below, in the scan's direction (optional: 4).",
+            ge=0, le=6400, unit="microsteps",
+        ),
     }),
     "heightmap": Section(HeightmapConfig, "The height-map grid.", {
         "cell_size": Key("cell_size_mm", "length", "Side of one grid cell.", **_POS),
@@ -552,6 +560,11 @@ SCHEMA: dict[str, Section] = {
             "pc1_lost_s", "time",
             "PC2 declares PC1 lost after this long without a frame from it; PC1 must send "
             "heartbeats at least every third of it.", **_POS
+        ),
+        "step_retries": Key(
+            "step_retries", "int",
+            "Resends of an unanswered STEP_REQ (same frame and target) before a live scan "
+            "stops (optional: 5).", ge=0, le=1000,
         ),
     }),
 }

@@ -348,6 +348,20 @@ def test_a_rig_file_from_before_the_target_polarity_keys_still_loads(tmp_path: P
     assert "[targets] polarity" in error_of(tmp_path, edited("targets", "polarity", '"grey"'))
 
 
+def test_a_rig_file_from_before_the_live_scan_keys_still_loads(tmp_path: Path) -> None:
+    """[laser] approach_microsteps and [serial] step_retries came with the live scan: a rig
+    file without them loads with the defaults the scan had as options; bounds still hold."""
+    text = DEFAULT_TEXT
+    for key in ("approach_microsteps", "step_retries"):
+        assert re.search(rf"(?m)^{key}\s*=", text), key
+        text = _without(text, key)
+    rig = load_text(tmp_path, text)
+    assert (rig.laser.approach_microsteps, rig.serial.step_retries) == (4, 5)
+    assert "[serial] step_retries" in error_of(tmp_path, edited("serial", "step_retries", "-1"))
+    assert "[laser] approach_microsteps" in error_of(
+        tmp_path, edited("laser", "approach_microsteps", "2.5"))
+
+
 def _without(text: str, key: str) -> str:
     return "\n".join(line for line in text.splitlines()
                      if not re.match(rf"^{key}\s*=", line)) + "\n"

@@ -40,7 +40,7 @@ from dozervision.synth.live_camera import LiveScanCamera, noise_key, write_truth
 from dozervision.synth.scan import scan_renderer
 
 FRAMES, COARSE = 16, 4
-APPROACH = 4
+APPROACH = 6  # not the rig file's 4: the CLI scans take it from their rig file
 RIG_TOML = Path(__file__).resolve().parents[1] / "dozervision" / "data" / "rig.toml"
 
 
@@ -48,6 +48,8 @@ def rig_file(directory: Path, frames: int, coarse: int) -> Path:
     text = RIG_TOML.read_text()
     text = re.sub(r"^frames = 275", f"frames = {frames}", text, flags=re.M)
     text = re.sub(r"^coarse_frames = 60", f"coarse_frames = {coarse}", text, flags=re.M)
+    text = re.sub(r"^approach_microsteps = 4", f"approach_microsteps = {APPROACH}", text,
+                  flags=re.M)
     path = directory / f"rig_{frames}.toml"
     path.write_text(text)
     return path
@@ -391,6 +393,7 @@ def test_two_processes_faults_kill_and_resume(setup, reference, tmp_path):
 def test_ctrl_c_then_resume(setup, reference, tmp_path):
     out = kill_and_resume(setup, setup.rig_path, FRAMES, tmp_path, kill_at=5, faults=[],
                           sig=signal.SIGINT)
+    assert read_scan(out).manifest["live"]["approach_usteps"] == APPROACH  # the rig file's
     assert frames_of(out) == frames_of(reference[0])
     a, b = load_npz(reference[0] / "heightmap.npz"), load_npz(out / "heightmap.npz")
     assert np.array_equal(a.height_mm, b.height_mm, equal_nan=True)
@@ -401,7 +404,7 @@ def test_275_frames_under_faults_equal_a_fault_free_scan(setup, tmp_path):
     """The figure of docs/live-scan.md: the rig's whole schedule, 5 % of the frames dropped
     each way, duplicated acknowledgements, a 2 s link drop, SIGKILL at a random frame, resume:
     exactly the frames and height map of a fault-free scan."""
-    rig_path = RIG_TOML
+    rig_path = rig_file(tmp_path, 275, 60)  # the packaged schedule, the tests' approach
     rig = load_rig(rig_path)
     emu = Emulator()
     try:

@@ -48,13 +48,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--hw-trigger", action="store_true",
                    help="PC1 steps and triggers the camera (SCAN_CTRL HW_TRIGGER); this side "
                         "records")
-    s.add_argument("--max-retries", type=_count, default=5, metavar="N",
-                   help="resends of an unanswered STEP_REQ before the scan stops (default 5)")
+    s.add_argument("--max-retries", type=_count, default=None, metavar="N",
+                   help="resends of an unanswered STEP_REQ before the scan stops (default: the "
+                        "rig's [serial] step_retries, 5)")
     s.add_argument("--ack-timeout", type=_seconds, default=None, metavar="S",
                    help="wait per STEP_REQ attempt (default: the rig's [serial] ack_timeout)")
-    s.add_argument("--approach", type=_count, default=4, metavar="USTEPS",
+    s.add_argument("--approach", type=_count, default=None, metavar="USTEPS",
                    help="approach the first frame (and a resumed one) from this many usteps "
-                        "below, against backlash (default 4)")
+                        "below, against backlash (default: the rig's [laser] "
+                        "approach_microsteps, 4)")
     s.add_argument("--pc1-timeout", type=_seconds, default=3.0, metavar="S",
                    help="wait for PC1's first heartbeat (default 3)")
     s.add_argument("--fps", type=_positive, default=30.0,
@@ -101,9 +103,11 @@ def run(args: argparse.Namespace) -> int:
     opts = ls.LiveScanOptions(
         out=args.out, rig=rig, rig_path=args.rig, camera_file=args.camera,
         laser_file=args.laser, resume=args.resume, process=not args.no_process,
-        hw_trigger=args.hw_trigger, max_retries=args.max_retries,
+        hw_trigger=args.hw_trigger,
+        max_retries=rig.serial.step_retries if args.max_retries is None else args.max_retries,
         ack_timeout_s=args.ack_timeout or rig.serial.ack_timeout_s,
-        approach_usteps=args.approach, pc1_timeout_s=args.pc1_timeout,
+        approach_usteps=rig.laser.approach_microsteps if args.approach is None else args.approach,
+        pc1_timeout_s=args.pc1_timeout,
         frame_period_ms=args.frame_period,
         exposure_us=int(args.exposure or 4000), jobs=args.jobs, port=args.serial,
         cloud=args.cloud)

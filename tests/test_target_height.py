@@ -184,3 +184,31 @@ def test_update_calibrates_on_the_first_frames_then_measures(rig):
     assert state.z_track is not None
     after = th.lost(state)
     assert after.calibration == state.calibration and after.z_track is None
+
+
+def test_the_circle_fit_measures_each_level_rim_as_measure_rims_does(rig):
+    """The tracker takes a level target's rim from its circle fit's batch (TargetFit.rim):
+    the same numbers as measure_rims of the fit's own edge points about its centre, and a
+    plate raised 20 mm reads 20 mm higher from that radius (effective radius from the same
+    plate at 190 mm)."""
+    from dozervision.synth.plates import Plate, render_plates
+    from dozervision.tracking.targets import Finder, TargetGeometry, find_blobs, refine_targets
+
+    cam, mapper, model = rig
+    finder = Finder.create(mapper, TargetGeometry(80.0, 50.0, H0))
+    radius = {}
+    for z in (H0, H0 + 20.0):
+        img = render_plates(cam, [Plate(560.0, -300.0, z, 40.0, 220.0)], seed=7)
+        fits = [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder,
+                                          keep_edges=True) if f]
+        assert len(fits) == 1 and fits[0].tilt_deg == 0.0
+        f = fits[0]
+        ref = th.measure_rims(f.edge_plane[None, :],
+                              np.array([complex(f.centre_mm[0], f.centre_mm[1])]))[0]
+        assert f.rim[0] == pytest.approx(ref.radius_mm, abs=1e-9)
+        assert abs(f.rim[1] - ref.harmonic) < 1e-9
+        radius[z] = f.rim[0]
+    cz = model.camera_z_mm
+    r_eff = th.effective_radius(radius[H0], H0, cz, H0)
+    assert th.height_from_radius(radius[H0 + 20.0], r_eff, cz, H0) == pytest.approx(
+        H0 + 20.0, abs=1.5)

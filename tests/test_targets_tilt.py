@@ -79,10 +79,27 @@ def test_tilted_plates_are_accepted_with_exact_centres(cam, finder):
           f"{np.percentile(err, 95):.4f}, max {err.max():.4f}; normal error median "
           f"{np.median(tilt_err):.2f} deg, max {max(tilt_err):.2f}")
     assert n == 2 * len(TILTS) * len(AZIMUTHS) * len(PLACES)
-    assert np.percentile(err, 95) <= 0.03
-    assert (err <= 0.03).mean() >= 0.97
-    assert err.max() <= 0.06  # a plate tilted 3-5 deg right under the camera: see docs
+    assert np.percentile(err, 95) <= 0.025
+    assert err.max() <= 0.03
     assert np.median(tilt_err) <= 1.0
+
+
+def test_a_level_fit_matches_the_pair_on_its_outline_plate(cam, finder):
+    """Plates tilted 5 deg right under the camera: the small one's fit is level (no ellipse
+    shows in 25 mm), the large one's two mirrored plates are equally far from the vertical. The
+    pair is matched on the plate the small one's outline allows, which picks the large one's
+    true plate: its normal within 5 deg of the truth and its centre within 0.03 px (the
+    mirrored plate's is 10 deg and 0.04 px off)."""
+    for az in (150, 225):
+        plates = robot(530, -330, 0, 5.0, az)
+        large, small = measure(render_plates(cam, plates, seed=500 + az), finder)
+        assert small[0].tilt_deg == 0.0 and small[0].normal == (0.0, 0.0, 1.0)
+        assert small[0].cone_normal is not None and large[0].alternative is not None
+        lg, sm = agree_tilt(large[0], small[0])
+        assert sm is small[0]  # a level fit is returned as it is
+        cos = float(np.dot(lg.normal, plate_normal(plates[0])))
+        assert math.degrees(math.acos(min(cos, 1.0))) < 5.0, az
+        assert math.dist(lg.centre_px, plate_centre_px(cam, plates[0])) <= 0.03, az
 
 
 def test_the_horizontal_circle_alone_is_biased_on_a_tilted_plate(cam, finder):

@@ -272,50 +272,58 @@ def solve_frame(model: HeightModel, cal: Calibration, large: RimMeasure, small: 
     derivatives from ``start`` = (z_c mm, pitch deg) (default: the nominal height, level),
     in scalar arithmetic (tens of microseconds).
     """
+    z, s, sig_z, sig_p = _solve(model, cal, large, small, heading_deg, start, iterations)
+    z_b = z + model.centre_to_blade_mm * s
+    cc = _true_centre(model, large.centre, cal.large_radius_mm, z, s, heading_deg)
+    cb = _true_centre(model, small.centre, cal.small_radius_mm, z_b, s, heading_deg)
+    return FrameHeights(z, z_b, math.degrees(math.asin(s)), sig_z, sig_p, cc, cb)
+
+
+def _solve(model: HeightModel, cal: Calibration, large: RimMeasure, small: RimMeasure,
+           heading_deg: float, start: tuple[float, float] | None, iterations: int
+           ) -> tuple[float, float, float, float]:
+    """:func:`solve_frame`'s fit alone: z_c (mm), sin(pitch) and their 1 sigma (mm, deg)."""
     cz, h0 = model.camera_z_mm, model.plane_z_mm
     c = complex(model.camera_xyz_mm[0], model.camera_xyz_mm[1])
-    big_l, big_s = cal.large_radius_mm, cal.small_radius_mm
     f = cmath.exp(1j * math.radians(heading_deg))
     ff = f * f
-    rims = ((large, big_l, (large.centre - c) / (cz - h0), 0.0),
-            (small, big_s, (small.centre - c) / (cz - h0), model.centre_to_blade_mm))
-    w_r, w_h = 1.0 / SIGMA_RADIUS_MM, 1.0 / SIGMA_HARMONIC_MM
+    # per target: measured radius and harmonic, R (C_z - h0), d.f, d f (complex), arm
+    rims = []
+    for rim, big_r, arm in ((large, cal.large_radius_mm, 0.0),
+                            (small, cal.small_radius_mm, model.centre_to_blade_mm)):
+        d = (rim.centre - c) / (cz - h0)
+        rims.append((rim.radius_mm, rim.harmonic, big_r * (cz - h0),
+                     d.real * f.real + d.imag * f.imag, d * f, arm))
+    w_r, w_h = 1.0 / SIGMA_RADIUS_MM ** 2, 1.0 / SIGMA_HARMONIC_MM ** 2  # weights
     z, s = (model.nominal_z_mm, 0.0) if start is None else (
         start[0], math.sin(math.radians(start[1])))
     azz = azs = ass = 1.0
     for _ in range(iterations):
         cp = math.sqrt(1.0 - s * s)
+        sc = s / cp
         azz = azs = ass = gz = gs = 0.0
-        for rim, big_r, d, arm in rims:
+        for r_m, h_m, br, dd, df, arm in rims:
             # the target's height z + arm s; k = (C_z - h0) / (C_z - height); first-order model
-            dist = cz - z - arm * s
-            rk = big_r * (cz - h0) / dist
-            dd = d.real * f.real + d.imag * f.imag
+            inv = 1.0 / (cz - z - arm * s)
+            rk = br * inv
             a0 = rk * (0.5 * (1.0 + cp) + 0.5 * s * dd)
-            h = rk * 0.5 * (s * d * f + (cp - 1.0) * ff)
-            da_ds = rk * 0.5 * (dd - s / cp) + a0 * arm / dist
-            dh_ds = rk * 0.5 * (d * f - (s / cp) * ff) + h * (arm / dist)
-            ra, rh = rim.radius_mm - a0, rim.harmonic - h
-            # rows (weighted): d/dz = value / dist (k's derivative), d/ds as above
-            for wgt, r, jz, js in ((w_r, ra, a0 / dist, da_ds),
-                                   (w_h, rh.real, h.real / dist, dh_ds.real),
-                                   (w_h, rh.imag, h.imag / dist, dh_ds.imag)):
-                w2 = wgt * wgt
-                azz += w2 * jz * jz
-                azs += w2 * jz * js
-                ass += w2 * js * js
-                gz += w2 * jz * r
-                gs += w2 * js * r
+            h = rk * 0.5 * (s * df + (cp - 1.0) * ff)
+            # Jacobian rows: d/dz = value / dist (k's derivative), d/ds
+            ja, jh = a0 * inv, h * inv
+            sa = rk * 0.5 * (dd - sc) + a0 * arm * inv
+            sh = rk * 0.5 * (df - sc * ff) + h * (arm * inv)
+            ra, rh = r_m - a0, h_m - h
+            azz += w_r * ja * ja + w_h * (jh.real * jh.real + jh.imag * jh.imag)
+            azs += w_r * ja * sa + w_h * (jh.real * sh.real + jh.imag * sh.imag)
+            ass += w_r * sa * sa + w_h * (sh.real * sh.real + sh.imag * sh.imag)
+            gz += w_r * ja * ra + w_h * (jh.real * rh.real + jh.imag * rh.imag)
+            gs += w_r * sa * ra + w_h * (sh.real * rh.real + sh.imag * rh.imag)
         det = azz * ass - azs * azs
         z += (ass * gz - azs * gs) / det
         s = max(-0.5, min(0.5, s + (azz * gs - azs * gz) / det))
     det = azz * ass - azs * azs
-    z_b = z + model.centre_to_blade_mm * s
-    sig_z = math.sqrt(ass / det)
-    sig_p = math.degrees(math.sqrt(azz / det) / math.sqrt(1.0 - s * s))
-    cc = _true_centre(model, large.centre, big_l, z, s, heading_deg)
-    cb = _true_centre(model, small.centre, big_s, z_b, s, heading_deg)
-    return FrameHeights(z, z_b, math.degrees(math.asin(s)), sig_z, sig_p, cc, cb)
+    return (z, s, math.sqrt(ass / det),
+            math.degrees(math.sqrt(azz / det) / math.sqrt(1.0 - s * s)))
 
 
 def _true_centre(model: HeightModel, centre: complex, radius_mm: float, z_mm: float,
@@ -417,12 +425,16 @@ class Track1D:
         pzv = pzv + dt * pvv + q * dt ** 3 / 2
         pvv = pvv + q * dt * dt
         innovation = value - x
-        if innovation * innovation > limits.gate ** 2 * (pzz + sigma * sigma):
+        s = pzz + sigma * sigma
+        if innovation * innovation > limits.gate ** 2 * s:
             if self.skips + 1 >= limits.max_skips:
                 return Track1D.start(value, sigma, t_s, limits)
             return replace(self, value=x, cov=(pzz, pzv, pvv), t_s=t_s, skips=self.skips + 1)
-        predicted = Track1D(x, self.rate, (pzz, pzv, pvv), t_s)
-        return predicted.correct(value, sigma, limits) or predicted
+        # the correction (as :meth:`correct`, inline: this runs every frame)
+        kx, kv = pzz / s, pzv / s
+        rate = max(-limits.max_rate, min(limits.max_rate, self.rate + kv * innovation))
+        return Track1D(x + kx * innovation, rate, ((1 - kx) * pzz, (1 - kx) * pzv, pvv - kv * pzv),
+                       t_s)
 
     def correct(self, value: float, sigma: float, limits: Limits) -> Track1D | None:
         """The Kalman correction by a measurement at this filter's time; None when it is
@@ -476,13 +488,14 @@ def update(model: HeightModel, state: HeightState, large: RimMeasure, small: Rim
             return None, HeightState(samples, cal)
     zt, pt = state.z_track, state.pitch_track
     if zt is None or pt is None:
-        raw = solve_frame(model, cal, large, small, heading_deg)
-        zt = Track1D.start(raw.z_c_mm, raw.sigma_z_mm, t_s, model.z_limits)
-        pt = Track1D.start(raw.pitch_deg, raw.sigma_pitch_deg, t_s, model.pitch_limits)
+        z, s, sig_z, sig_p = _solve(model, cal, large, small, heading_deg, None, 3)
+        zt = Track1D.start(z, sig_z, t_s, model.z_limits)
+        pt = Track1D.start(math.degrees(math.asin(s)), sig_p, t_s, model.pitch_limits)
     else:
-        raw = solve_frame(model, cal, large, small, heading_deg, (zt.value, pt.value), 1)
-        zt = zt.step(raw.z_c_mm, raw.sigma_z_mm, t_s, model.z_limits)
-        pt = pt.step(raw.pitch_deg, raw.sigma_pitch_deg, t_s, model.pitch_limits)
+        z, s, sig_z, sig_p = _solve(model, cal, large, small, heading_deg, (zt.value, pt.value),
+                                    1)
+        zt = zt.step(z, sig_z, t_s, model.z_limits)
+        pt = pt.step(math.degrees(math.asin(s)), sig_p, t_s, model.pitch_limits)
     z, sig_z = zt.value, max(math.sqrt(zt.cov[0]), IMAGE_FLOOR_MM)
     pitch, sig_p = pt.value, max(math.sqrt(pt.cov[0]), IMAGE_FLOOR_DEG)
     if predicted is not None:

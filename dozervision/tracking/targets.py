@@ -125,6 +125,14 @@ class TargetFit:
     alternative: TargetFit | None = None
     #: the edge points of ``edge_px`` mapped onto Z = h (complex x + i y, mm), if asked for
     edge_plane: np.ndarray | None = None
+    #: a level fit's rim about ``centre_mm``, if the edges were asked for: the mean radius of
+    #: ``edge_plane`` (mm) and its second harmonic as a complex amplitude of e^{2i theta}
+    #: (mm, world angles; :func:`~dozervision.tracking.target_height.measure_rims`)
+    rim: tuple[float, complex] | None = None
+    #: a fit accepted as level whose cone was solved too (a plate fitted as tilted in the same
+    #: search): the more level plate its outline allows (its upward unit normal); the fit's own
+    #: ``normal`` stays vertical. :func:`agree_tilt` matches plates on it
+    cone_normal: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -205,6 +213,7 @@ class PlaneMapper:
         rows, cols = len(self._tv), len(self._tu)
         self._table_c = np.full(rows * cols, np.nan, dtype=np.complex128)  # X + i Y, (v, u)
         self._table_shape = (rows, cols)
+        self._corners = np.array([0, 1, cols, cols + 1])  # a cell's four nodes, flat offsets
         nb = self.BLOCK_CELLS
         self._blocks = (-(-(rows - 1) // nb), -(-(cols - 1) // nb))
         self._filled = np.zeros(self._blocks[0] * self._blocks[1], dtype=bool)
@@ -288,18 +297,17 @@ class PlaneMapper:
         if not self._filled[blk].all():
             self._fill(np.unique(blk[~self._filled[blk]]))
         au, av = fu - iu, fv - iv
-        i = iv * cols + iu
-        t = self._table_c
-        a = t[i]
-        top = a + (t[i + 1] - a) * au
-        b = t[i + cols]
-        return top + (b + (t[i + cols + 1] - b) * au - top) * av
+        g = self._table_c[(iv * cols + iu)[..., None] + self._corners]  # (..., 4) the nodes
+        a, b = g[..., 0], g[..., 2]
+        top = a + (g[..., 1] - a) * au
+        return top + (b + (g[..., 3] - b) * au - top) * av
 
     def to_pixel(self, xy_mm: np.ndarray, z_mm: float | None = None) -> np.ndarray:
         """(N, 2) world X, Y on the plane -> (N, 2) distorted pixels."""
         xy = np.asarray(xy_mm, dtype=np.float64).reshape(-1, 2)
-        z = self.z_mm if z_mm is None else float(z_mm)
-        pts = np.column_stack([xy, np.full(len(xy), z)])
+        pts = np.empty((len(xy), 3))
+        pts[:, :2] = xy
+        pts[:, 2] = self.z_mm if z_mm is None else float(z_mm)
         uv, _ = cv2.projectPoints(pts, self._rvec, self._tvec, self._k, self._d)
         return uv.reshape(-1, 2)
 
@@ -591,10 +599,14 @@ _HALF_LEN_PX = 3.0
 _STEP_PX = 0.25
 _T = np.arange(-_HALF_LEN_PX, _HALF_LEN_PX + 1e-9, _STEP_PX)
 _PHI = np.linspace(0.0, 2 * np.pi, _N_PROFILES, endpoint=False)
-_COS, _SIN = np.cos(_PHI), np.sin(_PHI)
+_CS = np.cos(_PHI) + 1j * np.sin(_PHI)  # the profiles' directions (u, v), for the sample maps
 _EXP = np.exp(1j * _PHI)  # radial directions as complex numbers
 _EXP2_CONJ = np.exp(-2j * _PHI)
 _HARM = np.stack([_EXP, _EXP2_CONJ], axis=1)  # (P, 2): first harmonic (as an offset), second
+#: how the profiles are sampled. Bicubic reduces the edge's pixel-phase bias on the synthetic rig
+#: (the climb's image-alone p95 0.95 mm instead of 1.28, the flat path's 0.21 instead of 0.31)
+#: but overshoots on the real dot grids' sharp edges (378 of 400 dots found instead of 384)
+_INTERP = cv2.INTER_LINEAR
 _END = 3  # samples averaged at each end of a profile for the plateau and background levels
 _RECENTRE_PX = 0.5  # profiles more than this off the edge points' centre are sampled again
 _ROWS_CACHED = 64  # blobs whose profile offsets are precomputed; more are computed per call
@@ -617,7 +629,8 @@ def refine_targets(
     A blob fails when too few profiles show a clean edge (occluded, cut by the image border),
     when the edge points are not a circle on the horizontal plane nor on a tilted plate
     (residual), or when the circle's radius is not the target's. Any number of blobs (a busy
-    frame of hundreds is one batch too). ``keep_edges`` keeps the edge points (full-image px).
+    frame of hundreds is one batch too). ``keep_edges`` keeps the edge points (full-image px and
+    on the plane) and measures each level fit's rim (``TargetFit.rim``, for the heights).
     """
     return [a.fit for a in _refine(grey, offset, blobs, finder, keep_edges)]
 
@@ -657,17 +670,19 @@ def _refine(
     big_r, a2 = harm[:, 0].real, np.abs(harm[:, 2])
     ratio = (big_r - a2) / np.maximum(big_r + a2, 1e-9)
     plane = mapper.to_plane_complex(edge)
-    fits = _fit_circles(plane, ok)
+    fits = _fit_circles(plane, ok, keep_edges)
     has_edges = fits[:, 4] >= geometry.min_edge_fraction * p
     # fits on the horizontal plane that are ellipses: a tilted plate;
     # then every blob's cone is solved, so that a pair's plates can be matched (a tilted plate
     # that faces the camera looks level on the horizontal plane) (6.)
     tilted_blob = has_edges & (fits[:, 5] > TILT_F)  # an ellipse in the residuals, and the
-    if tilted_blob.any():  # rest of them small, of about a target's size: a plate, no stone
+    any_tilted = bool(tilted_blob.any())  # the rest of them small, of about a target's size:
+    if any_tilted:  # a plate, no stone
         r_true = np.array([geometry.diameter_mm(b.kind) / 2 for b in blobs])
         tilted_blob &= ((fits[:, 6] <= geometry.max_residual_mm ** 2)
                         & (np.abs(fits[:, 2] / r_true - 1) <= 0.25))
-    redo = np.flatnonzero(has_edges) if tilted_blob.any() else ()
+        any_tilted = bool(tilted_blob.any())
+    redo = np.flatnonzero(has_edges) if any_tilted else ()
     tilted = (_tilted_fits(plane[redo], ok[redo], mapper, geometry.max_tilt_deg)
               if len(redo) else [])
     tilt_row = {int(i): k for k, i in enumerate(redo)}
@@ -692,20 +707,22 @@ def _refine(
                 xc, yc, r, resid, n_used = t.x_mm, t.y_mm, t.radius_mm, t.residual_mm, t.n_used
                 centre_px = mapper.to_pixel(np.array([[xc, yc]]))[0].tolist()
                 extra.update(tilt_deg=t.tilt_deg, normal=t.normal)
+            else:  # level: the plate its outline would be, for matching a pair's plates
+                extra["cone_normal"] = t.normal
         tilt = extra.get("tilt_deg", 0.0)
         reason = _fit_reason(blob, r, resid, tilt, geometry)
         if reason:
             out.append(_Assessed(None, reason, r, resid, tilt))
             continue
-        edges = edges_plane = None
+        edges = edges_plane = rim = None
         if keep_edges:
-            pts = edge[i][ok[i]]
-            edges = np.stack([pts.real, pts.imag], axis=-1)
+            edges = edge[i][ok[i]].view(np.float64).reshape(-1, 2)  # (u, v) pairs
             edges_plane = plane[i][ok[i]]
+            rim = None if tilt else (float(fits[i, 7]), complex(fits[i, 8], fits[i, 9]))
         fit = TargetFit(
             blob.kind, (xc, yc, mapper.z_mm), tuple(centre_px), r, resid, int(n_used),
             float(lv_in[i]), float(lv_out[i]), blob.ellipse, edges, **extra,
-            edge_plane=edges_plane,
+            edge_plane=edges_plane, rim=rim,
         )
         if extra.get("tilt_ambiguous"):
             fit = _with_alternative(fit, tilted[tilt_row[i]], mapper)
@@ -734,7 +751,7 @@ def _with_alternative(fit: TargetFit, tilted: _Tilted, mapper: PlaneMapper) -> T
     other = dataclasses.replace(
         fit, centre_mm=(alt.x_mm, alt.y_mm, mapper.z_mm), centre_px=centre_px,
         radius_mm=alt.radius_mm, residual_mm=alt.residual_mm, tilt_deg=alt.tilt_deg,
-        normal=alt.normal)
+        normal=alt.normal, rim=None, cone_normal=None)
     return dataclasses.replace(fit, alternative=other)
 
 
@@ -742,14 +759,23 @@ def agree_tilt(large: TargetFit, small: TargetFit) -> tuple[TargetFit, TargetFit
     """The two targets of one robot with the plates that agree: both are on the robot's body,
     so they pitch and roll together; of each target's plates (itself and its ``alternative``,
     if ambiguous) the pair whose normals are nearest each other is taken (a mirrored plate is
-    mirrored about its own line of sight, and the two lines differ). Unambiguous fits are
-    returned as they are."""
+    mirrored about its own line of sight, and the two lines differ). A fit accepted as level
+    takes part with the plate its outline allows (``cone_normal``), not with its nominal
+    vertical normal: a vertical is equally far from a target's two mirrored plates when the
+    plates tilt a few degrees right under the camera, and would choose between them by chance
+    (the level fit is returned as it is). Unambiguous fits are returned as they are."""
     if large.alternative is None and small.alternative is None:
         return large, small
     options = [(a, b) for a in (large, large.alternative) if a is not None
                for b in (small, small.alternative) if b is not None]
-    best = max(options, key=lambda ab: float(np.dot(ab[0].normal, ab[1].normal)))
+    best = max(options, key=lambda ab: float(np.dot(_plate_normal(ab[0]),
+                                                    _plate_normal(ab[1]))))
     return best
+
+
+def _plate_normal(fit: TargetFit) -> tuple[float, float, float]:
+    """The normal a fit's plate is matched on (:func:`agree_tilt`)."""
+    return fit.normal if fit.cone_normal is None else fit.cone_normal
 
 
 def _edges(
@@ -762,18 +788,22 @@ def _edges(
     difference, px) and the count of clean profiles."""
     geometry = finder.geometry
     n, m, p = len(blobs), len(_T), _N_PROFILES
-    e = np.array([[b.ellipse.u_px - offset[0], b.ellipse.v_px - offset[1],
-                   0.25 * (b.ellipse.width_px + b.ellipse.height_px)] for b in blobs])
+    rows_e = [(b.ellipse.u_px - offset[0], b.ellipse.v_px - offset[1],
+               0.25 * (b.ellipse.width_px + b.ellipse.height_px)) for b in blobs]
+    e = np.array(rows_e)  # (n, 3): centre u, v in the region, mean radius (px)
     h, w = grey.shape
-    reach = e[:, 2] + (_HALF_LEN_PX + 1)
-    inside = ((e[:, 0] >= reach) & (e[:, 0] + reach < w - 1)
-              & (e[:, 1] >= reach) & (e[:, 1] + reach < h - 1))
+    # every profile's far end at least a pixel inside the region (per blob, in scalars)
+    reach = [r + (_HALF_LEN_PX + 1) for _, _, r in rows_e]
+    inside = np.array([u >= d and u + d < w - 1 and v >= d and v + d < h - 1
+                       for (u, v, _), d in zip(rows_e, reach, strict=True)], dtype=bool)
     # sample coordinates (n, P, m) in the region's pixel frame (remap's fixed-point weights,
     # 1/32 px, average out over the profiles: < 0.002 px on a centre)
     radii = (e[:, 2:3] + _T)[:, None, :]  # (n, 1, m)
-    map_u = (e[:, 0, None, None] + _COS[:, None] * radii).astype(np.float32).reshape(n * p, m)
-    map_v = (e[:, 1, None, None] + _SIN[:, None] * radii).astype(np.float32).reshape(n * p, m)
-    prof = cv2.remap(grey, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # one two-channel map (u, v): the complex u + i v's parts side by side
+    c_px = e[:, 0] + 1j * e[:, 1]  # the blobs' centres, u + i v px in the region
+    uv = (c_px[:, None, None] + _CS[:, None] * radii).view(np.float64)
+    uv = uv.astype(np.float32).reshape(n * p, m, 2)
+    prof = cv2.remap(grey, uv, None, _INTERP, borderMode=cv2.BORDER_REPLICATE)
     prof = prof.astype(np.float32).reshape(n, p, m)  # grey profiles, inside -> outside
     if finder.dark:
         prof = 255.0 - prof  # dark targets: edges of the inverted profiles
@@ -782,7 +812,7 @@ def _edges(
     mid = 0.5 * (inner + outer)
     k = np.argmax(prof < mid[..., None], axis=-1)  # first sample darker than the mid-level
     rows = _ROWS[: n * p] if n <= _ROWS_CACHED else np.arange(n * p) * m
-    kc = (k + (k == 0)) + rows.reshape(n, p)  # k >= 1 to index its predecessor
+    kc = np.maximum(k, 1) + rows.reshape(n, p)  # k >= 1 to index its predecessor
     pf = prof.ravel()
     p_hi = pf[kc - 1]
     # p_hi >= mid > p_lo wherever the crossing is valid; the epsilon keeps the rest finite
@@ -791,26 +821,34 @@ def _edges(
     ok &= inside[:, None]
     t_edge = np.where(ok, t_edge, 0.0)
     r_edge = t_edge + e[:, 2:3]  # (n, P)
-    edge = (e[:, 0:1] + offset[0] + 1j * (e[:, 1:2] + offset[1])) + _EXP * r_edge  # u + i v
+    edge = (c_px + complex(offset[0], offset[1]))[:, None] + _EXP * r_edge  # u + i v
     okf = ok.astype(np.float32)
-    n_ok = okf.sum(axis=1)
+    n_ok = np.add.reduce(okf, axis=1)
     cnt = np.maximum(n_ok, 1)
-    lv_in, lv_out = (inner * okf).sum(axis=1) / cnt, (outer * okf).sum(axis=1) / cnt
+    lv_in = np.add.reduce(inner * okf, axis=1) / cnt
+    lv_out = np.add.reduce(outer * okf, axis=1) / cnt
     if finder.dark:
         lv_in, lv_out = 255.0 - lv_in, 255.0 - lv_out
     # the edge radii's mean, first and second harmonics: r = R + Re(a1 e^-i phi) + ...
-    mean_t = t_edge.sum(axis=1) / cnt
+    mean_t = np.add.reduce(t_edge, axis=1) / cnt
     h = 2.0 * (t_edge @ _HARM - mean_t[:, None] * (okf @ _HARM)) / cnt[:, None]
-    harm = np.column_stack([np.where(n_ok > 0, e[:, 2] + mean_t, 0.0), h, n_ok])
+    harm = np.empty((n, 4), dtype=np.complex128)
+    harm[:, 0] = np.where(n_ok > 0, e[:, 2] + mean_t, 0.0)
+    harm[:, 1:3] = h
+    harm[:, 3] = n_ok
     return edge, ok, lv_in, lv_out, harm
 
 
-def _fit_circles(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
+def _fit_circles(z: np.ndarray, ok: np.ndarray, rims: bool = False) -> np.ndarray:
     """Batched algebraic (Kasa) circle fits of (n, P) points z = x + i y where ``ok`` (n, P).
 
     Returns (n, 7): x centre, y centre, radius, RMS radial residual, points used (in z's
     units), the F statistic of an ellipse in the residuals and the residual variance without
-    it.
+    it; with ``rims`` (n, 10): also the rim about the centre, as
+    :func:`~dozervision.tracking.target_height.measure_rims` measures it (every ``ok`` point,
+    outliers too): the mean distance a0 of the points from the centre and the second harmonic
+    2 mean((rho - a0) e^{2i theta}) of those distances (real, imaginary part; theta the
+    points' angle about the centre).
     With q = z - mean, the Kasa normal equations for the centre c read
     A c + B conj(c) = b with A = sum |q|^2, B = sum q^2, b = sum q |q|^2, so
     c = (A b - B conj(b)) / (A^2 - |B|^2), and r^2 = mean |q|^2 + |c|^2. A fit with points
@@ -820,22 +858,30 @@ def _fit_circles(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
     F = (K a2^2 / 4) / (residual variance without it), with K points, is about 1 for a circle
     and grows with the tilt's share of the residual.
     """
-    wgt = ok.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN where there are no points
+        return _kasa_fits(z, ok, rims)
+
+
+def _kasa_fits(z: np.ndarray, ok: np.ndarray, rims: bool) -> np.ndarray:
+    """:func:`_fit_circles` itself."""
+    wgt = ok_f = ok.astype(np.float64)
+    n_ok = np.maximum(np.add.reduce(wgt, axis=1), 1.0)  # every clean profile's point
     for attempt in range(2):
-        cnt = np.maximum(wgt.sum(axis=1), 1.0)
-        mu = (wgt * z).sum(axis=1) / cnt
+        cnt = n_ok if attempt == 0 else np.maximum(np.add.reduce(wgt, axis=1), 1.0)
+        mu = np.add.reduce(wgt * z, axis=1) / cnt
         q = z - mu[:, None]
         qq = q.real * q.real + q.imag * q.imag
         wq = wgt * q
-        a = (wgt * qq).sum(axis=1)
-        bq = (wq * q).sum(axis=1)
-        b = (wq * qq).sum(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            c = (a * b - bq * b.conj()) / (a * a - (bq * bq.conj()).real)
-            r = np.sqrt(a / cnt + (c * c.conj()).real)
-        d = np.abs(q - c[:, None]) - r[:, None]
+        a = np.add.reduce(wgt * qq, axis=1)
+        bq = np.add.reduce(wq * q, axis=1)
+        b = np.add.reduce(wq * qq, axis=1)
+        c = (a * b - bq * b.conj()) / (a * a - (bq * bq.conj()).real)
+        r = np.sqrt(a / cnt + (c * c.conj()).real)
+        qc = q - c[:, None]  # the points about the centre
+        rho = np.abs(qc)
+        d = rho - r[:, None]
         d2 = d * d
-        var = (wgt * d2).sum(axis=1) / cnt
+        var = np.add.reduce(wgt * d2, axis=1) / cnt
         if attempt == 1:
             break
         outlier = (d2 > 16.0 * var[:, None]) & ok
@@ -843,14 +889,19 @@ def _fit_circles(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
             break
         wgt = np.where(outlier, 0.0, wgt)
     centre = mu + c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # second harmonic of the residuals along the profiles (the plane is the image turned,
-        # perhaps mirrored, and barely sheared: the amplitude is the same in either's angles)
-        h2 = 2.0 * (wgt * d @ _EXP2_CONJ) / cnt
-        rest = np.maximum(var - 0.5 * (h2.real * h2.real + h2.imag * h2.imag), 1e-12)
-        f_stat = (0.5 * cnt) * (var - rest) / rest  # NaN (no points) is no ellipse either
-    return np.stack([centre.real, centre.imag, r, np.sqrt(var), wgt.sum(axis=1), f_stat,
-                     rest], axis=-1)
+    # second harmonic of the residuals along the profiles (the plane is the image turned,
+    # perhaps mirrored, and barely sheared: the amplitude is the same in either's angles)
+    h2 = 2.0 * (wgt * d @ _EXP2_CONJ) / cnt
+    rest = np.maximum(var - 0.5 * (h2.real * h2.real + h2.imag * h2.imag), 1e-12)
+    f_stat = (0.5 * cnt) * (var - rest) / rest  # NaN (no points) is no ellipse either
+    cols = [centre.real, centre.imag, r, np.sqrt(var), np.add.reduce(wgt, axis=1), f_stat, rest]
+    if rims:
+        okf = ok_f
+        a0 = np.add.reduce(okf * rho, axis=1) / n_ok
+        u = qc / np.where(ok, rho, 1.0)  # e^{i theta} (a point off the rim may be anywhere)
+        h = np.add.reduce(okf * (rho - a0[:, None]) * (u * u), axis=1) * (2.0 / n_ok)
+        cols += [a0, h.real, h.imag]
+    return np.array(cols).T
 
 
 #: the F statistic above which the edge points on the horizontal plane are an ellipse (a

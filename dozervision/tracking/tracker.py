@@ -288,19 +288,11 @@ def _heights(
     the fits' circle centres there (a plate fitted as tilted: about their own circle)."""
     if model.heights is None or large.edge_px is None or small.edge_px is None:
         return None, state
-    to_plane = model.finder.mapper.to_plane_complex
-    fits = (large, small)
-    level = all(getattr(f, "tilt_deg", 0.0) == 0.0 for f in fits)
-    centres = np.array([complex(f.centre_mm[0], f.centre_mm[1]) for f in fits]) if level \
-        else None
-    # the edge points on the fitting plane: as the fit mapped them, else mapped here
-    plane = [f.edge_plane if f.edge_plane is not None
-             else to_plane(f.edge_px[:, 0] + 1j * f.edge_px[:, 1]) for f in fits]
-    if len(plane[0]) == len(plane[1]):
-        rims = th.measure_rims(np.stack(plane), centres)
+    if large.rim is not None and small.rim is not None:  # both level: measured in the fits
+        rims = [th.RimMeasure(complex(f.centre_mm[0], f.centre_mm[1]), *f.rim)
+                for f in (large, small)]
     else:
-        rims = [th.measure_rims(plane[i][None, :], None if centres is None
-                                else centres[i:i + 1])[0] for i in range(2)]
+        rims = _rims_from_edges(model, large, small)
     d = rims[1].centre - rims[0].centre
     heading = math.degrees(math.atan2(d.imag, d.real))
     predicted = None
@@ -313,6 +305,25 @@ def _heights(
         predicted = th.predict_from_map(model.height_map, hm, float(xy[0]), float(xy[1]),
                                         heading, model.robot_width_mm)
     return th.update(model.heights, state, rims[0], rims[1], heading, t_s, predicted)
+
+
+def _rims_from_edges(model: TrackerModel, large: TargetFit, small: TargetFit
+                     ) -> list[th.RimMeasure]:
+    """The rims of a pair from their edge points on the fitting plane
+    (:func:`~dozervision.tracking.target_height.measure_rims`): about the fits' circle centres
+    when both are level, else (a plate fitted as tilted) each about its own circle there."""
+    to_plane = model.finder.mapper.to_plane_complex
+    fits = (large, small)
+    centres = None
+    if all(f.tilt_deg == 0.0 for f in fits):
+        centres = np.array([complex(f.centre_mm[0], f.centre_mm[1]) for f in fits])
+    # the edge points on the fitting plane: as the fit mapped them, else mapped here
+    plane = [f.edge_plane if f.edge_plane is not None
+             else to_plane(f.edge_px[:, 0] + 1j * f.edge_px[:, 1]) for f in fits]
+    if len(plane[0]) == len(plane[1]):
+        return th.measure_rims(np.stack(plane), centres)
+    return [th.measure_rims(plane[i][None, :], None if centres is None
+                            else centres[i:i + 1])[0] for i in range(2)]
 
 
 def _pose(

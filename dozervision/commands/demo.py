@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dozervision.commands.argtypes import number
+
+_positive = number("a positive number", low=0, low_open=True)
+
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -28,8 +32,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--offline", action="store_true",
                    help="the older offline demo (tracking on synth:distractors, rendered scans "
                         "reprocessed) instead of the whole rig's live pass")
-    p.add_argument("--scan-fps", type=float, default=30.0,
-                   help="frame rate of the synthetic scan camera in the live scans (default 30)")
+    p.add_argument("--scan-fps", type=_positive, default=60.0, metavar="HZ",
+                   help="frame rate of the synthetic scan camera in the live scans (default "
+                        "60; the reference rig's camera: 30)")
+    p.add_argument("--stepper-move-ms", type=_positive, default=5.0, metavar="MS",
+                   help="time the emulated stepper takes per move (sim-pc1 --move-time; "
+                        "default 5)")
     p.set_defaults(func=run)
 
 
@@ -37,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.offline:
         from dozervision.synth.rig_run import run_rig
 
-        return run_rig(args.out, seed=args.seed, views=args.views, fps=args.scan_fps)
+        return run_rig(args.out, seed=args.seed, views=args.views, fps=args.scan_fps,
+                       move_s=args.stepper_move_ms / 1000.0)
     from dozervision.synth.demo import run_demo
 
     return run_demo(args.out, seed=args.seed, views=args.views, track_frames=args.track_frames,

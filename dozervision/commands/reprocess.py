@@ -1,7 +1,9 @@
-"""``dozervision reprocess SCAN_DIR...``: height maps of recorded scans, offline.
+"""``dozervision reprocess SCAN_DIR...`` / ``PASS_DIR...``: height maps of recorded scans, or
+whole passes (both scans, then the difference and the variables), offline.
 
-The engine, its outputs and its rules are :mod:`dozervision.laser.scan_pipeline`'s; this shows
-its events: one summary line per scan, warnings on stderr, a progress bar on a terminal.
+The engine, its outputs and its rules are :mod:`dozervision.laser.scan_pipeline`'s, a pass's
+:func:`dozervision.passes.redo_passes`'; this shows their events: one summary line per scan
+and per pass, warnings on stderr, a progress bar on a terminal.
 """
 
 from __future__ import annotations
@@ -28,18 +30,23 @@ _positive_int = number("a whole number", integer=True, low=1)
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "reprocess", help="height maps of recorded scan directories (offline)",
+        "reprocess", help="height maps of recorded scan directories, or whole pass "
+                          "directories (offline)",
         description="Extract, triangulate and grid every frame of each scan directory: "
                     "heightmap.npz, heightmap.png, mean_height.png, cloud.ply and "
                     "reprocess.json in OUT/<scan name>/ (default: the scan directory), written "
                     "together or not at all. Scans already processed with the same inputs (the "
                     "frame images present, the manifest, camera, laser and rig files, the "
                     "options) are skipped unless --force; a scan another reprocess is working "
-                    "on is refused.",
+                    "on is refused. Given pass directories (with pass.json), both scans of "
+                    "each pass, then its difference (diff/) and variables (aux.csv, aux.png) "
+                    "again where its maps changed; scan and pass directories are not mixed.",
     )
-    p.add_argument("scans", nargs="+", type=Path, metavar="SCAN_DIR", help="scan directories")
+    p.add_argument("scans", nargs="+", type=Path, metavar="DIR",
+                   help="scan directories, or pass directories")
     p.add_argument("-o", "--output", type=Path, default=None, metavar="OUT",
-                   help="write into OUT/<scan name>/ (default: into each scan directory)")
+                   help="write into OUT/<scan name>/, or OUT/<pass name>/ for a pass (default: "
+                        "into each scan or pass directory)")
     p.add_argument("--camera", type=Path, default=None, metavar="FILE",
                    help="scan camera file with a floor pose (default: the manifest's camera, "
                         "relative to the scan directory)")
@@ -71,18 +78,24 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dozervision import passes
     from dozervision.laser import scan_pipeline as sp
 
+    kind = passes.split_inputs(args.scans)
     options = sp.ReprocessOptions(
         output=args.output, camera=args.camera, laser=args.laser, rig=args.rig,
         jobs=args.jobs, force=args.force, no_laser_off=args.no_laser_off,
         estimator=args.estimator, measured_only=args.measured_only, ply=not args.no_ply,
         remove_outliers=args.remove_outliers)
     bar = None
+    events = (passes.redo_passes(args.scans, options) if kind == "pass"
+              else sp.reprocess_scans(args.scans, options))
     try:
-        with closing(sp.reprocess_scans(args.scans, options)) as events:
+        with closing(events):
             for ev in events:
-                if isinstance(ev, sp.Notice):
+                if isinstance(ev, passes.DerivedDone):
+                    print(_pass_line(ev))
+                elif isinstance(ev, sp.Notice):
                     print(ev.text, file=sys.stderr if ev.warning else sys.stdout)
                 elif isinstance(ev, sp.FramesQueued):
                     bar = _progress_bar(ev.total, args.quiet)
@@ -99,6 +112,16 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     return 0
+
+
+def _pass_line(ev) -> str:
+    """One line per pass: its difference and variables again, or up to date."""
+    if ev.diff is None:
+        return f"{ev.directory}: diff and aux up to date, skipped"
+    vc, s = ev.diff.change, ev.aux
+    return (f"{ev.directory}: diff removed {vc.removed_cm3:.2f} cm^3, added {vc.added_cm3:.2f} "
+            f"cm^3 over {vc.cells_compared} cells -> {ev.diff.pictures[0].parent}; aux "
+            f"{s.rows} rows, {s.found} with a pose -> {s.output}")
 
 
 def _progress_bar(total_frames: int, quiet: bool):

@@ -495,16 +495,18 @@ def _orientation(st: Settings, camera: CameraModel, scan: Scan) -> str:
     return stripe_orientation(st.geometry, camera, scan.microsteps)
 
 
-def plan_jobs(scan_dirs: Sequence[Path], options: ReprocessOptions, st: Settings) -> list[Job]:
+def plan_jobs(scan_dirs: Sequence[Path], options: ReprocessOptions, st: Settings,
+              outputs: Sequence[Path] | None = None) -> list[Job]:
     """Read and check every scan directory and its camera: one :class:`Job` each (UserError
-    for the first that cannot be processed, before any work starts)."""
+    for the first that cannot be processed, before any work starts). ``outputs``: each scan's
+    output directory (default: from ``options.output``)."""
     from dozervision.camera.files import load_camera
     from dozervision.laser.scandir import read_scan
 
     cameras: dict[Path, CameraModel] = {}
     jobs: list[Job] = []
     outs: dict[Path, Path] = {}
-    for d in scan_dirs:
+    for i, d in enumerate(scan_dirs):
         scan = read_scan(d, allow_no_laser_off=options.no_laser_off)
         if options.no_laser_off:
             scan = dataclasses.replace(scan, laser_off=None)
@@ -515,7 +517,8 @@ def plan_jobs(scan_dirs: Sequence[Path], options: ReprocessOptions, st: Settings
         camera = cameras[key]
         scan = _checked_scan(scan, camera, cpath)
         name = Path(os.path.abspath(d)).name
-        out = (options.output / name) if options.output is not None else Path(d)
+        out = (Path(outputs[i]) if outputs is not None
+               else (options.output / name) if options.output is not None else Path(d))
         if out.resolve() in outs:
             raise UserError(f"{d} and {outs[out.resolve()]} would both write into {out}: "
                             "scan directories need distinct names with -o")
@@ -876,9 +879,11 @@ def _prepare(jobs: list[Job], options: ReprocessOptions) -> Iterator[Notice | Jo
         yield job
 
 
-def reprocess_scans(scan_dirs: Sequence[str | os.PathLike], options: ReprocessOptions
-                    ) -> Iterator[Event]:
-    """Reprocess scan directories into height maps; the events say what happens.
+def reprocess_scans(scan_dirs: Sequence[str | os.PathLike], options: ReprocessOptions,
+                    outputs: Sequence[str | os.PathLike] | None = None) -> Iterator[Event]:
+    """Reprocess scan directories into height maps; the events say what happens. ``outputs``:
+    the output directory of each scan, in order (default: ``options.output``/<scan name>, or
+    the scan directory; a pass directory's scans go to the pass's or its copy's).
 
     In order: a :class:`Notice` for every scan skipped as up to date (:func:`up_to_date`,
     unless ``options.force``), then, if any scan is left, a notice of an estimated background
@@ -892,7 +897,10 @@ def reprocess_scans(scan_dirs: Sequence[str | os.PathLike], options: ReprocessOp
     """
     t_start = time.perf_counter()
     st = resolve_settings(options)
-    jobs = plan_jobs([Path(d) for d in scan_dirs], options, st)
+    if outputs is not None and len(outputs) != len(scan_dirs):
+        raise ValueError("one output directory per scan directory")
+    jobs = plan_jobs([Path(d) for d in scan_dirs], options, st,
+                     None if outputs is None else [Path(o) for o in outputs])
     try:
         todo = []
         for item in _prepare(jobs, options):

@@ -11,12 +11,21 @@ with ``cv2.imread`` and extracts its stripe, alternately, in one process. Median
 frames and repeats; the ratio is the median of the per-image ratios. A last run does the
 same for colour frames of a red laser (BGR: the laser in red, a little in green and blue),
 searched with the channel rule ``auto`` (grey and the red excess, measured in red).
+
+``--against TREE`` instead times this checkout's ``extract_stripe`` against the one of another
+checkout ``TREE`` (e.g. a ``git worktree`` of an older commit), both imported into this process,
+alternately on the same frames (in the band, on whole lines, without a laser-off image): the
+figure is the median over the frames of the per-frame ratio of the best of ``--repeats`` CPU
+times, which other work on the machine disturbs least.
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import math
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -177,6 +186,65 @@ def _run_colour(repeats: int, n_frames: int, tmp: Path) -> dict:
             "extract_grey_ms": statistics.median(t_grey) * 1e3, "ratio": ratio}
 
 
+def _extractor_of(tree: Path):
+    """``extract_stripe`` of the checkout ``tree``, imported beside this one's: the
+    ``dozervision`` modules are imported afresh from ``tree`` and this checkout's put back."""
+    here = {m: sys.modules.pop(m) for m in list(sys.modules)
+            if m == "dozervision" or m.startswith("dozervision.")}
+    sys.path.insert(0, str(tree))
+    try:
+        fn = importlib.import_module("dozervision.laser.stripe").extract_stripe
+    finally:
+        sys.path.remove(str(tree))
+        for m in [m for m in sys.modules if m == "dozervision" or m.startswith("dozervision.")]:
+            del sys.modules[m]
+        sys.modules.update(here)
+    if Path(fn.__code__.co_filename).resolve().is_relative_to(Path(__file__).resolve().parents[1]):
+        raise SystemExit(f"{tree}: its dozervision was not imported (is it a checkout?)")
+    return fn
+
+
+def against(tree: Path, repeats: int = 9, n_frames: int = 4) -> dict:
+    """This checkout's extraction time per frame over the one of ``tree``: per orientation and
+    way (band, whole lines, no laser-off), the median over frames of best-of-``repeats`` CPU
+    time ratios, the two run alternately."""
+    other = _extractor_of(tree)
+    clock = time.process_time
+    out = {}
+    print(f"extract_stripe of this checkout vs {tree}, {n_frames} frames {W}x{H} each way, "
+          f"best of {repeats} CPU times per frame, alternately:")
+    for orientation in ("rows", "columns"):
+        rng = np.random.default_rng(7)
+        n_lines, n_search = (W, H) if orientation == "columns" else (H, W)
+        frames = []
+        for k in range(n_frames):
+            on, off, floor = synth_frame(rng, 0.3 * n_search + 0.1 * n_search * k, orientation)
+            frames.append((on, off, band_from_line(floor, n_lines, shift_px=SHIFT_PX,
+                                                   margin_px=MARGIN_PX)))
+        for way in ("band", "whole lines", "no laser-off"):
+            mine, theirs = [], []
+            for on, off, band in frames:
+                args = (on, None if way == "no laser-off" else off)
+                kw = {"orientation": orientation, "band": band if way == "band" else None}
+                a, b = [], []
+                for _ in range(repeats):
+                    t0 = clock()
+                    extract_stripe(*args, **kw)
+                    t1 = clock()
+                    other(*args, **kw)
+                    t2 = clock()
+                    a.append(t1 - t0)
+                    b.append(t2 - t1)
+                mine.append(min(a))
+                theirs.append(min(b))
+            ratio = statistics.median(x / y for x, y in zip(mine, theirs, strict=True))
+            out[f"{orientation}, {way}"] = ratio
+            print(f"  a position per {orientation[:-1]:6s} {way:13s} "
+                  f"{statistics.median(mine) * 1e3:6.2f} vs {statistics.median(theirs) * 1e3:6.2f}"
+                  f" ms: ratio {ratio:.2f}")
+    return out
+
+
 def main(repeats: int = 7, n_frames: int = 4) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = {}
@@ -187,4 +255,12 @@ def main(repeats: int = 7, n_frames: int = 4) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", type=Path, metavar="TREE",
+                    help="time against the extractor of another checkout instead")
+    ap.add_argument("--repeats", type=int, default=None)
+    a = ap.parse_args()
+    if a.against is not None:
+        against(a.against, repeats=a.repeats or 9)
+    else:
+        main(repeats=a.repeats or 7)

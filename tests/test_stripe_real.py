@@ -251,13 +251,21 @@ def scored() -> dict[str, tuple[Score, Score, str]]:
     return out
 
 
-# Not reached yet (measured on this set; see docs/laser.md):
-# - webcam_4: 87.5 % hit. On rows 412-456 the guide +- 12 px of the README cuts the left part
-#   of the 17 px wide saturated core, so the reference centre sits 3-4 px right of the
-#   plateau's middle, where the extractor puts the point; on rows 280-295 the path stays on
-#   the bright upper line (x = 777) for 16 rows past the step.
-# - webcam_6: 1.2 % off-stripe: the 7 points of rows 425-431, the stripe's bright end (the
-#   README's visible range ends at 424; the white core visibly goes on to about row 430).
+# Not reached, and limited by the README's scoring rather than by the extractor (measured on
+# this set; see docs/laser.md):
+# - webcam_4: 87.5 % hit. (a) On rows 412-456 and 535 the saturated core (grey >= 252) is
+#   16-21 px wide, e.g. columns 664-680 on row 420, and the guide +- 12 px (670-694 there)
+#   cuts its left part, so the reference centre sits at 676, 3-4 px right of the plateau's
+#   middle (672.0), where the extractor puts the point (672.4): 38 rows. (b) Rows 280-295
+#   are scored as visible, but the wall line at column 777 visibly goes on to row 292 and the
+#   stripe on the toy starts at about row 297: the reference there is the top of the noise
+#   in the guide's window; the extractor follows the wall line (16 rows, and 14 of its 25 off
+#   points). Scored with a half-width of 20 the same points hit 92.2 %; with rows 256-295
+#   ignored as well, 94.4 % and 0.6 % off (the baseline 65.3 %).
+# - webcam_6: 1.2 % off-stripe: the 7 points of rows 425-431, past the README's visible range
+#   (it ends at 424), on the white core that goes on there at the same column (194 levels on
+#   a background of 80, as on row 424; 120 on rows 430-431). Scored with the range to 431:
+#   0.0 % off, 98.6 % hit.
 _NOT_YET = {"webcam_4": "hit", "webcam_6": "off"}
 
 
@@ -265,7 +273,7 @@ def _target_params():
     out = []
     for name in CASES:
         for what in ("hit", "off"):
-            marks = [pytest.mark.xfail(strict=True, reason="issue 17 figure not reached")] \
+            marks = [pytest.mark.xfail(strict=True, reason="limited by the README's scoring")] \
                 if _NOT_YET.get(name) == what else []
             out.append(pytest.param(name, what, marks=marks, id=f"{name}-{what}"))
     return out

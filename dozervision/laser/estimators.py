@@ -88,6 +88,13 @@ class BeamSections:
             self._cache["run"] = _run_through_centre(self.above, self.radius)
         return self._cache["run"]
 
+    @property
+    def width(self) -> np.ndarray:
+        """(m,) int: pixels in :attr:`run`."""
+        if "width" not in self._cache:
+            self._cache["width"] = self.run.sum(axis=1)
+        return self._cache["width"]
+
 
 Estimator = Callable[[BeamSections], np.ndarray]
 """Maps :class:`BeamSections` of ``m`` lines to (m,) sub-pixel offsets from ``centre``, px (NaN
@@ -96,13 +103,34 @@ where it cannot estimate)."""
 
 def _run_through_centre(mask: np.ndarray, r: int) -> np.ndarray:
     """(m, K) bool: the connected run of ``mask`` that contains index ``r`` of each row."""
+    start, stop = _run_limits(mask, r)
+    return _spans(start, stop, mask.shape[1])
+
+
+def _run_limits(mask: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """(start, stop) per row of ``mask`` (m, K) bool: its connected run through index ``r``
+    is ``start .. stop - 1`` (``start = r + 1``, ``stop = r`` where ``mask[r]`` is False), so
+    ``max(stop - start, 0)`` pixels."""
     k = mask.shape[1]
-    fwd = ~mask[:, r:]
-    n_f = np.where(fwd.any(axis=1), fwd.argmax(axis=1), k - r)  # run covers r .. r + n_f - 1
-    bwd = ~mask[:, r::-1]
-    n_b = np.where(bwd.any(axis=1), bwd.argmax(axis=1), r + 1)  # ... and r - n_b + 1 .. r
-    j = np.arange(k)[None, :]
-    return (j >= (r + 1 - n_b)[:, None]) & (j < (r + n_f)[:, None])
+    rows = np.arange(mask.shape[0])
+    fwd = mask[:, r:]
+    n_f = np.argmin(fwd, axis=1)  # the first False at or after r (0 if none: checked)
+    n_f[fwd[rows, n_f]] = k - r  # True there: the run reaches the end
+    bwd = mask[:, r::-1]
+    n_b = np.argmin(bwd, axis=1)
+    n_b[bwd[rows, n_b]] = r + 1
+    return r + 1 - n_b, r + n_f
+
+
+def _spans(start: np.ndarray, stop: np.ndarray, k: int) -> np.ndarray:
+    """(m, k) bool: True at ``start .. stop - 1`` of each row (any integers: clipped to the
+    row; nothing where ``stop <= start``)."""
+    if k > 256:  # a table of k + 2 rows would be large: compare instead
+        j = np.arange(k)[None, :]
+        return (j >= np.asarray(start)[:, None]) & (j < np.asarray(stop)[:, None])
+    at_or_after = np.arange(k)[None, :] >= np.arange(k + 2)[:, None]  # row a: j >= a
+    a = np.take(at_or_after, np.minimum(np.maximum(start, 0), k + 1), axis=0)
+    return a > np.take(at_or_after, np.minimum(np.maximum(stop, 0), k + 1), axis=0)
 
 
 def est_mean(p: BeamSections) -> np.ndarray:

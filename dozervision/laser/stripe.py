@@ -59,16 +59,19 @@ from dozervision.laser.estimators import (
     ESTIMATORS,
     BeamSections,
     Estimator,
-    _run_through_centre,
+    _run_limits,
+    _spans,
 )
 from dozervision.laser.stripe_channels import CHANNELS, laser_signals
 from dozervision.laser.stripe_path import (
     Candidates,
     PathCosts,
-    best_path,
+    best_path_windows,
     choice_windows,
+    diff_samples,
     find_candidates,
     keep_segments,
+    noise_from,
     noise_sd,
     refine_centres,
 )
@@ -327,8 +330,8 @@ def _band_limits(band, n_lines: int, n_search: int) -> tuple[np.ndarray, np.ndar
     if b.shape != (n_lines, 2):
         raise ValueError(f"band must be (lo, hi) or shape ({n_lines}, 2), got {b.shape}")
     bad = ~np.isfinite(b).all(axis=1)
-    lo = np.where(bad, n_search, np.floor(np.nan_to_num(b[:, 0])))
-    hi = np.where(bad, -1, np.ceil(np.nan_to_num(b[:, 1])))
+    lo = np.where(bad, n_search, np.floor(b[:, 0]))  # NaN and inf only where bad
+    hi = np.where(bad, -1, np.ceil(b[:, 1]))
     lo = np.clip(lo, 0, n_search).astype(np.int64)
     hi = np.clip(hi, -1, n_search - 1).astype(np.int64)
     return lo, hi
@@ -353,8 +356,8 @@ class _Slab:
 
     Index ``i`` along a row is full-image index ``s0 + i`` along the search axis. ``beam``:
     the beam-only grey levels (n_lines, S); ``masked``: the same with 0 outside each line's
-    band (its own array: the second-piece search writes into it and restores it); ``lo``,
-    ``hi``: each line's inclusive band limits, slab indices (``lo > hi``: not searched).
+    band (``beam`` itself without a band; neither is written to); ``lo``, ``hi``: each
+    line's inclusive band limits, slab indices (``lo > hi``: not searched).
     """
 
     beam: np.ndarray
@@ -365,12 +368,25 @@ class _Slab:
     sigma: float = 1.0
 
 
-def _noise_of(on_s: np.ndarray, off_s: np.ndarray, orientation: str) -> float:
+def _noise_of(on: np.ndarray, off: np.ndarray, orientation: str, s0: int, s1: int) -> float:
     """The pixel noise sd, grey levels, of the beam-only image before it saturates at 0:
-    from the signed ``on - off`` on every 4th line (:func:`~.stripe_path.noise_sd`)."""
-    take = np.s_[:, ::4] if orientation == "columns" else np.s_[::4]
-    sub = on_s[take].astype(np.float32) - np.asarray(off_s)[take].astype(np.float32)
-    return noise_sd(sub.T if orientation == "columns" else sub, step=1)
+    :func:`~.stripe_path.noise_sd` of the signed ``on - off`` on every 4th line of the slab
+    ``s0 <= index < s1`` along the search axis of the whole images ``on``, ``off`` (computed
+    on the differences it samples only)."""
+    n = on.shape[1] if orientation == "columns" else on.shape[0]
+    m, s = (n + 3) // 4, s1 - s0
+    if s < 2 or m == 0:
+        return 0.5
+    r, c = diff_samples(m, s)
+    w = on.shape[1]
+    # flat index of pixel c (along the search axis) of line 4 r, and the step to c + 1
+    at, step = ((s0 + c) * w + 4 * r, w) if orientation == "columns" else (4 * r * w + s0 + c, 1)
+    at = np.stack([at, at + step])
+    wide = {np.dtype(np.uint8): np.int16, np.dtype(np.uint16): np.int32}.get(
+        on.dtype, np.float32)  # exact: whole levels stay whole
+    x = np.take(on.reshape(-1), at).astype(wide) - \
+        np.take(np.asarray(off).reshape(-1), at).astype(wide)
+    return noise_from(x[1], x[0])
 
 
 def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
@@ -391,23 +407,18 @@ def _search_slab(on: np.ndarray, off: np.ndarray | None, orientation: str, band,
     s1 = int(hi[usable].max()) + 1 if usable.any() else 1
     cut = np.s_[s0:s1] if orientation == "columns" else np.s_[:, s0:s1]
     on_s = on[cut]
-    if off is None:
-        off_s = estimate_background(on_s, orientation=orientation, length_px=open_px)
-        sigma = None  # on - its opening is never negative: measured on the beam below
-    else:
-        off_s = np.asarray(off)[cut]
-        sigma = _noise_of(on_s, off_s, orientation)
+    off_s = estimate_background(on_s, orientation=orientation, length_px=open_px) \
+        if off is None else np.asarray(off)[cut]
     beam = _lines_view(subtract_background(on_s, off_s), orientation)  # (n_lines, S)
-    if sigma is None:
-        sigma = noise_sd(beam)
+    # the noise: of on - off before it saturates at 0; on - its opening is never negative
+    sigma = noise_sd(beam) if off is None else _noise_of(on, off, orientation, s0, s1)
     lo, hi = lo - s0, hi - s0
     if band is None:
-        masked = beam.copy()
+        masked = beam
     else:
-        idx = np.arange(s1 - s0, dtype=np.int16)[None, :]
-        inband = (idx >= lo.astype(np.int16)[:, None])
-        inband &= idx <= hi.astype(np.int16)[:, None]
-        masked = np.where(inband, beam, beam.dtype.type(0))
+        inband = _spans(lo, hi + 1, s1 - s0)
+        masked = beam * inband if beam.dtype.kind in "iu" else \
+            np.where(inband, beam, beam.dtype.type(0))
     return _Slab(beam, masked, lo, hi, s0, sigma)
 
 
@@ -432,17 +443,23 @@ def _beam_sections(
     """
     n_search = slab.beam.shape[1]
     offs = np.arange(-radius, radius + 1)
-    idx = centre[:, None] + offs[None, :]
-    inside = (idx >= slab.lo[rows, None]) & (idx <= slab.hi[rows, None])
-    idxc = np.clip(idx, 0, n_search - 1)
+    lo, hi = slab.lo[rows], slab.hi[rows]
+    idx = centre.astype(np.int32)[:, None] + offs.astype(np.int32)[None, :]
+    # every section inside its line's band (and so the image), or the pixels that are
+    whole = bool(((centre - radius >= lo) & (centre + radius <= hi)).all())
+    if not whole:
+        inside = idx >= lo[:, None].astype(np.int32)
+        inside &= idx <= hi[:, None].astype(np.int32)
+        np.clip(idx, 0, n_search - 1, out=idx)
     # flat-index gathers (much faster than 2-D fancy indexing)
-    vals = np.take(slab.beam.reshape(-1), rows[:, None] * n_search + idxc).astype(np.float32)
-    vals[~inside] = 0.0
-    full = idxc + slab.s0  # along the search axis of the whole image `on`
+    vals = np.take(slab.beam.reshape(-1), rows[:, None] * n_search + idx).astype(np.float32)
+    full = idx + slab.s0  # along the search axis of the whole image `on`
     flat = full * on.shape[1] + rows[:, None] if orientation == "columns" else \
         rows[:, None] * on.shape[1] + full
-    raw = np.take(on.reshape(-1), flat)
-    sat = (raw >= saturation_level) & inside
+    sat = _at_least(np.take(on.reshape(-1), flat), saturation_level)
+    if not whole:
+        vals = np.where(inside, vals, np.float32(0.0))
+        sat &= inside
     if plateau:
         pair = sat[:, 1:] & sat[:, :-1]
         sat[:, 1:-1] &= pair[:, 1:] | pair[:, :-1]
@@ -457,7 +474,9 @@ def _beam_sections(
         vals = np.where(sat, top[:, None], vals)
     peak = vals[:, radius]
     thr = (threshold_fraction * peak).astype(np.float32)
-    run = _run_through_centre(vals > thr[:, None], radius)
+    start, stop = _run_limits(vals > thr[:, None], radius)
+    run = _spans(start, stop, vals.shape[1])
+    width = np.maximum(stop - start, 0)  # = run.sum(axis=1)
     # the saturated plateau: the saturated pixels of the beam piece around the peak (the peak
     # pixel itself may be an unsaturated one beside the plateau, on a darker background)
     core_lo = np.zeros(len(rows), np.int64)
@@ -469,24 +488,40 @@ def _beam_sections(
         core_lo[any_sat] = np.argmax(sat_run[any_sat], axis=1) - radius
         core_hi[any_sat] = radius - np.argmax(sat_run[any_sat, ::-1], axis=1)
     if sigma is None:
-        sigma = _measured_sigma(run[~any_sat], threshold_fraction, radius)
+        sigma = _measured_sigma(width[~any_sat], threshold_fraction, radius)
     sig = np.full(len(rows), float(sigma))
     p = BeamSections(vals, offs, centre + slab.s0, thr, sat, core_lo, core_hi, sig)
     p._cache["run"] = run
+    p._cache["width"] = width
     return p
 
 
-def _measured_sigma(runs: np.ndarray, threshold_fraction: float, radius: int) -> float:
-    """Beam sd, px, from the widths at the threshold of the unsaturated lines' beam pieces
-    ``runs`` (m, 2 radius + 1): sampled widths are whole pixels, so a trimmed mean around their
-    median, kept within sensible bounds."""
-    counts = np.bincount(runs.sum(axis=1), minlength=runs.shape[1] + 1)
+def _at_least(raw: np.ndarray, level: float) -> np.ndarray:
+    """``raw >= level``; for integer images against the next whole level (the same test,
+    without converting every pixel to float)."""
+    if raw.dtype.kind not in "iu" or not math.isfinite(level):
+        return raw >= level
+    whole = math.ceil(level)
+    info = np.iinfo(raw.dtype)
+    if whole > info.max:
+        return np.zeros(raw.shape, bool)
+    return raw >= max(whole, info.min)
+
+
+def _measured_sigma(widths: np.ndarray, threshold_fraction: float, radius: int) -> float:
+    """Beam sd, px, from the widths, px, at the threshold of the unsaturated lines' beam
+    pieces ``widths`` (m,; sections of 2 radius + 1 px): sampled widths are whole pixels, so
+    a trimmed mean around their median, kept within sensible bounds."""
+    counts = np.bincount(widths, minlength=2 * radius + 2).tolist()  # (a few dozen)
     counts[0] = 0  # no beam
-    if counts.sum():
-        med = int(np.searchsorted(np.cumsum(counts), 0.5 * counts.sum()))
-        near = np.arange(len(counts))
-        near = (np.abs(near - med) <= 2) * counts
-        w = float((near * np.arange(len(counts))).sum() / near.sum())
+    total = sum(counts)
+    if total:
+        med, below = 0, counts[0]
+        while below < 0.5 * total:  # the first width with half of them at or below it
+            med += 1
+            below += counts[med]
+        near = [(i, c) for i, c in enumerate(counts) if abs(i - med) <= 2]
+        w = sum(i * c for i, c in near) / sum(c for _, c in near)
     else:
         w = 5.0
     return min(max(beam_sigma_from_width(w, threshold_fraction), 0.6), radius / 3.0)
@@ -511,7 +546,7 @@ class _Found:
     def fill(self, sections: BeamSections, lines: np.ndarray, estimator: Estimator) -> None:
         """Step 4 on ``lines``: their centre by ``estimator``, width, saturation and peak."""
         self.position[lines] = sections.centre + estimator(sections)
-        self.width[lines] = sections.run.sum(axis=1)
+        self.width[lines] = sections.width
         self.saturated[lines] = (sections.saturated & sections.run).any(axis=1)
         self.peak[lines] = sections.values[:, sections.radius]
 
@@ -592,11 +627,13 @@ def _plateau_width(on: np.ndarray, orientation: str, step: int = 4) -> float:
     ``step``-th line; 0 if under 1 % of the lines have one): a saturated core can be far wider
     than the beam's nominal width, and sizes the background opening and the candidates."""
     lines = _lines_view(on, orientation)[::step]
-    sat = lines >= _top_level(lines)
-    edges = np.diff(np.pad(sat, ((0, 0), (1, 1))).astype(np.int8), axis=1)
-    starts = np.flatnonzero(edges.ravel() == 1)
-    ends = np.flatnonzero(edges.ravel() == -1)
-    runs = ends - starts
+    sat = _at_least(lines, _top_level(lines))
+    # runs of True along each line: the pads (False) make the changes alternate on / off
+    pad = np.zeros((sat.shape[0], sat.shape[1] + 2), bool)
+    pad[:, 1:-1] = sat
+    flat = pad.ravel()
+    flip = np.flatnonzero(flat[1:] != flat[:-1])
+    runs = flip[1::2] - flip[::2]
     runs = runs[runs >= 2]
     if runs.size < 0.01 * len(lines):
         return 0.0
@@ -662,8 +699,10 @@ def _chosen(cands: Candidates, choose: str, costs: PathCosts, half: int,
             score = np.where(cands.signal > 0, w * score, (1.0 - w) * score + w * cands.colour)
         pick = np.where(valid.any(axis=1), 0, -1)
         multi = valid[:, 1:].any(axis=1) if valid.shape[1] > 1 else np.zeros(len(pick), bool)
-        for a, b in choice_windows(multi, _PATH_MARGIN_LINES):  # a choice to make
-            pick[a:b] = best_path(pos[a:b], score[a:b], costs)
+        windows = choice_windows(multi, _PATH_MARGIN_LINES)  # where there is a choice
+        for (a, b), states in zip(windows, best_path_windows(pos, score, windows, costs),
+                                  strict=True):
+            pick[a:b] = states
         return pick
     pick = np.where(valid[:, 0], 0, -1)
     if choose == "brightest" or valid.shape[1] < 2:
@@ -822,6 +861,7 @@ def _subset(p: BeamSections, keep: np.ndarray) -> BeamSections:
     q = BeamSections(p.values[keep], p.offsets, p.centre[keep], p.threshold[keep],
                      p.saturated[keep], p.core_lo[keep], p.core_hi[keep], p.sigma_px[keep])
     q._cache["run"] = p.run[keep]
+    q._cache["width"] = p.width[keep]
     return q
 
 
@@ -837,8 +877,10 @@ def _trimmed(pick: np.ndarray, cands: Candidates, half: int, relative_snr: float
     med = float(np.median(snr[pick >= 0]))
     pos = np.where(pick >= 0, cands.centre[rows, col], np.nan)
     seg = partial(keep_segments, break_px=max(2.0 * half, 6.0), min_lines=8, strong=0.5 * med)
+    had = np.isfinite(pos)
     keep = seg(pos, snr) & (snr >= relative_snr * med)
-    keep &= seg(np.where(keep, pos, np.nan), snr)  # what the weak points held together
+    if not np.array_equal(keep, had):  # the same points again would keep them all
+        keep &= seg(np.where(keep, pos, np.nan), snr)  # what the weak points held together
     return np.where(keep, pick, -1)
 
 

@@ -169,3 +169,18 @@ def test_the_same_paths_over_several_stretches_at_once():
         want = stripe_reference.best_path_windows(pos, score, windows, PathCosts())
         assert len(got) == len(want) and all(
             np.array_equal(a, b) for a, b in zip(got, want, strict=True)), trial
+
+
+def test_a_float64_image_without_a_laser_off_image_is_taken_as_float32():
+    """The background estimate of a float64 image is float32; the two met in the subtraction
+    and raised a dtype error. The stripe is found as in the float32 image."""
+    rng = np.random.default_rng(3)
+    img = rng.normal(20.0, 2.0, (120, 160))
+    rows = np.arange(120)[:, None]
+    centre = 60.0 + 0.05 * np.arange(160)[None, :]
+    img += 180.0 * np.exp(-0.5 * ((rows - centre) / 1.3) ** 2)
+    s64 = extract_stripe(img, None, orientation="columns")
+    s32 = extract_stripe(img.astype(np.float32), None, orientation="columns")
+    assert np.isfinite(s64.position_px).mean() > 0.95
+    assert np.nanmax(np.abs(s64.position_px - centre.ravel())) < 0.2
+    np.testing.assert_array_equal(s64.position_px, s32.position_px)

@@ -220,7 +220,8 @@ def subtract_background(on: np.ndarray, off: np.ndarray, *, signed: bool = False
     off = np.asarray(off)
     if on.shape != off.shape:
         raise ValueError(f"laser-on image is {on.shape}, laser-off image is {off.shape}")
-    if on.dtype != off.dtype:
+    floats = np.issubdtype(on.dtype, np.floating) and np.issubdtype(off.dtype, np.floating)
+    if on.dtype != off.dtype and not floats:  # (float images are taken as float32 either way)
         raise ValueError(f"laser-on image is {on.dtype}, laser-off image is {off.dtype}")
     if signed:
         wide = {np.dtype(np.uint8): np.int16, np.dtype(np.uint16): np.int32}.get(

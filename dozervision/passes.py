@@ -50,6 +50,7 @@ __all__ = [
     "file_digest",
     "input_kind",
     "is_pass_dir",
+    "laid_out",
     "manifest_table",
     "pass_manifest",
     "read_pass",
@@ -205,8 +206,19 @@ class PassDir:
 
 
 def is_pass_dir(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` is a directory with a pass.json."""
-    return (Path(path) / MANIFEST_NAME).is_file()
+    """Whether ``path`` is a directory with a pass.json, or laid out as one (:func:`laid_out`)."""
+    return (Path(path) / MANIFEST_NAME).is_file() or laid_out(path)
+
+
+def laid_out(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` holds a pass by the default names without a pass.json: ``pre/`` and
+    ``post/`` scan directories (each with its manifest.json), as a rig's own pass leaves them
+    (``scan --out PASS/pre``, ``track --log PASS/poses.csv``, ``scan --out PASS/post``). Such a
+    directory is read as a pass of the default entries; its pass.json is written the first time
+    a difference or the variables are recorded."""
+    p = Path(path)
+    return not (p / MANIFEST_NAME).exists() and not (p / SCAN_MANIFEST).exists() and all(
+        (p / ENTRIES[k] / SCAN_MANIFEST).is_file() for k in ("pre", "post"))
 
 
 def input_kind(path: str | os.PathLike[str]) -> str:
@@ -217,12 +229,12 @@ def input_kind(path: str | os.PathLike[str]) -> str:
         raise UserError(f"{p}: no such directory")
     if not p.is_dir():
         raise UserError(f"{p}: a file, not a scan or pass directory")
-    if (p / MANIFEST_NAME).is_file():
+    if (p / MANIFEST_NAME).is_file() or laid_out(p):
         return "pass"
     if (p / SCAN_MANIFEST).is_file():
         return "scan"
     raise UserError(f"{p}: neither a scan directory (no {SCAN_MANIFEST}) nor a pass directory "
-                    f"(no {MANIFEST_NAME})")
+                    f"(no {MANIFEST_NAME}, and no pre/ and post/ scan directories)")
 
 
 def _load(directory: Path) -> dict:
@@ -255,7 +267,8 @@ def read_pass(path: str | os.PathLike[str], *, need_scans: bool = False,
     if input_kind(directory) != "pass":
         raise UserError(f"{directory}: a scan directory, not a pass directory (no "
                         f"{MANIFEST_NAME})")
-    doc = _load(directory)
+    doc = _load(directory) if (directory / MANIFEST_NAME).is_file() else \
+        pass_manifest(directory, produced_by={"pass": "laid out by hand (no pass.json yet)"})
     entries = {}
     for key, name in doc["entries"].items():
         if key in ENTRIES and isinstance(name, str) and name:

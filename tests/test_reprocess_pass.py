@@ -349,3 +349,29 @@ def test_the_pass_json_table_of_the_docs_is_the_code_s():
     from conftest import REPO
 
     assert passes.manifest_table() in (REPO / "docs" / "passes.md").read_text()
+
+
+def test_a_pass_laid_out_by_hand_is_a_pass_without_pass_json(campaign, tmp_path):
+    """A rig's own pass leaves pre/, poses.csv and post/ (scan --out, track --log): the
+    commands take that directory as a pass and write its pass.json when they record a
+    difference or the variables."""
+    pas = copy_campaign(campaign[0], tmp_path / "c") / "pass1"
+    for name in ("pass.json", "aux.csv", "aux.png"):
+        (pas / name).unlink()
+    shutil.rmtree(pas / "diff")
+    assert passes.laid_out(pas) and passes.input_kind(pas) == "pass"
+    proc = run_cli("diff", str(pas))
+    assert proc.returncode == 0, proc.stderr
+    assert (pas / "diff" / "diff.png").stat().st_size > 0
+    p = passes.read_pass(pas)  # now from the pass.json diff wrote
+    assert (pas / "pass.json").is_file() and not p.stale("diff") and p.stale("aux")
+    proc = run_cli("reprocess", str(pas), "--laser", str(pas.parent / "laser.json"), "--no-ply",
+                   "--quiet")  # the laser is not recorded for a pass laid out by hand
+    assert proc.returncode == 0, proc.stderr
+    assert len(rows(pas / "aux.csv")) == len(rows(pas / "poses.csv"))
+    assert not passes.read_pass(pas).stale("aux")
+    lone = tmp_path / "lone"  # pre/ alone is not a pass
+    (lone / "pre").mkdir(parents=True)
+    shutil.copy(pas / "pre" / "manifest.json", lone / "pre" / "manifest.json")
+    proc = run_cli("reprocess", str(lone))
+    assert_one_line_error(proc, str(lone), "no pre/ and post/ scan directories")

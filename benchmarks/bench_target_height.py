@@ -6,8 +6,13 @@
   world position error (median, p95) with the heights measured and with ``--fixed-height``,
   height error per target and pitch error (measured frames), false poses; on the climb also
   with a pre-pass height map of the pile (where it is, and 150 mm off: a pile the blade moved).
-* Per-frame noise of the raw measurement: the spread of each target's mean edge radius over
-  the still frames at the start of the climb (relative, and the height it makes).
+* Per-frame noise of the raw measurement: the spread of each target's mean rim radius (the
+  points the heights are measured from, ``TargetFit.rim``) over the still frames at the start
+  of the climb and over the flat ``path`` in motion (relative, and the height it makes).
+* What the climb's errors come from (``breakdown``): the world error with each pose's centres
+  moved along their rays to the true heights (what is left when the heights are exact), and
+  the signed height errors and world errors by pitch and by where the large target is in the
+  image.
 * Speed: the ROI path (``track_frame`` following the robot) at 640x480 with and without the
   height measurement, run alternately on each frame of the ``path`` scene, one OpenCV thread;
   medians and their ratio.
@@ -77,24 +82,63 @@ def climb_map(shift_mm: float = 0.0):
     return prepare(HeightMap(h, x, y, np.ones(h.shape, np.int64), np.zeros(h.shape, bool), 2.0))
 
 
-def radius_noise(imgs: list[np.ndarray], truth: list) -> dict:
-    """Spread of each target's mean edge radius over the still floor frames of the climb."""
+def radius_noise(imgs: list[np.ndarray], truth: list, still: bool = True) -> dict:
+    """Spread of each target's mean rim radius over the still floor frames of the climb
+    (``still``), or over every level frame of a flat scene (in motion: every pixel phase)."""
     camera = load_camera(CAMERA)
     model = TrackerModel.from_rig(camera, default_rig())
-    to_plane = model.finder.mapper.to_plane_complex
     state, radii = TrackerState(), {"large": [], "small": []}
     for img, t in zip(imgs, truth, strict=True):
-        if t.label != "floor":
+        if still and t.label != "floor":
             break
         res, state = track_frame(model, state, img, t.t_s, t.frame)
-        for f in (res.pose.large, res.pose.small):
-            rim = th.measure_rim(to_plane(f.edge_px[:, 0] + 1j * f.edge_px[:, 1]))
-            radii[f.kind].append(rim.radius_mm)
+        for f in () if res.pose is None else (res.pose.large, res.pose.small):
+            if f.rim is not None:
+                radii[f.kind].append(f.rim[0])
     cz = float(camera.centre_world_mm[2])
     out = {}
     for kind, r in radii.items():
         rel = float(np.std(r) / np.mean(r))
         out[kind] = (rel, rel * (cz - 190.0))
+    return out
+
+
+def breakdown(imgs: list[np.ndarray], truth: list) -> list[str]:
+    """Where the climb's image-alone errors come from: lines to print."""
+    camera = load_camera(CAMERA)
+    model = TrackerModel.from_rig(camera, default_rig())
+    c = np.asarray(camera.centre_world_mm, dtype=np.float64)
+    state, rows = TrackerState(), []
+    for img, t in zip(imgs, truth, strict=True):
+        res, state = track_frame(model, state, img, t.t_s, t.frame)
+        p = res.pose
+        if p is None or p.height_status != th.MEASURED:
+            continue
+        e, exact = [], []
+        for (x, y, z), (tx, ty, tz) in (((p.x_c_mm, p.y_c_mm, p.z_c_mm), (t.x_c_mm, t.y_c_mm,
+                                                                         t.z_c_mm)),
+                                        ((p.x_b_mm, p.y_b_mm, p.z_b_mm), (t.x_b_mm, t.y_b_mm,
+                                                                         t.z_b_mm))):
+            e.append(math.hypot(x - tx, y - ty))
+            s = (c[2] - tz) / (c[2] - z)  # along the ray to the true height
+            exact.append(math.hypot(c[0] + (x - c[0]) * s - tx, c[1] + (y - c[1]) * s - ty))
+        rows.append((t.pitch_deg, p.large.centre_px[0], p.z_c_mm - t.z_c_mm,
+                     p.z_b_mm - t.z_b_mm, max(e), max(exact)))
+    a = np.array(rows)
+
+    def line(label, m):
+        return (f"climb  {label:22s} {int(m.sum()):4d} frames: z_c error mean {a[m, 2].mean():+.2f}"
+                f" mm, z_b {a[m, 3].mean():+.2f} mm; world error p95 "
+                f"{np.percentile(a[m, 4], 95):.3f} mm, with the true heights "
+                f"{np.percentile(a[m, 5], 95):.3f} mm")
+
+    out = [line("all", np.ones(len(a), bool))]
+    for lo, hi in ((-7, -3), (-3, -1), (-1, 1), (1, 3), (3, 7)):
+        out.append(line(f"pitch {lo:+d}..{hi:+d} deg", (a[:, 0] >= lo) & (a[:, 0] < hi)))
+    for lo in range(0, 640, 128):
+        m = (a[:, 1] >= lo) & (a[:, 1] < lo + 128)
+        if m.any():
+            out.append(line(f"large target u {lo}-{lo + 128}", m))
     return out
 
 
@@ -143,7 +187,12 @@ def main() -> int:
             for kind, (rel, mm) in radius_noise(imgs, truth).items():
                 print(f"climb  still on the floor: {kind} target's radius noise {rel * 100:.4f} "
                       f"% (1 sigma) = {mm:.2f} mm of height")
+            for text in breakdown(imgs, truth):
+                print(text)
         else:
+            for kind, (rel, mm) in radius_noise(imgs, truth, still=False).items():
+                print(f"path   in motion: {kind} target's radius noise {rel * 100:.4f} "
+                      f"% (1 sigma) = {mm:.2f} mm of height")
             s = speed(imgs)
             print(f"ROI path 640x480 ({s['frames']} frames, medians): fixed height "
                   f"{s['fixed_ms']:.3f} ms, measured heights {s['heights_ms']:.3f} ms, ratio "

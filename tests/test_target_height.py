@@ -95,12 +95,16 @@ def test_solve_frame_recovers_height_pitch_and_centres_of_a_pitched_robot(
     cal = th.Calibration(40.0, 25.0, 0)
     d = small.centre - large.centre
     out = th.solve_frame(model, cal, large, small, math.degrees(math.atan2(d.imag, d.real)))
-    # the first-order tilt model's own error: < 0.2 mm of height, < 0.03 deg, < 0.05 mm
-    assert out.z_c_mm == pytest.approx(c_large[2], abs=0.2)
-    assert out.z_b_mm == pytest.approx(c_small[2], abs=0.2)
+    # the first-order tilt model's own error: < 0.2 mm of height, < 0.03 deg, < 0.05 mm;
+    # 930 mm off the axis, where the pitched rim on the plane is 2.5 % elongated, 0.35 mm of
+    # height and the 0.2 mm that makes there
+    far = math.dist(c_large[:2], cam.centre_world_mm[:2]) > 800.0
+    tol, c_tol = (0.35, 0.2) if far else (0.2, 0.05)
+    assert out.z_c_mm == pytest.approx(c_large[2], abs=tol)
+    assert out.z_b_mm == pytest.approx(c_small[2], abs=tol)
     assert out.pitch_deg == pytest.approx(pitch, abs=0.03)
-    assert math.dist(out.centre_c_mm, c_large[:2]) < 0.05
-    assert math.dist(out.centre_b_mm, c_small[:2]) < 0.05
+    assert math.dist(out.centre_c_mm, c_large[:2]) < c_tol
+    assert math.dist(out.centre_b_mm, c_small[:2]) < c_tol
 
 
 def test_the_tilt_biases_a_height_taken_from_the_size_alone(rig):
@@ -128,7 +132,7 @@ def test_the_first_order_rim_model_against_the_exact_projection(rig):
         level, tilted = th.tilt_effect(model, (x, y, z), 40.0, hd, pitch)
         d = (level.centre - complex(*cam.centre_world_mm[:2])) / (cz - H0)
         a0, h = th.rim_model(40.0, (cz - H0) / (cz - z), math.sin(math.radians(pitch)), d, hd)
-        assert abs(a0 - tilted.radius_mm) < 0.006  # 0.3 mm of height
+        assert abs(a0 - tilted.radius_mm) < 0.003  # 0.15 mm of height
         assert abs(h - tilted.harmonic) < 0.006
         assert abs(tilted.harmonic) > 0.1  # what is modelled is large
         shift = abs(tilted.centre - level.centre)  # the tilted rim's centre shift
@@ -188,9 +192,9 @@ def test_update_calibrates_on_the_first_frames_then_measures(rig):
 
 def test_the_circle_fit_measures_each_level_rim_as_measure_rims_does(rig):
     """The tracker takes a level target's rim from its circle fit's batch (TargetFit.rim):
-    the same numbers as measure_rims of the fit's own edge points about its centre, and a
-    plate raised 20 mm reads 20 mm higher from that radius (effective radius from the same
-    plate at 190 mm)."""
+    the same numbers as measure_rims (plain means) of the fit's rim points about its centre,
+    and a plate raised 20 mm reads 20 mm higher from that radius (effective radius from the
+    same plate at 190 mm)."""
     from dozervision.synth.plates import Plate, render_plates
     from dozervision.tracking.targets import Finder, TargetGeometry, find_blobs, refine_targets
 
@@ -203,8 +207,9 @@ def test_the_circle_fit_measures_each_level_rim_as_measure_rims_does(rig):
                                           keep_edges=True) if f]
         assert len(fits) == 1 and fits[0].tilt_deg == 0.0
         f = fits[0]
-        ref = th.measure_rims(f.edge_plane[None, :],
-                              np.array([complex(f.centre_mm[0], f.centre_mm[1])]))[0]
+        ref = th.measure_rims(f.rim_plane[None, :],
+                              np.array([complex(f.centre_mm[0], f.centre_mm[1])]),
+                              weighted=False)[0]
         assert f.rim[0] == pytest.approx(ref.radius_mm, abs=1e-9)
         assert abs(f.rim[1] - ref.harmonic) < 1e-9
         radius[z] = f.rim[0]
@@ -212,3 +217,58 @@ def test_the_circle_fit_measures_each_level_rim_as_measure_rims_does(rig):
     r_eff = th.effective_radius(radius[H0], H0, cz, H0)
     assert th.height_from_radius(radius[H0 + 20.0], r_eff, cz, H0) == pytest.approx(
         H0 + 20.0, abs=1.5)
+
+
+def test_rim_shares_weigh_unevenly_spread_points_by_their_angle():
+    """The profiles are evenly spread round the target's image, not round its rim on the plane:
+    the means over the rim's angle (trapezoid weights) match the ellipse's own integral, where
+    plain means of the points do not; an ellipse of semi-axes A (1 +- e) has the mean radius
+    A (1 - 3 e^2 / 4) over its angle (the rim model's mean)."""
+    big_a, e, tilt = 40.0, 0.03, 0.4
+    # truth: the polar radius of the ellipse integrated densely over its angle
+    theta = np.linspace(0.0, 2 * np.pi, 200_000, endpoint=False)
+    a, b = big_a * (1 + e), big_a * (1 - e)
+    polar = a * b / np.hypot(b * np.cos(theta - tilt), a * np.sin(theta - tilt))
+    truth = polar.mean()
+    assert truth == pytest.approx(big_a * (1 - th.ELLIPSE_MEAN * e * e), rel=2e-6)
+    # 48 points bunched towards two sides, in order round the rim (either way round)
+    t = np.linspace(0.0, 2 * np.pi, 48, endpoint=False)
+    t = t + 0.1 * np.sin(2 * t)  # 1.5 : 1 in density (the tracker's: a few per cent)
+    pts = 500 - 300j + np.exp(1j * tilt) * (a * np.cos(t - tilt) + 1j * b * np.sin(t - tilt))
+    for row in (pts, pts[::-1]):
+        w = th.rim_shares(np.exp(1j * np.angle(row - (500 - 300j)))[None, :])[0]
+        assert w.sum() == pytest.approx(1.0) and np.all(w > 0)
+        weighted = th.measure_rims(row[None, :], np.array([500 - 300j]))[0]
+        plain = th.measure_rims(row[None, :], np.array([500 - 300j]), weighted=False)[0]
+        assert weighted.radius_mm == pytest.approx(truth, abs=0.001)
+        assert abs(plain.radius_mm - truth) > 0.01  # what the weights correct
+        assert abs(weighted.harmonic) == pytest.approx(big_a * e, rel=0.02)
+
+
+def test_the_rim_points_do_not_move_with_the_edges_sub_pixel_place(rig):
+    """The heights' rim points (the centroid of each profile's fall, TargetFit.rim_plane)
+    against the mid-level crossings the fit uses: one level plate drawn at 16 sub-pixel places
+    (0.7 mm steps, a quarter of a pixel's footprint, in X and Y), no noise. The crossings'
+    mean radius moves by 0.05 % (1 mm of height) with the place; the rim points' by < 0.02 %,
+    and both are the plate's radius within the blur's 0.2 %."""
+    from dozervision.synth.plates import Plate, render_plates
+    from dozervision.tracking.targets import Finder, TargetGeometry, find_blobs, refine_targets
+
+    cam, mapper, _ = rig
+    finder = Finder.create(mapper, TargetGeometry(80.0, 50.0, H0))
+    rim, crossing = [], []
+    for k in range(16):
+        plate = Plate(560.0 + (k % 4) * 0.7, -300.0 + (k // 4) * 0.7, H0, 40.0, 220.0)
+        img = render_plates(cam, [plate], noise=0.0, seed=k)
+        fits = [f for f in refine_targets(img, (0, 0), find_blobs(img, (0, 0), finder), finder,
+                                          keep_edges=True) if f]
+        assert len(fits) == 1
+        f = fits[0]
+        centre = np.array([complex(f.centre_mm[0], f.centre_mm[1])])
+        rim.append(f.rim[0])
+        crossing.append(th.measure_rims(f.edge_plane[None, :], centre, weighted=False)[0]
+                        .radius_mm)
+    spread_rim, spread_crossing = np.std(rim) / 40.0, np.std(crossing) / 40.0
+    print(f"radius spread: rim points {spread_rim:.5%}, crossings {spread_crossing:.5%}")
+    assert spread_rim < 2e-4 and spread_rim < 0.3 * spread_crossing
+    assert np.mean(rim) == pytest.approx(40.0, rel=2e-3)

@@ -85,10 +85,11 @@ def test_on_the_climb_the_fixed_height_is_mm_off_and_the_measured_heights_correc
           f"{np.percentile(z[:, 0], 95):.2f}; z_b median {np.median(z[:, 1]):.2f} p95 "
           f"{np.percentile(z[:, 1], 95):.2f} mm; pitch p95 {np.percentile(pitch, 95):.3f} deg")
     assert all(r.pose is not None for r in results) and false == 0
-    assert np.median(xy) <= 0.25 and np.percentile(xy, 95) <= 1.5
-    assert np.percentile(xy, 95) < 0.25 * np.percentile(xy_fixed, 95)
-    assert np.median(z) <= 1.0 and np.percentile(z, 95) <= 4.5
-    assert np.percentile(pitch, 95) <= 0.5  # the rig's tilt sensor: 0.5 deg (A.5)
+    # the goal from the image alone: p95 <= 0.5 mm (measured 0.43)
+    assert np.median(xy) <= 0.15 and np.percentile(xy, 95) <= 0.5
+    assert np.percentile(xy, 95) < 0.1 * np.percentile(xy_fixed, 95)
+    assert np.median(z) <= 0.6 and np.percentile(z, 95) <= 1.6
+    assert np.percentile(pitch, 95) <= 0.35  # the rig's tilt sensor: 0.5 deg (A.5)
 
 
 def test_the_first_posed_frames_calibrate_then_every_pose_is_measured():
@@ -111,7 +112,7 @@ def test_on_the_flat_scene_the_measured_heights_keep_the_tracker_figures():
           f"{np.percentile(pitch, 95):.3f} deg")
     assert false == 0 and all(r.pose is not None for r in results)
     assert np.median(xy) <= 0.2  # the tracker issue's figure
-    assert np.percentile(z, 95) <= 2.0 and np.percentile(pitch, 95) <= 0.4
+    assert np.percentile(z, 95) <= 1.5 and np.percentile(pitch, 95) <= 0.35
 
 
 # --- the pose log, POSE and the command ----------------------------------------------------------

@@ -22,8 +22,9 @@ d = (c - C_xy) / (C_z - h0) the target's offset from the camera's foot point ove
 distance). Its mean radius is R k (1 + cos(pitch)) / 2 + R k sin(pitch) (d.f) / 2 (600 mm off
 the axis at 5 deg: +1.2 %, 26 mm of height if ignored), and its second harmonic, as a complex
 amplitude of e^{2i theta}, is R k (sin(pitch) d f + (cos(pitch) - 1) f^2) / 2 (complex
-products; :func:`rim_model`). So the edge points' mean radius *and* their elongation
-(:func:`measure_rim`) measure height and pitch together: :func:`solve_frame` fits the
+products; :func:`rim_model`). So the rim points' mean radius *and* their elongation
+(:func:`measure_rim`; the tracker's rim points are each edge profile's centroid of the fall,
+``TargetFit.rim_plane``) measure height and pitch together: :func:`solve_frame` fits the
 large target's height and the pitch (the small target's height follows, the robot being
 rigid) to both targets' radii and elongations by weighted least squares. The tilted rim's
 fitted centre also moves R^2 k sin(pitch) / (C_z - h) along the heading (0.08 mm at 6 deg),
@@ -70,6 +71,7 @@ __all__ = [
     "pitch_from_heights",
     "predict_from_map",
     "rim_model",
+    "rim_shares",
     "solve_frame",
     "tilt_effect",
     "update",
@@ -91,6 +93,10 @@ MAX_PITCH_ACCEL_DEG_S2 = 20.0
 #: motion, where the edge's pixel phase changes (0.014-0.018 mm and 0.012-0.030 mm)
 SIGMA_RADIUS_MM = 0.016
 SIGMA_HARMONIC_MM = 0.022
+#: an ellipse of semi-axes A (1 + e), A (1 - e) has the mean radius A (1 - ELLIPSE_MEAN e^2)
+#: over its polar angle (the rim's second harmonic is A e): 0.02-0.03 % of a pitched plate's
+#: radius at the synthetic climb's far end, 0.5 mm of height
+ELLIPSE_MEAN = 0.75
 #: frames on the bare floor that calibrate the effective radii by default
 DEFAULT_CALIBRATION_FRAMES = 15
 #: the map prediction's robot: its tracks touch the ground this far behind and ahead of the
@@ -103,10 +109,10 @@ SIGMA_MAP_MM = 0.5
 #: the image and the map agree when within this many combined sigmas (else the image wins)
 FUSE_GATE = 3.0
 #: the image's height and pitch errors are never taken as smaller than this (mm, deg): the
-#: edge's bias with the pixel phase and across the view, which the filter cannot see
-#: (the rms errors on the synthetic climb)
-IMAGE_FLOOR_MM = 1.5
-IMAGE_FLOOR_DEG = 0.2
+#: rim's bias across the view, which the filter cannot see (the rms errors on the synthetic
+#: climb: 0.60 mm and 0.117 deg)
+IMAGE_FLOOR_MM = 0.6
+IMAGE_FLOOR_DEG = 0.12
 
 
 @dataclass(frozen=True)
@@ -199,28 +205,50 @@ def measure_rim(edge_xy: np.ndarray) -> RimMeasure:
     return measure_rims(np.asarray(edge_xy)[None, :])[0]
 
 
-def measure_rims(edge_xy: np.ndarray, centres: np.ndarray | None = None) -> list[RimMeasure]:
+def measure_rims(edge_xy: np.ndarray, centres: np.ndarray | None = None,
+                 weighted: bool = True) -> list[RimMeasure]:
     """:func:`measure_rim` of each row of ``edge_xy`` (n, P) at once (the same number of
     points per target: the common case of every profile clean): each operation here is one
     numpy call for all the targets. ``centres`` (n,) complex: the circles' centres when they
     are known already (the tracker's own fits on Z = h0), else each row's Kasa fit.
 
     About its centre, a rim's radius rho(theta) ~ a0 + Re(H e^{-2i theta}) (theta the points'
-    world angle): a0 = mean rho, H = 2 mean((rho - a0) e^{2i theta}). The points are spread
-    evenly round the rim (the tracker's 48 profiles); subtracting a0 keeps a missing
-    profile's share of the mean radius out of H (a least-squares fit of the same harmonics
-    differs by < 0.002 mm on the synthetic rig's rims and costs five times more).
+    world angle): a0 and H = 2 <(rho - a0) e^{2i theta}> are means over theta, each point
+    weighted by its share of the angle (:func:`rim_shares`, the trapezoid rule): the
+    tracker's 48 profiles are evenly spaced round the target's *image*, not round its rim on
+    the plane, and a plain mean of a pitched plate's elongated rim seen off the axis mixes
+    the elongation into the mean radius (-0.05 % at the synthetic climb's far end at -6 deg,
+    1 mm of height). ``weighted`` False: plain means, as the tracker measures a level fit's
+    rim (a circle on the plane, which the spacing does not bias). Subtracting a0 keeps a
+    missing profile's share of the mean radius out of H.
     """
     z = np.asarray(edge_xy)
     if centres is None:
         centres = np.array([_kasa_centre(row) for row in z])
     q = z - centres[:, None]
     rho = np.abs(q)
-    a0 = np.add.reduce(rho, axis=1) * (1.0 / z.shape[1])
-    w = (rho - a0[:, None]) / (rho * rho)
-    h = np.add.reduce(w * (q * q), axis=1) * (2.0 / z.shape[1])
+    share = rim_shares(q / rho) if weighted else np.full(rho.shape, 1.0 / rho.shape[1])
+    a0 = np.add.reduce(share * rho, axis=1)
+    w = share * (rho - a0[:, None]) / (rho * rho)
+    h = np.add.reduce(w * (q * q), axis=1) * 2.0
     return [RimMeasure(complex(centres[i]), float(a0[i]), complex(h[i]))
             for i in range(len(a0))]
+
+
+def rim_shares(u: np.ndarray) -> np.ndarray:
+    """Each rim point's share of its rim's angle: ``u`` (n, P) unit vectors e^{i theta} of
+    points in order round their rims (the profiles' order; missing ones left out) -> (n, P)
+    weights, each row summing to 1: half the angle between a point's two neighbours (the
+    trapezoid rule over theta; a gap's angle goes to the points either side of it; a mirrored
+    order gives the same weights)."""
+    prev = np.empty_like(u)
+    prev[:, 1:] = u[:, :-1]
+    prev[:, 0] = u[:, -1]
+    gap = np.angle(u * prev.conj())  # from each point's predecessor to it
+    span = gap.copy()
+    span[:, :-1] += gap[:, 1:]
+    span[:, -1] += gap[:, 0]
+    return span * (0.5 / np.add.reduce(gap, axis=1))[:, None]
 
 
 def _kasa_centre(z: np.ndarray) -> complex:
@@ -238,12 +266,15 @@ def rim_model(radius_mm: float, k: float, sin_pitch: float, d: complex, heading_
               ) -> tuple[float, complex]:
     """First-order (mean radius, second harmonic) of a rim of ``radius_mm`` scaled by the
     homothety ratio ``k``, on a plate pitched by asin(``sin_pitch``), ``d`` = (c - C_xy) /
-    (C_z - h0) as complex (see the module's text)."""
+    (C_z - h0) as complex (see the module's text). The mean radius is the mean over the
+    rim's angle, as :func:`measure_rims` measures it: an ellipse of semi-axes A (1 +- e) has
+    a mean radius A (1 - 3 e^2 / 4) over its angle (:data:`ELLIPSE_MEAN`)."""
     f = cmath.exp(1j * math.radians(heading_deg))
     cos_p = math.sqrt(max(1.0 - sin_pitch * sin_pitch, 0.0))
     rk = radius_mm * k
     a0 = rk * (0.5 * (1.0 + cos_p) + 0.5 * sin_pitch * (d.real * f.real + d.imag * f.imag))
-    return a0, rk * 0.5 * (sin_pitch * d * f + (cos_p - 1.0) * f * f)
+    h = rk * 0.5 * (sin_pitch * d * f + (cos_p - 1.0) * f * f)
+    return a0 - ELLIPSE_MEAN * (h.real * h.real + h.imag * h.imag) / a0, h
 
 
 @dataclass(frozen=True)
@@ -308,6 +339,8 @@ def _solve(model: HeightModel, cal: Calibration, large: RimMeasure, small: RimMe
             rk = br * inv
             a0 = rk * (0.5 * (1.0 + cp) + 0.5 * s * dd)
             h = rk * 0.5 * (s * df + (cp - 1.0) * ff)
+            # the mean over the rim's angle (rim_model; its derivatives, 2 % of these, left out)
+            a0 -= ELLIPSE_MEAN * (h.real * h.real + h.imag * h.imag) / a0
             # Jacobian rows: d/dz = value / dist (k's derivative), d/ds
             ja, jh = a0 * inv, h * inv
             sa = rk * 0.5 * (dd - sc) + a0 * arm * inv

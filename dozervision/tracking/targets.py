@@ -126,9 +126,13 @@ class TargetFit:
     #: the edge points of ``edge_px`` mapped onto Z = h (complex x + i y, mm), if asked for
     edge_plane: np.ndarray | None = None
     #: a level fit's rim about ``centre_mm``, if the edges were asked for: the mean radius of
-    #: ``edge_plane`` (mm) and its second harmonic as a complex amplitude of e^{2i theta}
+    #: ``rim_plane`` (mm) and its second harmonic as a complex amplitude of e^{2i theta}
     #: (mm, world angles; :func:`~dozervision.tracking.target_height.measure_rims`)
     rim: tuple[float, complex] | None = None
+    #: the rim points the heights are measured from, if the edges were asked for: on each of
+    #: ``edge_px``'s profiles the centroid of the grey level's fall across the edge
+    #: (:data:`_RIM_WINDOW_PX`), mapped onto Z = h (complex x + i y, mm)
+    rim_plane: np.ndarray | None = None
     #: a fit accepted as level whose cone was solved too (a plate fitted as tilted in the same
     #: search): the more level plate its outline allows (its upward unit normal); the fit's own
     #: ``normal`` stays vertical. :func:`agree_tilt` matches plates on it
@@ -598,15 +602,29 @@ _N_PROFILES = 48
 _HALF_LEN_PX = 3.0
 _STEP_PX = 0.25
 _T = np.arange(-_HALF_LEN_PX, _HALF_LEN_PX + 1e-9, _STEP_PX)
+_T_MID = (_T[:-1] + 0.5 * _STEP_PX).astype(np.float32)  # between samples: where the fall is
+_T_MID_STEPS = _T_MID / np.float32(_STEP_PX)
 _PHI = np.linspace(0.0, 2 * np.pi, _N_PROFILES, endpoint=False)
 _CS = np.cos(_PHI) + 1j * np.sin(_PHI)  # the profiles' directions (u, v), for the sample maps
 _EXP = np.exp(1j * _PHI)  # radial directions as complex numbers
 _EXP2_CONJ = np.exp(-2j * _PHI)
 _HARM = np.stack([_EXP, _EXP2_CONJ], axis=1)  # (P, 2): first harmonic (as an offset), second
-#: how the profiles are sampled. Bicubic reduces the edge's pixel-phase bias on the synthetic rig
-#: (the climb's image-alone p95 0.95 mm instead of 1.28, the flat path's 0.21 instead of 0.31)
+#: how the profiles are sampled. Bicubic reduced the crossings' pixel-phase bias on the
+#: synthetic rig (the climb's image-alone p95 0.95 mm instead of 1.28, the flat path's 0.21
+#: instead of 0.31, before the heights were measured on the rim points, :data:`_RIM_WINDOW_PX`)
 #: but overshoots on the real dot grids' sharp edges (378 of 400 dots found instead of 384)
 _INTERP = cv2.INTER_LINEAR
+#: the rim points of the heights are the centroid of the profile's fall within this many px
+#: of its mid-level crossing (the weights taper to 0 over the last sample step). The
+#: crossing of a bilinearly sampled edge moves with the edge's sub-pixel place: the mean
+#: radius of the synthetic rig's large target varied by +-0.03 % with the centre's
+#: sub-pixel row (0.046 % per frame in motion, 1 mm of height), and by 0.06 % more on a
+#: plate seen obliquely at the view's far end; the centroid of the fall moves with neither
+#: (0.021 % per frame). 1 px cuts the fall's tails (worse than the crossing), 2 px takes in
+#: more noise (0.031 %). The fits keep the crossing: on the real dot grids' sharp edges the
+#: centroid's points fit worse (375 of 400 dots instead of 384)
+_RIM_WINDOW_PX = 1.5
+_RIM_WINDOW_STEPS = np.float32(_RIM_WINDOW_PX / _STEP_PX)  # in sample steps
 _END = 3  # samples averaged at each end of a profile for the plateau and background levels
 _RECENTRE_PX = 0.5  # profiles more than this off the edge points' centre are sampled again
 _ROWS_CACHED = 64  # blobs whose profile offsets are precomputed; more are computed per call
@@ -630,7 +648,9 @@ def refine_targets(
     when the edge points are not a circle on the horizontal plane nor on a tilted plate
     (residual), or when the circle's radius is not the target's. Any number of blobs (a busy
     frame of hundreds is one batch too). ``keep_edges`` keeps the edge points (full-image px and
-    on the plane) and measures each level fit's rim (``TargetFit.rim``, for the heights).
+    on the plane) and the rim points (``TargetFit.rim_plane``: each profile's centroid of the
+    fall, :data:`_RIM_WINDOW_PX`), and measures each level fit's rim on them (``TargetFit.rim``,
+    for the heights).
     """
     return [a.fit for a in _refine(grey, offset, blobs, finder, keep_edges)]
 
@@ -653,7 +673,7 @@ def _refine(
         return []
     mapper, geometry = finder.mapper, finder.geometry
     p = _N_PROFILES
-    edge, ok, lv_in, lv_out, harm = _edges(grey, offset, blobs, finder)
+    edge, ok, lv_in, lv_out, harm, rim_edge = _edges(grey, offset, blobs, finder, keep_edges)
     # profiles about a centre off the blob's (a predicted position) sample one side's plateau
     # too near its edge, which biases that side: redo those about the edge points' centre
     # (the first harmonic of the edge radii along the profiles is that offset)
@@ -663,14 +683,22 @@ def _refine(
             blobs[i].ellipse, u_px=blobs[i].ellipse.u_px + float(harm[i, 1].real),
             v_px=blobs[i].ellipse.v_px + float(harm[i, 1].imag)), blobs[i].expected_px,
             blobs[i].fill) for i in off]
-        edge[off], ok[off], lv_in[off], lv_out[off], harm[off] = _edges(grey, offset, moved,
-                                                                        finder)
+        redone = _edges(grey, offset, moved, finder, keep_edges)
+        edge[off], ok[off], lv_in[off], lv_out[off], harm[off] = redone[:5]
+        if keep_edges:
+            rim_edge[off] = redone[5]
     # the axis ratio of the sub-pixel edge, from the second harmonic a2 of the edge radii
     # r(phi) = R + a2 cos(2 (phi - phi0)): (R - a2) / (R + a2) (an ellipse near a circle)
     big_r, a2 = harm[:, 0].real, np.abs(harm[:, 2])
     ratio = (big_r - a2) / np.maximum(big_r + a2, 1e-9)
-    plane = mapper.to_plane_complex(edge)
-    fits = _fit_circles(plane, ok, keep_edges)
+    if keep_edges:  # the heights' rim points too, in the same lookup
+        both = mapper.to_plane_complex(np.concatenate([edge, rim_edge]))
+        plane, rim_plane = both[:len(blobs)], both[len(blobs):]
+    else:
+        plane = mapper.to_plane_complex(edge)
+    fits = _fit_circles(plane, ok)
+    if keep_edges:  # the heights' rims, about the fits' centres (a tilted fit: not used)
+        rim_at = _rims(rim_plane, ok, fits[:, 0] + 1j * fits[:, 1])
     has_edges = fits[:, 4] >= geometry.min_edge_fraction * p
     # fits on the horizontal plane that are ellipses: a tilted plate;
     # then every blob's cone is solved, so that a pair's plates can be matched (a tilted plate
@@ -714,15 +742,16 @@ def _refine(
         if reason:
             out.append(_Assessed(None, reason, r, resid, tilt))
             continue
-        edges = edges_plane = rim = None
+        edges = edges_plane = rim = rim_pts = None
         if keep_edges:
             edges = edge[i][ok[i]].view(np.float64).reshape(-1, 2)  # (u, v) pairs
             edges_plane = plane[i][ok[i]]
-            rim = None if tilt else (float(fits[i, 7]), complex(fits[i, 8], fits[i, 9]))
+            rim_pts = rim_plane[i][ok[i]]
+            rim = None if tilt else (float(rim_at[i, 0].real), complex(rim_at[i, 1]))
         fit = TargetFit(
             blob.kind, (xc, yc, mapper.z_mm), tuple(centre_px), r, resid, int(n_used),
             float(lv_in[i]), float(lv_out[i]), blob.ellipse, edges, **extra,
-            edge_plane=edges_plane, rim=rim,
+            edge_plane=edges_plane, rim=rim, rim_plane=rim_pts,
         )
         if extra.get("tilt_ambiguous"):
             fit = _with_alternative(fit, tilted[tilt_row[i]], mapper)
@@ -779,13 +808,15 @@ def _plate_normal(fit: TargetFit) -> tuple[float, float, float]:
 
 
 def _edges(
-    grey: np.ndarray, offset: tuple[int, int], blobs: list[Blob], finder: Finder
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    grey: np.ndarray, offset: tuple[int, int], blobs: list[Blob], finder: Finder,
+    rims: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Sub-pixel edge points of every blob: (n, P) complex full-image px u + i v, the (n, P)
-    mask of clean profiles, each blob's plateau and background grey levels (n,), and (n, 4)
+    mask of clean profiles, each blob's plateau and background grey levels (n,), (n, 4)
     complex: the edge's mean radius R (px), the first harmonic of its radii along the profiles
     (the rim centre's offset from the blob's, u + i v px), the second harmonic (half the axes'
-    difference, px) and the count of clean profiles."""
+    difference, px) and the count of clean profiles; and with ``rims`` the (n, P) rim points
+    of the heights (full-image px, :data:`_RIM_WINDOW_PX`), else None."""
     geometry = finder.geometry
     n, m, p = len(blobs), len(_T), _N_PROFILES
     rows_e = [(b.ellipse.u_px - offset[0], b.ellipse.v_px - offset[1],
@@ -821,7 +852,17 @@ def _edges(
     ok &= inside[:, None]
     t_edge = np.where(ok, t_edge, 0.0)
     r_edge = t_edge + e[:, 2:3]  # (n, P)
-    edge = (c_px + complex(offset[0], offset[1]))[:, None] + _EXP * r_edge  # u + i v
+    origin = (c_px + complex(offset[0], offset[1]))[:, None]
+    edge = origin + _EXP * r_edge  # u + i v
+    rim = None
+    if rims:  # the centroid of the fall (inside -> outside) about the crossing
+        # the weights (W - |t - t_edge|) / step within [0, 1], in samples, in float32
+        w = np.abs(_T_MID_STEPS - (t_edge * (1.0 / _STEP_PX)).astype(np.float32)[..., None])
+        np.subtract(_RIM_WINDOW_STEPS, w, out=w)
+        np.minimum(np.maximum(w, 0.0, out=w), 1.0, out=w)
+        w *= prof[..., :-1] - prof[..., 1:]
+        t_rim = np.add.reduce(w * _T_MID, axis=-1) / (np.add.reduce(w, axis=-1) + 1e-9)
+        rim = origin + _EXP * (np.where(ok, t_rim, 0.0) + e[:, 2:3])
     okf = ok.astype(np.float32)
     n_ok = np.add.reduce(okf, axis=1)
     cnt = np.maximum(n_ok, 1)
@@ -836,19 +877,15 @@ def _edges(
     harm[:, 0] = np.where(n_ok > 0, e[:, 2] + mean_t, 0.0)
     harm[:, 1:3] = h
     harm[:, 3] = n_ok
-    return edge, ok, lv_in, lv_out, harm
+    return edge, ok, lv_in, lv_out, harm, rim
 
 
-def _fit_circles(z: np.ndarray, ok: np.ndarray, rims: bool = False) -> np.ndarray:
+def _fit_circles(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Batched algebraic (Kasa) circle fits of (n, P) points z = x + i y where ``ok`` (n, P).
 
     Returns (n, 7): x centre, y centre, radius, RMS radial residual, points used (in z's
     units), the F statistic of an ellipse in the residuals and the residual variance without
-    it; with ``rims`` (n, 10): also the rim about the centre, as
-    :func:`~dozervision.tracking.target_height.measure_rims` measures it (every ``ok`` point,
-    outliers too): the mean distance a0 of the points from the centre and the second harmonic
-    2 mean((rho - a0) e^{2i theta}) of those distances (real, imaginary part; theta the
-    points' angle about the centre).
+    it.
     With q = z - mean, the Kasa normal equations for the centre c read
     A c + B conj(c) = b with A = sum |q|^2, B = sum q^2, b = sum q |q|^2, so
     c = (A b - B conj(b)) / (A^2 - |B|^2), and r^2 = mean |q|^2 + |c|^2. A fit with points
@@ -859,12 +896,12 @@ def _fit_circles(z: np.ndarray, ok: np.ndarray, rims: bool = False) -> np.ndarra
     and grows with the tilt's share of the residual.
     """
     with np.errstate(divide="ignore", invalid="ignore"):  # NaN where there are no points
-        return _kasa_fits(z, ok, rims)
+        return _kasa_fits(z, ok)
 
 
-def _kasa_fits(z: np.ndarray, ok: np.ndarray, rims: bool) -> np.ndarray:
+def _kasa_fits(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """:func:`_fit_circles` itself."""
-    wgt = ok_f = ok.astype(np.float64)
+    wgt = ok.astype(np.float64)
     n_ok = np.maximum(np.add.reduce(wgt, axis=1), 1.0)  # every clean profile's point
     for attempt in range(2):
         cnt = n_ok if attempt == 0 else np.maximum(np.add.reduce(wgt, axis=1), 1.0)
@@ -895,13 +932,25 @@ def _kasa_fits(z: np.ndarray, ok: np.ndarray, rims: bool) -> np.ndarray:
     rest = np.maximum(var - 0.5 * (h2.real * h2.real + h2.imag * h2.imag), 1e-12)
     f_stat = (0.5 * cnt) * (var - rest) / rest  # NaN (no points) is no ellipse either
     cols = [centre.real, centre.imag, r, np.sqrt(var), np.add.reduce(wgt, axis=1), f_stat, rest]
-    if rims:
-        okf = ok_f
-        a0 = np.add.reduce(okf * rho, axis=1) / n_ok
-        u = qc / np.where(ok, rho, 1.0)  # e^{i theta} (a point off the rim may be anywhere)
-        h = np.add.reduce(okf * (rho - a0[:, None]) * (u * u), axis=1) * (2.0 / n_ok)
-        cols += [a0, h.real, h.imag]
     return np.array(cols).T
+
+
+def _rims(z: np.ndarray, ok: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Each row's rim about ``centre`` (n,) complex, as
+    :func:`~dozervision.tracking.target_height.measure_rims` measures a level rim (``weighted``
+    False) from the ``ok`` points of (n, P) ``z``: (n, 2) complex, the mean distance a0 of the
+    points from the centre and the second harmonic 2 mean((rho - a0) e^{2i theta}) of those
+    distances (theta the points' angle about the centre). A level fit's rim is a circle on
+    the plane, whose mean radius the profiles' uneven spacing there does not bias (weighting
+    them by their angle changed no figure of the climb)."""
+    okf = ok.astype(np.float64)
+    n_ok = np.maximum(np.add.reduce(okf, axis=1), 1.0)
+    q = z - centre[:, None]
+    rho = np.abs(q)
+    u = q / np.where(ok, rho, 1.0)  # e^{i theta} (a point off the rim may be anywhere)
+    a0 = np.add.reduce(okf * rho, axis=1) / n_ok
+    h = np.add.reduce(okf * (rho - a0[:, None]) * (u * u), axis=1) * (2.0 / n_ok)
+    return np.stack([a0 + 0j, h], axis=1)
 
 
 #: the F statistic above which the edge points on the horizontal plane are an ellipse (a

@@ -317,8 +317,9 @@ def _rims_from_edges(model: TrackerModel, large: TargetFit, small: TargetFit
     centres = None
     if all(f.tilt_deg == 0.0 for f in fits):
         centres = np.array([complex(f.centre_mm[0], f.centre_mm[1]) for f in fits])
-    # the edge points on the fitting plane: as the fit mapped them, else mapped here
-    plane = [f.edge_plane if f.edge_plane is not None
+    # the rim points on the fitting plane (TargetFit.rim_plane), else the fit's edge points
+    plane = [f.rim_plane if f.rim_plane is not None
+             else f.edge_plane if f.edge_plane is not None
              else to_plane(f.edge_px[:, 0] + 1j * f.edge_px[:, 1]) for f in fits]
     if len(plane[0]) == len(plane[1]):
         return th.measure_rims(np.stack(plane), centres)

@@ -37,7 +37,9 @@ def number(
     return parse
 
 
-_positive = number("a positive number", low=0, low_open=True)
+#: the value types several commands share
+positive = number("a positive number", low=0, low_open=True)
+positive_int = number("a whole number", integer=True, low=1)
 _any = number("a number")
 
 
@@ -45,8 +47,8 @@ def add_camera_settings(p: argparse.ArgumentParser, exposure_default: str = "the
                         ) -> None:
     """``--exposure US``, ``--gain DB``, ``--white-balance K``: a live camera's settings fixed
     for the run (:class:`dozervision.tracking.sources.CameraSettings`)."""
-    p.add_argument("--exposure", type=_positive, default=None, metavar="US",
+    p.add_argument("--exposure", type=positive, default=None, metavar="US",
                    help=f"fixed exposure, us (default: {exposure_default})")
     p.add_argument("--gain", type=_any, default=None, metavar="DB", help="fixed gain, dB")
-    p.add_argument("--white-balance", type=_positive, default=None, metavar="K",
+    p.add_argument("--white-balance", type=positive, default=None, metavar="K",
                    help="fixed white balance, K")

@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dozervision.commands.argtypes import number
-
-_positive = number("a positive number", low=0, low_open=True)
+from dozervision.commands.argtypes import positive
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -32,10 +30,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--offline", action="store_true",
                    help="the older offline demo (tracking on synth:distractors, rendered scans "
                         "reprocessed) instead of the whole rig's live pass")
-    p.add_argument("--scan-fps", type=_positive, default=60.0, metavar="HZ",
+    p.add_argument("--scan-fps", type=positive, default=60.0, metavar="HZ",
                    help="frame rate of the synthetic scan camera in the live scans (default "
                         "60; the reference rig's camera: 30)")
-    p.add_argument("--stepper-move-ms", type=_positive, default=5.0, metavar="MS",
+    p.add_argument("--stepper-move-ms", type=positive, default=5.0, metavar="MS",
                    help="time the emulated stepper takes per move (sim-pc1 --move-time; "
                         "default 5)")
     p.set_defaults(func=run)

@@ -14,7 +14,7 @@ import sys
 from contextlib import closing
 from pathlib import Path
 
-from dozervision.commands.argtypes import number
+from dozervision.commands.argtypes import positive_int
 from dozervision.laser import ESTIMATOR_NAMES
 from dozervision.laser.laser_files import DEFAULT_LASER_FILE
 
@@ -25,7 +25,6 @@ def _default_jobs() -> int:
     return max(1, os.cpu_count() or 2)
 
 
-_positive_int = number("a whole number", integer=True, low=1)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -55,7 +54,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         f"{DEFAULT_LASER_FILE} if it exists)")
     p.add_argument("--rig", type=Path, default=None, metavar="FILE",
                    help="rig configuration: grid, stripe threshold (default: packaged)")
-    p.add_argument("--jobs", type=_positive_int, default=_default_jobs(), metavar="N",
+    p.add_argument("--jobs", type=positive_int, default=_default_jobs(), metavar="N",
                    help=f"worker processes over frames and scans (default: the CPU count, "
                         f"{_default_jobs()} here)")
     p.add_argument("--force", action="store_true", help="reprocess scans already done")

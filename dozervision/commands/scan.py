@@ -12,13 +12,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from dozervision.commands.argtypes import add_camera_settings, number
+from dozervision.commands.argtypes import add_camera_settings, number, positive, positive_int
 from dozervision.errors import UserError
 
 _count = number("a whole number >= 0", integer=True, low=0)
-_positive_int = number("a whole number", integer=True, low=1)
 _seconds = number("a time in s", low=0, low_open=True)
-_positive = number("a positive number", low=0, low_open=True)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -59,12 +57,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         "approach_microsteps, 4)")
     s.add_argument("--pc1-timeout", type=_seconds, default=3.0, metavar="S",
                    help="wait for PC1's first heartbeat (default 3)")
-    s.add_argument("--fps", type=_positive, default=30.0,
+    s.add_argument("--fps", type=positive, default=30.0,
                    help="camera frame rate, Hz (default 30)")
     add_camera_settings(s, "the driver's; synthetic: 4000")
-    s.add_argument("--frame-period", type=_positive_int, default=100, metavar="MS",
+    s.add_argument("--frame-period", type=positive_int, default=100, metavar="MS",
                    help="--hw-trigger: shortest time between triggers, ms (default 100)")
-    s.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+    s.add_argument("--jobs", type=positive_int, default=1, metavar="N",
                    help="worker processes of the height map (default 1)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=run)

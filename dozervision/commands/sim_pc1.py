@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dozervision.commands.argtypes import number
+from dozervision.commands.argtypes import number, positive
 from dozervision.errors import UserError
 from dozervision.link.pc1_emulator import run_pc1_emulator
 from dozervision.link.pc1_model import Pc1Options
@@ -34,7 +34,6 @@ from dozervision.link.protocol import BAUD, HEARTBEAT_HZ, LINK_LOST_S
 
 _fraction = number("a fraction 0..1", low=0, high=1)
 _seconds = number("a time in s", low=0)
-_positive = number("a positive number", low=0, low_open=True)
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -50,10 +49,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                        help="create a pseudo-terminal pair and print the path the tracker "
                             "opens; with LINK also keep a symlink LINK to it")
     s.add_argument("--baud", type=int, default=BAUD, help="bit/s (default 115200)")
-    s.add_argument("--heartbeat-hz", type=_positive, default=HEARTBEAT_HZ,
+    s.add_argument("--heartbeat-hz", type=positive, default=HEARTBEAT_HZ,
                    help=f"PC1 heartbeat rate, Hz (default {HEARTBEAT_HZ:g}, the protocol's "
                         "minimum)")
-    s.add_argument("--pc2-lost", type=_positive, default=LINK_LOST_S, metavar="S",
+    s.add_argument("--pc2-lost", type=positive, default=LINK_LOST_S, metavar="S",
                    help=f"count PC2 as lost after S seconds without its heartbeat (default "
                         f"{LINK_LOST_S:g})")
     s.add_argument("--move-time", type=_seconds, default=0.02, metavar="S",
@@ -92,7 +91,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="JSON-lines log of every frame received and sent")
     s.add_argument("--summary", type=Path, metavar="FILE.json",
                    help="write the end-of-run summary as JSON")
-    s.add_argument("--print-rate", type=_positive, default=5.0, metavar="HZ",
+    s.add_argument("--print-rate", type=positive, default=5.0, metavar="HZ",
                    help="print at most this many received poses per second (default 5)")
     s.add_argument("--quiet", action="store_true", help="print only the summary")
     s.set_defaults(func=run_sim_pc1)

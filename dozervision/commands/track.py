@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dozervision.commands.argtypes import add_camera_settings, number
+from dozervision.commands.argtypes import add_camera_settings, number, positive_int
 from dozervision.errors import UserError
 
 if TYPE_CHECKING:
@@ -33,7 +33,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", type=Path, default=None, help="pose log to write (CSV)")
     p.add_argument("--preview", type=Path, default=None, metavar="DIR|FILE.mp4",
                    help="draw ROI, ellipses and heading: PNGs into DIR, or a video file")
-    p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--max-frames", type=positive_int, default=None, metavar="N",
                    help="stop after N frames")
     p.add_argument("--fps", type=float, default=None,
                    help="frame rate for an image sequence (t_s = index / fps) or the synthetic rig")
@@ -68,7 +68,6 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-_positive_int = number("a whole number", integer=True, low=1)
 _natural_int = number("a whole number", integer=True, low=0)
 
 

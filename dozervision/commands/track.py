@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0; 1 when the run gave no result (the camera gave up, every frame lost); 2 when it
     was stopped by a bad frame or an output that failed (the summary is printed first)."""
     from dozervision.tracking.session import SessionStopped, run_session
+    from dozervision.tracking.sources import CameraSettings
 
     try:
         result = run_session(
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             heightmap_path=args.heightmap, candidates_path=args.candidates,
             fixed_height=args.fixed_height,
             height_calibration_frames=args.height_calibration_frames,
-            camera_settings=(args.exposure, args.gain, args.white_balance))
+            camera_settings=CameraSettings(args.exposure, args.gain, args.white_balance))
     except SessionStopped as stopped:
         if stopped.result.summary.frames:
             _report(stopped.result, args.quiet)

@@ -33,8 +33,7 @@ from dozervision.tracking.poselog import (
     format_row,
     log_placement,
     meta_lines,
-    read_pose_log,
-    read_pose_log_meta,
+    read_pose_log_with_meta,
 )
 
 #: the columns aux.csv appends to the pose log (``z_b_mm, z_c_mm`` follow with a post map)
@@ -109,7 +108,7 @@ def run_aux(heightmap: PathLike, poses: PathLike, output: PathLike, *,
     """
     check_outputs([output, plot], [heightmap, poses, post, rig])
     geometry = RobotGeometry.from_rig(default_rig() if rig is None else load_rig(rig))
-    results = read_pose_log(poses)
+    results, meta = read_pose_log_with_meta(poses)
     if not results:
         raise UserError(f"{poses}: the pose log has no rows")
     pa = PoseArrays.from_results(results)
@@ -133,7 +132,6 @@ def run_aux(heightmap: PathLike, poses: PathLike, output: PathLike, *,
         from dozervision.profile.plot import aux_plot_png
 
         png = aux_plot_png(pre, pa, prof, geometry, regions, z)
-    meta = read_pose_log_meta(poses)
     write_text(output, aux_csv_text(results, prof, z, meta))
     if png is not None:
         write_bytes(plot, png)  # type: ignore[arg-type]

@@ -204,9 +204,19 @@ def read_pose_log(path: Path | str) -> list[FrameResult]:
 def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str, list[str]]]:
     """The rows of a pose log and the fields of each optional column it has (name -> one
     string per row, empty where unknown), as in :func:`read_pose_log`."""
-    path = Path(path)
+    return _read_log(Path(path))[:2]
+
+
+def read_pose_log_with_meta(path: Path | str) -> tuple[list[FrameResult], dict[str, dict]]:
+    """:func:`read_pose_log` and :func:`read_pose_log_meta` of one reading of the file."""
+    results, _, meta = _read_log(Path(path))
+    return results, meta
+
+
+def _read_log(path: Path) -> tuple[list[FrameResult], dict[str, list[str]], dict[str, dict]]:
+    """The rows, the optional columns' fields and the metadata of the pose log ``path``."""
     lines = _read_text(path).splitlines()
-    skip = _split_meta(path, lines)[1]
+    meta, skip = _split_meta(path, lines)
     reader = csv.reader(lines[skip:])
     header = next(reader, None)
     base = COLUMNS if header is not None and tuple(header[:len(COLUMNS)]) == COLUMNS \
@@ -223,7 +233,7 @@ def read_pose_log_columns(path: Path | str) -> tuple[list[FrameResult], dict[str
         results.append(_parse_row(path, line_no, fields[:len(base)]))
         for name, f in zip(extra, fields[len(base):], strict=True):
             columns[name].append(f)
-    return results, columns
+    return results, columns, meta
 
 
 def _read_text(path: Path) -> str:

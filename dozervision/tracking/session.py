@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from dozervision.camera.files import load_camera
+from dozervision.camera.files import BoardPlacement, load_camera, placement_warning, read_placement
 from dozervision.camera.model import CameraModel
 from dozervision.config import RigConfig, load_rig
 from dozervision.errors import UserError
@@ -257,7 +257,7 @@ def run_session(
     ctrl_c_ends_run: bool = True, warn: Callable[[str], None] | None = None,
     heightmap_path: Path | None = None, candidates_path: Path | None = None,
     fixed_height: bool = False, height_calibration_frames: int = 15,
-    camera_settings: tuple[float | None, float | None, float | None] = (None, None, None),
+    camera_settings: CameraSettings | None = None,
 ) -> SessionResult:
     """Track every frame of ``source`` into the outputs asked for (the ``dozervision track``
     options).
@@ -280,9 +280,9 @@ def run_session(
     ``fixed_height``: every target on the rig's target height (POSE heights ASSUMED), else
     measured from the images after ``height_calibration_frames`` posed frames on the bare
     floor (:mod:`dozervision.tracking.target_height`). ``camera_settings``: a live camera's
-    fixed exposure (us), gain (dB) and white balance (K), None each for the driver's
-    (:class:`~dozervision.tracking.sources.CameraSettings`); the pose log records what the
-    driver reports, and the tracking camera file's floor board placement.
+    fixed exposure, gain and white balance (:class:`~dozervision.tracking.sources.
+    CameraSettings`; None or a field None: the driver's); the pose log records what the driver
+    reports, and the tracking camera file's floor board placement.
 
     Bad input (rig, camera, source) and every output that cannot be written are a
     :class:`UserError` before the first frame is tracked. A failure during the run (a full
@@ -291,16 +291,18 @@ def run_session(
     """
     warn = warn or print_warning
     rig = load_rig(rig_path)
-    camera = load_tracking_camera(*_camera_to_load(camera_path, rig))
+    camera_file, missing_hint = _camera_to_load(camera_path, rig)
+    camera = load_tracking_camera(camera_file, missing_hint)
+    placement = read_placement(camera_file)  # its floor board's (one world frame)
     profiler = _open_profiler(heightmap_path, rig)
     if profiler is not None:  # one line when the map's floor board placement is not the camera's
-        profiler.check_placement(_camera_to_load(camera_path, rig)[0], warn)
+        profiler.check_placement(placement, camera_file, warn)
     model = TrackerModel.from_rig(camera, rig, fixed_height=fixed_height,
                                   height_calibration_frames=height_calibration_frames,
                                   height_map=None if profiler is None else profiler.height_map)
     frames = open_source(source, fps=fps, default_fps=rig.tracking_camera.frame_rate_hz,
                          timestamps=timestamps_path, realtime=realtime, warn=warn,
-                         settings=CameraSettings(*camera_settings))
+                         settings=camera_settings)
     summary = Summary()
     interrupted = False
     error = None
@@ -312,8 +314,7 @@ def run_session(
             _check_outputs(log_path, preview_path, serial_log_path, record_path, inputs + [
                 p for p in (camera_path, rig_path, timestamps_path, heightmap_path)
                 if p is not None])
-            log = _open_log(log_path, stack, profiler, _log_meta(
-                _camera_to_load(camera_path, rig)[0], frames))
+            log = _open_log(log_path, stack, profiler, _log_meta(placement, frames))
             record = _open_record(record_path, stack)
             link = _open_link(serial_port, serial_log_path, rig, stack, warn, profiler)
             # the summary times a frame up to its pose published and logged: the recording
@@ -466,14 +467,15 @@ class _ProfileStage:
         """The pre-pass map's tables: they predict the targets' heights too."""
         return self._map
 
-    def check_placement(self, camera: Path, warn: Callable[[str], None]) -> None:
-        """Warn when the map's and the tracking camera's floor poses come from different
-        placements of the floor board (:func:`~dozervision.camera.files.placement_warning`)."""
-        from dozervision.camera.files import placement_warning, read_placement
+    def check_placement(self, placement: BoardPlacement | None, camera: Path,
+                        warn: Callable[[str], None]) -> None:
+        """Warn when the map's and the tracking camera file ``camera``'s floor poses (its
+        ``placement``) come from different placements of the floor board
+        (:func:`~dozervision.camera.files.placement_warning`)."""
         from dozervision.laser.heightmap_files import load_placement
 
-        line = placement_warning(load_placement(self._path), str(self._path),
-                                 read_placement(camera), str(camera))
+        line = placement_warning(load_placement(self._path), str(self._path), placement,
+                                 str(camera))
         if line is not None:
             warn(line)
 
@@ -639,14 +641,13 @@ def _open_log(path: Path | None, stack: contextlib.ExitStack,
     return stack.enter_context(contextlib.closing(_LogOutput(path, profiler, meta)))
 
 
-def _log_meta(camera: Path, frames: FrameSource) -> dict:
-    """The pose log's metadata lines: the tracking camera's floor board placement and what a
-    live camera's driver reports for the fixed settings."""
-    from dozervision.camera.files import read_placement
+def _log_meta(placement: BoardPlacement | None, frames: FrameSource) -> dict:
+    """The pose log's metadata lines: the tracking camera's floor board ``placement`` and what
+    a live camera's driver reports for the fixed settings."""
     from dozervision.tracking.poselog import placement_meta  # the log's own module
 
     settings = getattr(frames, "settings", None)
-    return {"floor_placement": placement_meta(read_placement(camera)),
+    return {"floor_placement": placement_meta(placement),
             "camera_settings": None if settings is None else settings.to_json()}
 
 
